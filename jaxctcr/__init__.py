@@ -1,0 +1,35 @@
+"""jaxctcr: JAX-accelerated stability maps (CTCR) for LTI systems with multiple time delays.
+
+The pipeline, in the order of the modules:
+system -> crossings -> regions -> rightmost roots -> scheduling -> storage/plots -> hardware.
+"""
+
+__version__ = "0.1.0"
+
+from ._system import (
+    DelaySystem as DelaySystem,
+    QuasiPolynomial as QuasiPolynomial,
+    LinearDDE as LinearDDE,
+    SystemFileError as SystemFileError,
+    NeutralSystemError as NeutralSystemError,
+    to_quasi_polynomial as to_quasi_polynomial,
+    as_linear_dde as as_linear_dde,
+    system_from_json as system_from_json,
+    system_to_json as system_to_json,
+    load_system as load_system,
+    parse_grid as parse_grid,
+    zero_delay_matrix as zero_delay_matrix,
+)
+from ._rig import (
+    RigParams as RigParams,
+    CartPendulum as CartPendulum,
+    cart_pendulum as cart_pendulum,
+    linear_model as linear_model,
+    lqr_gain as lqr_gain,
+    SAMPLE_PERIOD as SAMPLE_PERIOD,
+    INHERENT_DELAY as INHERENT_DELAY,
+    T1 as T1,
+    T2 as T2,
+    PAPER_WINDOW as PAPER_WINDOW,
+    PRINTED_K as PRINTED_K,
+)

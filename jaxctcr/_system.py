@@ -1,0 +1,486 @@
+"""System definitions: state-space delay systems, quasi-polynomials, system files.
+
+Two ways to state a linear time-invariant retarded multiple-delay system:
+
+* :class:`DelaySystem`: x'(t) = A0 x(t) + sum_j A_j x(t - tau_j), j = 1..m.
+* :class:`QuasiPolynomial`: CE(s) = sum_k p_k(s) exp(-s * sum_j k_j tau_j), integer k >= 0.
+
+All delays are in seconds. Both are frozen dataclasses holding float64 numpy arrays; the
+numerical kernels convert them once, at their entry, to a :class:`LinearDDE` (the common
+"matrices + delay combination" form that the spectral engine discretises).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from typing import Any, Sequence
+
+import numpy as np
+
+
+class SystemError_(ValueError):
+    """Base class for malformed system definitions (a ValueError)."""
+
+
+class SystemFileError(SystemError_):
+    """A system file does not parse or has a malformed field."""
+
+
+class NeutralSystemError(SystemError_):
+    """A quasi-polynomial whose delayed terms reach the principal degree (neutral/advanced)."""
+
+
+def _as_real_matrix(value: Any, name: str, shape: tuple | None = None) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise SystemError_(f"{name} must be a real numeric array; got {value!r:.80} ({exc})") from None
+    if np.iscomplexobj(np.asarray(value)):
+        raise SystemError_(f"{name} must be real; complex entries are not supported")
+    if shape is not None and arr.shape != shape:
+        raise SystemError_(f"{name} must have shape {shape}; got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise SystemError_(f"{name} contains NaN or inf; every entry must be finite")
+    return arr
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class DelaySystem:
+    """x'(t) = A0 x(t) + sum_j A_j x(t - tau_j), with n states and m >= 1 delays.
+
+    Arguments:
+        A0: (n, n) real matrix of the delay-free part.
+        delayed: (m, n, n) real matrices A_1..A_m, one per delay tau_j (seconds).
+    """
+
+    A0: np.ndarray
+    delayed: np.ndarray
+
+    def __post_init__(self):
+        A0 = np.asarray(self.A0)
+        if A0.ndim != 2 or A0.shape[0] != A0.shape[1] or A0.shape[0] == 0:
+            raise SystemError_(f"A0 must be a non-empty square (n, n) matrix; got shape {A0.shape}")
+        n = A0.shape[0]
+        A0 = _as_real_matrix(A0, "A0", (n, n))
+        try:
+            delayed = np.asarray(self.delayed, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise SystemError_(
+                f"delayed must be a list of m real ({n}, {n}) matrices, one per delay"
+            ) from None
+        if delayed.ndim == 2:
+            delayed = delayed[None]
+        if delayed.ndim != 3 or delayed.shape[1:] != (n, n) or delayed.shape[0] < 1:
+            raise SystemError_(
+                f"delayed must have shape (m, {n}, {n}) with m >= 1 (one matrix per delay); "
+                f"got {delayed.shape}"
+            )
+        delayed = _as_real_matrix(delayed, "delayed", delayed.shape)
+        A0.setflags(write=False)
+        delayed.setflags(write=False)
+        object.__setattr__(self, "A0", A0)
+        object.__setattr__(self, "delayed", delayed)
+
+    @property
+    def n_states(self) -> int:
+        return self.A0.shape[0]
+
+    @property
+    def n_delays(self) -> int:
+        return self.delayed.shape[0]
+
+    def to_json(self) -> dict:
+        return {"kind": "state-space", "A0": self.A0.tolist(), "delayed": self.delayed.tolist()}
+
+    def to_quasi_polynomial(self) -> "QuasiPolynomial":
+        return to_quasi_polynomial(self)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class QuasiPolynomial:
+    """CE(s) = sum_k p_k(s) exp(-s * sum_j k_j tau_j).
+
+    Arguments:
+        exponents: (K, m) non-negative integers, one exponent vector k per term.
+        coeffs: K real coefficient sequences (highest degree first), or a (K, D+1) array.
+            Terms with the same exponent vector are summed.
+
+    Retarded only: the delay-free term p_0 (k = 0) must have a degree strictly above every
+    delayed term's; a neutral quasi-polynomial is refused.
+    After construction ``coeffs`` is a (K, n+1) array padded with leading zeros, where n is the
+    principal degree, and the terms are sorted with the delay-free one first.
+    """
+
+    exponents: np.ndarray
+    coeffs: np.ndarray
+
+    def __post_init__(self):
+        try:
+            exps = np.asarray(self.exponents)
+        except Exception:
+            raise SystemError_("exponents must be a (K, m) array of non-negative integers") from None
+        if exps.ndim != 2 or exps.shape[0] == 0 or exps.shape[1] == 0:
+            raise SystemError_(
+                f"exponents must be a (K, m) array of non-negative integers with K, m >= 1; "
+                f"got shape {exps.shape}"
+            )
+        if not np.issubdtype(exps.dtype, np.integer):
+            if not (np.issubdtype(exps.dtype, np.number) and np.all(np.isfinite(exps))
+                    and np.all(exps == np.round(exps))):
+                raise SystemError_("exponents must be integers (k_j in exp(-s sum_j k_j tau_j))")
+        exps = exps.astype(np.int64)
+        if np.any(exps < 0):
+            raise SystemError_("exponents must be non-negative (retarded delays only)")
+        raw = self.coeffs
+        try:
+            rows = list(raw)
+        except TypeError:
+            raise SystemError_("coeffs must be a list of coefficient lists, one per term") from None
+        if len(rows) != exps.shape[0]:
+            raise SystemError_(
+                f"coeffs must hold one coefficient list per exponent vector: "
+                f"{exps.shape[0]} exponents but {len(rows)} coefficient lists"
+            )
+        polys: dict[tuple, np.ndarray] = {}
+        for i, row in enumerate(rows):
+            c = _as_real_matrix(row, f"coeffs[{i}]")
+            if c.ndim != 1 or c.size == 0:
+                raise SystemError_(f"coeffs[{i}] must be a non-empty 1-D list (highest degree first)")
+            key = tuple(int(v) for v in exps[i])
+            prev = polys.get(key)
+            polys[key] = c if prev is None else np.polyadd(prev, c)
+        m = exps.shape[1]
+        zero = (0,) * m
+        polys = {k: np.trim_zeros(v, "f") for k, v in polys.items()}
+        polys = {k: v for k, v in polys.items() if v.size}
+        if zero not in polys:
+            raise SystemError_(
+                "the quasi-polynomial needs a delay-free term (exponents all 0) of highest degree"
+            )
+        n = polys[zero].size - 1
+        if n < 1:
+            raise SystemError_("the delay-free term must have degree >= 1 (a characteristic polynomial)")
+        for k, v in polys.items():
+            if k != zero and v.size - 1 >= n:
+                raise NeutralSystemError(
+                    f"term with exponents {list(k)} has degree {v.size - 1} >= the delay-free degree {n}: "
+                    "this is a neutral (or advanced) quasi-polynomial, which jaxctcr does not support yet; "
+                    "only retarded systems (delayed terms of lower degree) are accepted"
+                )
+        keys = [zero] + sorted(k for k in polys if k != zero)
+        C = np.zeros((len(keys), n + 1))
+        for i, k in enumerate(keys):
+            C[i, n + 1 - polys[k].size:] = polys[k]
+        E = np.array(keys, dtype=np.int64).reshape(len(keys), m)
+        C.setflags(write=False)
+        E.setflags(write=False)
+        object.__setattr__(self, "exponents", E)
+        object.__setattr__(self, "coeffs", C)
+
+    @property
+    def n_delays(self) -> int:
+        return self.exponents.shape[1]
+
+    @property
+    def degree(self) -> int:
+        return self.coeffs.shape[1] - 1
+
+    def to_json(self) -> dict:
+        return {
+            "kind": "quasi-polynomial",
+            "terms": [
+                {"exponents": [int(v) for v in k], "coeffs": np.trim_zeros(c, "f").tolist() or [0.0]}
+                for k, c in zip(self.exponents, self.coeffs)
+            ],
+        }
+
+    def to_quasi_polynomial(self) -> "QuasiPolynomial":
+        return self
+
+    def __call__(self, s, taus):
+        """CE(s; tau) evaluated with numpy (reference path; the kernels use JAX)."""
+        s = np.asarray(s, dtype=np.complex128)
+        taus = np.asarray(taus, dtype=np.float64)
+        h = self.exponents @ taus
+        total = 0
+        for c, hk in zip(self.coeffs, h):
+            total = total + np.polyval(c, s) * np.exp(-s * hk)
+        return total
+
+
+System = DelaySystem | QuasiPolynomial
+
+
+# --------------------------------------------------------------------------------------------
+# Exact conversion DelaySystem -> QuasiPolynomial: det(sI - A0 - sum_j A_j z_j), z_j = e^{-s tau_j}
+# --------------------------------------------------------------------------------------------
+
+def _poly_mul(a: dict, b: dict) -> dict:
+    out: dict = {}
+    for ka, va in a.items():
+        for kb, vb in b.items():
+            k = tuple(x + y for x, y in zip(ka, kb))
+            out[k] = out.get(k, 0.0) + va * vb
+    return out
+
+
+def _poly_add(a: dict, b: dict, sign: float = 1.0) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = out.get(k, 0.0) + sign * v
+    return out
+
+
+def _determinant_expansion(entries, absolute: bool = False) -> dict:
+    """Laplace expansion along rows with memoised column subsets: O(n 2^n) polynomial products.
+
+    With ``absolute`` every cofactor sign is +1: applied to |entries| this bounds each coefficient's
+    sum of absolute products, the scale of its rounding error."""
+    n = len(entries)
+    memo: dict = {}
+
+    def minor(row: int, cols: tuple) -> dict:
+        if row == n:
+            return {None: 1.0}
+        key = (row, cols)
+        if key in memo:
+            return memo[key]
+        acc: dict = {}
+        for pos, col in enumerate(cols):
+            e = entries[row][col]
+            if not e:
+                continue
+            sub = minor(row + 1, cols[:pos] + cols[pos + 1:])
+            if not sub:
+                continue
+            if None in sub:
+                prod = {k: v * sub[None] for k, v in e.items()}
+            else:
+                prod = _poly_mul(e, sub)
+            acc = _poly_add(acc, prod, -1.0 if (pos % 2 and not absolute) else 1.0)
+        memo[key] = acc
+        return acc
+
+    return minor(0, tuple(range(n)))
+
+
+def to_quasi_polynomial(system: System) -> QuasiPolynomial:
+    """Exact characteristic quasi-polynomial CE(s) = det(sI - A0 - sum_j A_j e^{-s tau_j}).
+
+    The determinant is expanded symbolically in s and z_j = e^{-s tau_j} (eq. (20) of the CTCR
+    paper); the same expansion in absolute values bounds each coefficient's rounding error, and a
+    coefficient below that bound is an exact cancellation and is dropped.
+    """
+    if isinstance(system, QuasiPolynomial):
+        return system
+    if not isinstance(system, DelaySystem):
+        raise TypeError(f"expected a DelaySystem or QuasiPolynomial, got {type(system).__name__}")
+    n, m = system.n_states, system.n_delays
+    # monomial key: (deg_s, k_1, ..., k_m)
+    def entry(i, k, absval):
+        f = abs if absval else (lambda v: v)
+        e: dict = {}
+        if i == k:
+            e[(1,) + (0,) * m] = 1.0
+        if system.A0[i, k] != 0:
+            e[(0,) + (0,) * m] = -f(system.A0[i, k]) if not absval else f(system.A0[i, k])
+        for j in range(m):
+            a = system.delayed[j, i, k]
+            if a != 0:
+                key = (0,) + tuple(1 if q == j else 0 for q in range(m))
+                e[key] = -a if not absval else abs(a)
+        return e
+
+    vals = _determinant_expansion([[entry(i, k, False) for k in range(n)] for i in range(n)])
+    bounds = _determinant_expansion([[entry(i, k, True) for k in range(n)] for i in range(n)], absolute=True)
+    eps = 64 * n * np.finfo(np.float64).eps
+    terms: dict[tuple, np.ndarray] = {}
+    for key, v in vals.items():
+        if abs(v) <= eps * bounds.get(key, 0.0):
+            continue
+        deg, kz = key[0], key[1:]
+        poly = terms.setdefault(kz, np.zeros(n + 1))
+        poly[n - deg] += v
+    exps = np.array(list(terms.keys()), dtype=np.int64).reshape(-1, m)
+    return QuasiPolynomial(exps, [terms[tuple(k)] for k in exps])
+
+
+# --------------------------------------------------------------------------------------------
+# The common numerical form: x' = A0 x + sum_l A_l x(t - E_l . tau)
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LinearDDE:
+    """x' = A0 x + sum_l A_l x(t - h_l), h_l = E[l] . tau (an integer combination of the delays).
+
+    A state-space system has E = I. A retarded quasi-polynomial becomes its companion form, with
+    one delayed matrix per distinct exponent vector (e.g. tau1, tau2 and tau1 + tau2).
+    """
+
+    A0: np.ndarray          # (n, n)
+    A: np.ndarray           # (L, n, n)
+    E: np.ndarray           # (L, m) int
+    qp: QuasiPolynomial     # the characteristic quasi-polynomial, for Newton polish
+
+    @property
+    def n(self) -> int:
+        return self.A0.shape[0]
+
+    @property
+    def n_delays(self) -> int:
+        return self.E.shape[1]
+
+
+def as_linear_dde(system: System) -> LinearDDE:
+    if isinstance(system, DelaySystem):
+        m = system.n_delays
+        return LinearDDE(system.A0, np.asarray(system.delayed), np.eye(m, dtype=np.int64),
+                         to_quasi_polynomial(system))
+    if isinstance(system, QuasiPolynomial):
+        C = system.coeffs
+        n = system.degree
+        lead = C[0, 0]
+        rows = C[:, 1:] / lead       # s^n + sum_i c_i s^i: coefficients of s^{n-1} .. s^0
+        def companion_last_row(r):
+            M = np.zeros((n, n))
+            M[-1, :] = -r[::-1]
+            return M
+        A0 = companion_last_row(rows[0])
+        A0[np.arange(n - 1), np.arange(1, n)] = 1.0
+        A = np.stack([companion_last_row(r) for r in rows[1:]]) if len(rows) > 1 else np.zeros((0, n, n))
+        E = system.exponents[1:]
+        return LinearDDE(A0, A, E.reshape(-1, system.n_delays), system)
+    raise TypeError(f"expected a DelaySystem or QuasiPolynomial, got {type(system).__name__}")
+
+
+def zero_delay_matrix(system: System) -> np.ndarray:
+    """The delay-free state matrix A0 + sum_j A_j (its eigenvalues are the roots at tau = 0)."""
+    dde = as_linear_dde(system)
+    return dde.A0 + dde.A.sum(axis=0)
+
+
+# --------------------------------------------------------------------------------------------
+# Delays: validation at the entry of every public function
+# --------------------------------------------------------------------------------------------
+
+def check_taus(taus: Any, m: int, name: str = "taus") -> np.ndarray:
+    """Delay points as a float64 array (..., m): finite, non-negative, in seconds."""
+    try:
+        arr = np.asarray(taus, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a numeric array of delays in seconds, shape (..., {m})") from None
+    if arr.ndim == 0 or arr.shape[-1] != m:
+        if m == 1 and arr.ndim == 0:
+            arr = arr.reshape(1)
+        else:
+            raise ValueError(
+                f"{name} must have a last axis of length {m} (one delay per tau_j); got shape {arr.shape}"
+            )
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf; every delay must be a finite number of seconds")
+    if np.any(arr < 0):
+        raise ValueError(f"{name} contains a negative delay ({arr.min():g} s); delays must be >= 0")
+    return arr
+
+
+def parse_grid(text: str, name: str = "grid") -> np.ndarray:
+    """START:STOP:NUM, both ends included (numpy.linspace), in seconds."""
+    parts = str(text).split(":")
+    if len(parts) != 3:
+        raise ValueError(f"{name} must be START:STOP:NUM (seconds, both ends included); got {text!r}")
+    try:
+        start, stop = float(parts[0]), float(parts[1])
+        num = int(parts[2])
+    except ValueError:
+        raise ValueError(f"{name} must be START:STOP:NUM with numbers, NUM an integer; got {text!r}") from None
+    if not (math.isfinite(start) and math.isfinite(stop)):
+        raise ValueError(f"{name}: START and STOP must be finite; got {text!r}")
+    if num < 1:
+        raise ValueError(f"{name}: NUM must be >= 1; got {num}")
+    if start < 0 or stop < 0:
+        raise ValueError(f"{name}: delays must be >= 0 seconds; got {text!r}")
+    if stop < start:
+        raise ValueError(f"{name}: STOP must be >= START (an empty window); got {text!r}")
+    return np.linspace(start, stop, num)
+
+
+# --------------------------------------------------------------------------------------------
+# System files (JSON, seconds)
+# --------------------------------------------------------------------------------------------
+
+def system_from_json(data: Any, source: str = "system") -> System:
+    """Build a system from the JSON object of a system file (see the README for the schema)."""
+    if not isinstance(data, dict):
+        raise SystemFileError(f"{source}: the top level must be a JSON object with a 'kind' field")
+    kind = data.get("kind")
+    if kind == "state-space":
+        for field in ("A0", "delayed"):
+            if field not in data:
+                raise SystemFileError(f"{source}: missing field '{field}' (kind 'state-space' needs A0 and delayed)")
+        if not isinstance(data["A0"], list):
+            raise SystemFileError(f"{source}: field 'A0' must be an (n, n) list of lists of numbers")
+        if not isinstance(data["delayed"], list) or not data["delayed"]:
+            raise SystemFileError(
+                f"{source}: field 'delayed' must be a non-empty list of (n, n) matrices, one per delay"
+            )
+        try:
+            return DelaySystem(data["A0"], data["delayed"])
+        except SystemError_ as exc:
+            raise SystemFileError(f"{source}: {exc}") from None
+    if kind == "quasi-polynomial":
+        terms = data.get("terms")
+        if not isinstance(terms, list) or not terms:
+            raise SystemFileError(
+                f"{source}: field 'terms' must be a non-empty list of {{'exponents': [...], 'coeffs': [...]}}"
+            )
+        exps, coeffs = [], []
+        for i, t in enumerate(terms):
+            if not isinstance(t, dict) or "exponents" not in t or "coeffs" not in t:
+                raise SystemFileError(f"{source}: terms[{i}] must be an object with 'exponents' and 'coeffs'")
+            e, c = t["exponents"], t["coeffs"]
+            if not isinstance(e, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in e):
+                raise SystemFileError(f"{source}: terms[{i}].exponents must be a list of non-negative integers")
+            if not isinstance(c, list) or not c or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in c
+            ):
+                raise SystemFileError(
+                    f"{source}: terms[{i}].coeffs must be a non-empty list of real numbers, highest degree first"
+                )
+            exps.append(e)
+            coeffs.append(c)
+        if len({len(e) for e in exps}) != 1:
+            raise SystemFileError(f"{source}: every terms[i].exponents must have the same length m (one per delay)")
+        try:
+            return QuasiPolynomial(np.array(exps, dtype=np.int64), coeffs)
+        except SystemError_ as exc:
+            raise SystemFileError(f"{source}: {exc}") from None
+    raise SystemFileError(
+        f"{source}: field 'kind' must be 'state-space' or 'quasi-polynomial'; got {kind!r}"
+    )
+
+
+def system_to_json(system: System) -> dict:
+    return system.to_json()
+
+
+def load_system(spec: str | os.PathLike) -> System:
+    """A system by name (``cart-pendulum``) or from a JSON system file."""
+    if str(spec) == "cart-pendulum":
+        from ._rig import cart_pendulum
+        return cart_pendulum()
+    path = os.fspath(spec)
+    if not os.path.exists(path):
+        raise SystemFileError(
+            f"system {path!r}: no such file; give 'cart-pendulum' or the path of a JSON system file"
+        )
+    try:
+        with open(path, "r", encoding="utf-8") as fh:
+            data = json.load(fh)
+    except json.JSONDecodeError as exc:
+        raise SystemFileError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    except UnicodeDecodeError:
+        raise SystemFileError(f"{path}: not a UTF-8 text file; a system file is JSON") from None
+    return system_from_json(data, source=path)
