@@ -33,3 +33,20 @@ from ._rig import (
     PAPER_WINDOW as PAPER_WINDOW,
     PRINTED_K as PRINTED_K,
 )
+from ._charfun import x64 as x64
+from ._roots import (
+    RightmostRoots as RightmostRoots,
+    rightmost_roots as rightmost_roots,
+    count_right_roots as count_right_roots,
+)
+from ._maps import (
+    DominantMap as DominantMap,
+    dominant_map as dominant_map,
+    delay_grid as delay_grid,
+)
+from ._io import (
+    ResultFileError as ResultFileError,
+    write_map as write_map,
+    read_map as read_map,
+    read_system as read_system,
+)

@@ -27,7 +27,123 @@ def _print_json(obj):
 
 
 # --- roots / map (foundation) -----------------------------------------------------------------
-# (filled in by the foundation work)
+
+def _parse_fix(items):
+    """--fix J=VALUE (1-based J, seconds) -> {J: VALUE}."""
+    fix = {}
+    for item in items or []:
+        try:
+            j, v = item.split("=", 1)
+            fix[int(j)] = float(v)
+        except ValueError:
+            raise CLIError(f"--fix expects J=VALUE with a 1-based delay index and seconds, e.g. 3=0.05; got {item!r}") from None
+    return fix
+
+
+def _root_json(z):
+    return {"re": float(z.real), "im": float(abs(z.imag))}
+
+
+def _add_roots(sub):
+    p = sub.add_parser("roots", help="rightmost characteristic roots at delay points",
+                       description="The K rightmost roots (one per conjugate pair, Im >= 0) at each point.")
+    p.add_argument("system", help="'cart-pendulum' or a JSON system file")
+    p.add_argument("--tau", nargs="+", type=float, action="append", required=True, metavar="T",
+                   help="the delays of one point, seconds (repeat --tau for several points)")
+    p.add_argument("--count", type=int, default=1, help="roots per point (default 1)")
+    p.add_argument("--order", type=int, default=None, help="first collocation order N")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_run_roots)
+
+
+def _run_roots(args):
+    from ._roots import rightmost_roots
+
+    system = _load_system(args.system)
+    m = system.n_delays
+    for t in args.tau:
+        if len(t) != m:
+            raise CLIError(f"--tau needs {m} delays (seconds) for this system; got {len(t)}: {t}")
+    if args.count < 1:
+        raise CLIError("--count must be >= 1")
+    res = rightmost_roots(system, np.array(args.tau, dtype=np.float64), count=args.count, order=args.order)
+    out = []
+    for i, t in enumerate(args.tau):
+        roots = [_root_json(z) for z in res.roots[i] if np.isfinite(z)]
+        out.append({"tau": [float(v) for v in t], "roots": roots, "nu": int(res.nu[i]),
+                    "verified": bool(res.verified[i]), "multiple": [bool(v) for v in res.multiple[i][:len(roots)]]})
+    if args.json:
+        _print_json(out)
+    else:
+        for o in out:
+            print(f"tau = {o['tau']} s   NU = {o['nu']}" + ("" if o["verified"] else "   (NOT certified)"))
+            for r in o["roots"]:
+                print(f"   s = {r['re']:+.10f} {'+' if r['im'] >= 0 else '-'} {abs(r['im']):.10f}i")
+    return 0
+
+
+def _add_map(sub):
+    p = sub.add_parser("map", help="rightmost-root / dominant time-constant map on a delay grid")
+    p.add_argument("system", help="'cart-pendulum' or a JSON system file")
+    p.add_argument("--tau1", required=True, metavar="START:STOP:NUM",
+                   help="grid of the first free delay, seconds, both ends included")
+    p.add_argument("--tau2", required=True, metavar="START:STOP:NUM",
+                   help="grid of the second free delay, seconds, both ends included")
+    p.add_argument("--fix", action="append", metavar="J=VALUE",
+                   help="fix delay J (1-based) at VALUE seconds (systems with 3+ delays)")
+    p.add_argument("--out", required=True, metavar="FILE.h5", help="HDF5 result file")
+    p.add_argument("--plot", metavar="FILE.png", help="also save a figure")
+    p.add_argument("--order", type=int, default=None, help="first collocation order N")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.set_defaults(func=_run_map)
+
+
+def _map_extras(system, dmap, args):
+    """Hook for more datasets in the map file (CTCR regions add theirs here). Returns
+    (writer(fh) or None, plot-overlay(ax) or None, summary dict)."""
+    return None, None, {}
+
+
+def _run_map(args):
+    import os
+    from ._io import write_map
+    from ._maps import dominant_map
+    from ._system import parse_grid
+
+    system = _load_system(args.system)
+    tau1 = parse_grid(args.tau1, "--tau1")
+    tau2 = parse_grid(args.tau2, "--tau2")
+    fix = _parse_fix(args.fix)
+    out_dir = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(out_dir):
+        raise CLIError(f"--out: folder {out_dir} does not exist; create it first")
+    dmap = dominant_map(system, tau1, tau2, fix=fix, order=args.order,
+                        progress=None if sys.stderr.isatty() else False)
+    writer, overlay, summary = _map_extras(system, dmap, args)
+    write_map(args.out, dmap, extra=writer)
+    if args.plot:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from ._rig import CartPendulum, T1, T2
+        pts, labels = ((T1, T2), ("T1", "T2")) if isinstance(system, CartPendulum) else (None, None)
+        handles = dmap.plot(points=pts, labels=labels)
+        if overlay is not None:
+            overlay(handles["ax"])
+        handles["ax"].figure.savefig(args.plot, dpi=150)
+        plt.close(handles["ax"].figure)
+    best_tau, best_root = dmap.best()
+    info = {"out": args.out, "points": int(dmap.rightmost.size),
+            "stable_fraction": float(np.mean(dmap.stable)),
+            "best": {"tau": [float(v) for v in best_tau], "rightmost": _root_json(best_root)},
+            "uncertified_points": dmap.settings["uncertified_points"], **summary}
+    if args.json:
+        _print_json(info)
+    else:
+        print(f"wrote {args.out}: {info['points']} points, stable fraction {info['stable_fraction']:.3f}, "
+              f"best Re(s_dom) = {best_root.real:.6f} at tau = {info['best']['tau']} s")
+    return 0
+
 
 # --- curves (CTCR) ------------------------------------------------------------------------------
 

@@ -1,0 +1,149 @@
+"""HDF5 storage of results. Every delay is stored in seconds.
+
+Map file layout (``jaxctcr map``):
+
+    /tau1 (n1), /tau2 (n2)            grids of the two free delays (axis 0, axis 1), seconds;
+                                      HDF5 dimension scales of every (n1, n2) dataset
+    /rightmost_re, /rightmost_im      (n1, n2) rightmost root, rightmost_im >= 0
+    /gamma                            (n1, n2) dominant time constant -1/Re(s_dom), s; +inf if unstable
+    /nu_spectral                      (n1, n2) int, unstable roots counted by the certified spectral path
+    /verified                         (n1, n2) uint8, argument-principle certificate held
+    /order                            (n1, n2) int, collocation order used
+    attrs: system (the system as JSON), jaxctcr_version, kind = "map", axes (1-based delay
+           indices of axis 0/1), fixed (JSON {J: seconds}), method settings (JSON)
+
+The file is written to a temporary name in the same folder and renamed, so a killed run never
+leaves a half-written result under the final name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+
+import numpy as np
+
+from ._system import system_from_json
+
+
+class ResultFileError(ValueError):
+    """A result file that is missing, not HDF5, foreign, or corrupt."""
+
+
+@contextlib.contextmanager
+def atomic_h5(path):
+    """Open a temporary HDF5 file next to ``path``; rename it onto ``path`` on success only."""
+    import h5py
+
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ResultFileError(f"{path}: folder {folder!r} does not exist; create it first")
+    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as fh:
+            yield fh
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+
+
+def _version():
+    from . import __version__
+    return __version__
+
+
+def write_map_datasets(fh, dmap) -> None:
+    """Write a DominantMap into an open HDF5 file (root group)."""
+    t1 = fh.create_dataset("tau1", data=dmap.tau1)
+    t2 = fh.create_dataset("tau2", data=dmap.tau2)
+    t1.attrs["units"] = "s"
+    t2.attrs["units"] = "s"
+    t1.make_scale("tau1")
+    t2.make_scale("tau2")
+    data = {
+        "rightmost_re": dmap.rightmost.real,
+        "rightmost_im": np.abs(dmap.rightmost.imag),
+        "gamma": dmap.gamma,
+        "nu_spectral": dmap.nu_spectral.astype(np.int32),
+        "verified": dmap.verified.astype(np.uint8),
+        "order": dmap.order.astype(np.int32),
+    }
+    units = {"rightmost_re": "1/s", "rightmost_im": "rad/s", "gamma": "s"}
+    for name, arr in data.items():
+        ds = fh.create_dataset(name, data=arr, compression="gzip", compression_opts=4)
+        ds.dims[0].attach_scale(t1)
+        ds.dims[1].attach_scale(t2)
+        if name in units:
+            ds.attrs["units"] = units[name]
+    fh.attrs["kind"] = "map"
+    fh.attrs["system"] = json.dumps(dmap.system.to_json())
+    fh.attrs["jaxctcr_version"] = _version()
+    fh.attrs["axes"] = np.asarray(dmap.axes, dtype=np.int64)
+    fh.attrs["fixed"] = json.dumps({str(k): float(v) for k, v in dmap.fixed.items()})
+    fh.attrs["settings"] = json.dumps(dmap.settings)
+    for k, v in dmap.settings.items():
+        fh.attrs[f"method_{k}"] = json.dumps(v) if not isinstance(v, (str, int, float)) else v
+
+
+def write_map(path, dmap, extra=None) -> None:
+    """Write a DominantMap to ``path`` atomically. ``extra(fh)`` may add datasets before the rename."""
+    with atomic_h5(path) as fh:
+        write_map_datasets(fh, dmap)
+        if extra is not None:
+            extra(fh)
+
+
+def _open(path):
+    import h5py
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise ResultFileError(f"{path}: no such file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise ResultFileError(f"{path}: not a readable HDF5 file ({exc}); it may be truncated or foreign") from None
+
+
+def read_system(path):
+    """The system stored in a result file's ``system`` attribute."""
+    with _open(path) as fh:
+        if "system" not in fh.attrs:
+            raise ResultFileError(f"{os.fspath(path)}: no 'system' attribute; not a jaxctcr result file")
+        try:
+            return system_from_json(json.loads(fh.attrs["system"]), source=f"{os.fspath(path)}:system")
+        except json.JSONDecodeError as exc:
+            raise ResultFileError(f"{os.fspath(path)}: the 'system' attribute is not JSON ({exc})") from None
+
+
+def read_map(path):
+    """Read a map file written by :func:`write_map` back into a DominantMap."""
+    from ._maps import DominantMap
+
+    system = read_system(path)
+    with _open(path) as fh:
+        needed = ("tau1", "tau2", "rightmost_re", "rightmost_im")
+        missing = [k for k in needed if k not in fh]
+        if missing:
+            raise ResultFileError(f"{os.fspath(path)}: missing datasets {missing}; not a jaxctcr map file")
+        tau1, tau2 = fh["tau1"][()], fh["tau2"][()]
+        rm = fh["rightmost_re"][()] + 1j * fh["rightmost_im"][()]
+        if rm.shape != (tau1.size, tau2.size):
+            raise ResultFileError(f"{os.fspath(path)}: rightmost_re has shape {rm.shape}, expected "
+                                  f"({tau1.size}, {tau2.size}); the file is corrupt")
+        get = lambda k, default: fh[k][()] if k in fh else default
+        return DominantMap(
+            system=system, tau1=tau1, tau2=tau2, rightmost=rm,
+            nu_spectral=get("nu_spectral", np.full(rm.shape, -1)),
+            verified=get("verified", np.zeros(rm.shape, np.uint8)).astype(bool),
+            order=get("order", np.zeros(rm.shape, np.int32)),
+            axes=tuple(int(v) for v in fh.attrs.get("axes", (1, 2))),
+            fixed={int(k): float(v) for k, v in json.loads(fh.attrs.get("fixed", "{}")).items()},
+            settings=json.loads(fh.attrs.get("settings", "{}")),
+        )

@@ -1,0 +1,72 @@
+"""Figures for maps. Plot functions take ``ax=``, return their handles, and never compute."""
+
+from __future__ import annotations
+
+import numpy as np
+
+MS = 1e3  # delays are seconds everywhere; plots label milliseconds
+
+
+def _axes(ax):
+    if ax is None:
+        import matplotlib.pyplot as plt
+        _, ax = plt.subplots(figsize=(6.4, 5.2), constrained_layout=True)
+    return ax
+
+
+def _axis_labels(ax, dmap):
+    a0, a1 = dmap.axes
+    ax.set_xlabel(rf"$\tau_{a0}$ (ms)")
+    ax.set_ylabel(rf"$\tau_{a1}$ (ms)")
+    if dmap.fixed:
+        fixed = ", ".join(rf"$\tau_{k}$ = {v * MS:g} ms" for k, v in sorted(dmap.fixed.items()))
+        ax.set_title(fixed, fontsize=9)
+
+
+def mark_points(ax, points, labels=None, **kwargs):
+    """Mark delay points (seconds, (x, y) pairs) with labels, e.g. the paper's T1 and T2."""
+    handles = []
+    style = dict(marker="o", color="k", ms=5, ls="none")
+    style.update(kwargs)
+    for i, p in enumerate(points or []):
+        (h,) = ax.plot(p[0] * MS, p[1] * MS, **style)
+        handles.append(h)
+        if labels is not None:
+            ax.annotate(labels[i], (p[0] * MS, p[1] * MS), xytext=(4, 4), textcoords="offset points")
+    return handles
+
+
+def plot_dominant_map(dmap, ax=None, quantity: str = "gamma", points=None, labels=None,
+                      cmap: str = "viridis"):
+    """Heatmap of gamma = -1/Re(s_dom) (s) or of Re(s_dom), unstable points grey, the stability
+    boundary Re(s_dom) = 0 drawn over it. Axis 0 of the map runs along x."""
+    import matplotlib.colors as mcolors
+
+    if quantity not in ("gamma", "re"):
+        raise ValueError(f"quantity must be 'gamma' or 're'; got {quantity!r}")
+    ax = _axes(ax)
+    x, y = dmap.tau1 * MS, dmap.tau2 * MS
+    re = dmap.rightmost.real
+    if quantity == "gamma":
+        data = np.ma.masked_invalid(np.where(np.isfinite(dmap.gamma), dmap.gamma, np.nan))
+        finite = data.compressed()
+        norm = (mcolors.LogNorm(vmin=max(finite.min(), 1e-3), vmax=finite.max())
+                if finite.size and finite.max() > finite.min() else None)
+        label = r"dominant time constant $\gamma$ (s)"
+    else:
+        data = np.ma.masked_where(~np.isfinite(re) | (re >= 0), re)
+        norm = None
+        label = r"Re$(s_\mathrm{dom})$ (1/s)"
+    cm = __import__("matplotlib").colormaps[cmap].copy()
+    cm.set_bad("0.85")
+    if x.size > 1 and y.size > 1:
+        mesh = ax.pcolormesh(x, y, data.T, shading="nearest", cmap=cm, norm=norm)
+        cont = ax.contour(x, y, re.T, levels=[0.0], colors="k", linewidths=1.0) \
+            if np.nanmin(re) < 0 < np.nanmax(re) else None
+    else:
+        mesh = ax.scatter(np.repeat(x, y.size), np.tile(y, x.size), c=data.ravel(), cmap=cm, norm=norm)
+        cont = None
+    cbar = ax.figure.colorbar(mesh, ax=ax, label=label)
+    marks = mark_points(ax, points, labels)
+    _axis_labels(ax, dmap)
+    return {"ax": ax, "mesh": mesh, "contour": cont, "colorbar": cbar, "points": marks}
