@@ -57,8 +57,8 @@ def plot_dominant_map(dmap, ax=None, quantity: str = "gamma", points=None, label
         data = np.ma.masked_where(~np.isfinite(re) | (re >= 0), re)
         norm = None
         label = r"Re$(s_\mathrm{dom})$ (1/s)"
-    cm = __import__("matplotlib").colormaps[cmap].copy()
-    cm.set_bad("0.85")
+    import matplotlib
+    cm = matplotlib.colormaps[cmap].with_extremes(bad="0.85")
     if x.size > 1 and y.size > 1:
         mesh = ax.pcolormesh(x, y, data.T, shading="nearest", cmap=cm, norm=norm)
         cont = ax.contour(x, y, re.T, levels=[0.0], colors="k", linewidths=1.0) \

@@ -35,11 +35,13 @@ class NeutralSystemError(SystemError_):
 
 def _as_real_matrix(value: Any, name: str, shape: tuple | None = None) -> np.ndarray:
     try:
+        if np.iscomplexobj(np.asarray(value)):
+            raise SystemError_(f"{name} must be real; complex entries are not supported")
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise SystemError_(f"{name} must be a real numeric array; got {value!r:.80} ({exc})") from None
-    if np.iscomplexobj(np.asarray(value)):
-        raise SystemError_(f"{name} must be real; complex entries are not supported")
+        if isinstance(exc, SystemError_):
+            raise
+        raise SystemError_(f"{name} must be a real numeric array ({exc})") from None
     if shape is not None and arr.shape != shape:
         raise SystemError_(f"{name} must have shape {shape}; got {arr.shape}")
     if not np.all(np.isfinite(arr)):

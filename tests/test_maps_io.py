@@ -1,0 +1,121 @@
+"""dominant_map, its HDF5 file and the CLI verbs roots / map."""
+
+import json
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+
+import jaxctcr
+from jaxctcr import cli
+
+
+@pytest.fixture(scope="module")
+def small_map(rig):
+    return jaxctcr.dominant_map(rig, np.linspace(0, 0.18, 7), np.linspace(0, 0.17, 6), progress=False)
+
+
+def test_dominant_map_matches_pointwise_roots(rig, small_map):
+    pts = np.stack(np.meshgrid(small_map.tau1, small_map.tau2, indexing="ij"), -1)
+    ref = jaxctcr.rightmost_roots(rig, pts).roots[..., 0]
+    np.testing.assert_allclose(small_map.rightmost, ref, rtol=1e-12)
+    re = ref.real
+    gamma = np.where(re < 0, -1 / re, np.inf)
+    np.testing.assert_array_equal(small_map.gamma, gamma)
+    assert small_map.verified.all()
+    # axis 0 runs along tau1
+    i, j = 3, 1
+    single = jaxctcr.rightmost_roots(rig, [small_map.tau1[i], small_map.tau2[j]]).roots[0]
+    assert abs(small_map.rightmost[i, j] - single) < 1e-12
+
+
+def test_map_roundtrip(tmp_path, small_map):
+    path = tmp_path / "m.h5"
+    jaxctcr.write_map(path, small_map)
+    back = jaxctcr.read_map(path)
+    np.testing.assert_array_equal(back.rightmost, small_map.rightmost)
+    np.testing.assert_array_equal(back.tau1, small_map.tau1)
+    with h5py.File(path) as fh:
+        assert fh["gamma"].shape == (7, 6)
+        assert json.loads(fh.attrs["system"])["kind"] == "state-space"
+        assert "jaxctcr_version" in fh.attrs
+        assert np.all(fh["rightmost_im"][()] >= 0)
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_three_delay_map_with_fix():
+    rng = np.random.default_rng(0)
+    sys_ = jaxctcr.DelaySystem(rng.normal(size=(2, 2)) - 2 * np.eye(2), 0.4 * rng.normal(size=(3, 2, 2)))
+    dmap = jaxctcr.dominant_map(sys_, np.linspace(0, 1, 3), np.linspace(0, 1, 4), fix={2: 0.3})
+    assert dmap.axes == (1, 3)
+    ref = jaxctcr.rightmost_roots(sys_, [1.0, 0.3, 2 / 3]).roots[0]
+    assert abs(dmap.rightmost[2, 2] - ref) < 1e-12
+    with pytest.raises(ValueError, match="two free delays"):
+        jaxctcr.dominant_map(sys_, [0.1], [0.1])
+    with pytest.raises(ValueError, match="1..3"):
+        jaxctcr.dominant_map(sys_, [0.1], [0.1], fix={4: 0.1})
+
+
+def test_plot_returns_handles(small_map):
+    h = small_map.plot(points=[jaxctcr.T1], labels=["T1"])
+    assert h["ax"].get_xlabel() == r"$\tau_1$ (ms)"
+    assert h["colorbar"] is not None
+
+
+def test_corrupt_and_foreign_files(tmp_path):
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not hdf5 at all")
+    with pytest.raises(jaxctcr.ResultFileError, match="not a readable HDF5"):
+        jaxctcr.read_map(bad)
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as fh:
+        fh["x"] = [1, 2]
+    with pytest.raises(jaxctcr.ResultFileError, match="not a jaxctcr result"):
+        jaxctcr.read_map(foreign)
+
+
+def test_cli_roots_json(capsys):
+    assert cli.main(["roots", "cart-pendulum", "--tau", "0.007", "0.007", "--tau", "0.1", "0.1",
+                     "--count", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [o["tau"] for o in out] == [[0.007, 0.007], [0.1, 0.1]]
+    assert len(out[0]["roots"]) == 2 and all(r["im"] >= 0 for r in out[0]["roots"])
+    assert out[0]["nu"] == 0 and out[1]["nu"] == 2
+    assert out[0]["roots"][0]["re"] == pytest.approx(-2.757999863, abs=1e-8)
+
+
+def test_cli_roots_errors(capsys, tmp_path):
+    assert cli.main(["roots", "cart-pendulum", "--tau", "0.1"]) == 2
+    assert "needs 2 delays" in capsys.readouterr().err
+    assert cli.main(["roots", "cart-pendulum", "--tau", "-0.1", "0.1"]) == 2
+    assert "negative" in capsys.readouterr().err
+    bad = tmp_path / "s.json"
+    bad.write_text("{")
+    assert cli.main(["roots", str(bad), "--tau", "0.1", "0.1"]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+
+
+def test_cli_map_writes_h5_and_png(tmp_path, capsys):
+    out, png = tmp_path / "m.h5", tmp_path / "m.png"
+    assert cli.main(["map", "cart-pendulum", "--tau1", "0:0.18:5", "--tau2", "0:0.17:4",
+                     "--out", str(out), "--plot", str(png), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["points"] == 20
+    assert png.stat().st_size > 1000
+    with h5py.File(out) as fh:
+        for name in ("tau1", "tau2", "rightmost_re", "rightmost_im", "gamma"):
+            assert name in fh
+        assert fh["rightmost_re"].shape == (5, 4)
+        np.testing.assert_allclose(fh["tau1"][()], np.linspace(0, 0.18, 5))
+    assert cli.main(["map", "cart-pendulum", "--tau1", "0:0.18", "--tau2", "0:0.17:4",
+                     "--out", str(out)]) == 2
+    assert "START:STOP:NUM" in capsys.readouterr().err
+    assert cli.main(["map", "cart-pendulum", "--tau1", "0:0.18:3", "--tau2", "0:0.17:4",
+                     "--out", str(tmp_path / "nodir" / "m.h5")]) == 2
+
+
+def test_entry_point_runs():
+    r = subprocess.run([sys.executable, "-m", "jaxctcr.cli", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "roots" in r.stdout and "map" in r.stdout
