@@ -1,0 +1,7 @@
+"""The rig side of the delay push: a reference real-time controller and emulator of the cart-pendulum
+rig (1 kHz loop, two feedback delay buffers), its wire protocol (``hw/PROTOCOL.md``) and its
+append-only audit log. Start it with ``python -m hw.rig --port PORT --key-file KEY``.
+"""
+
+from ._audit import AuditLog as AuditLog, read_log as read_log, verify_log as verify_log
+from ._emulator import InForce as InForce, Rig as Rig, RigConfig as RigConfig, Session as Session

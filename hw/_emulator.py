@@ -1,0 +1,795 @@
+"""The reference rig controller and emulator: the 1 kHz loop, the delay buffers, the request handler.
+
+Layout (see ``hw/PROTOCOL.md`` for the wire protocol):
+
+* the **real-time loop** (one thread) runs sample k at t0 + k * 1 ms: lease check, mailbox, sensor,
+  the two feedback channels u1 = K1 e, u2 = K2 e (e = x_d - x, x_d = 0) each written into its own
+  ring buffer, V = u1[k - n1] + u2[k - n2], plant step. It does no I/O, no parsing, no allocation
+  beyond a few floats; the pair in force is one immutable tuple swapped in one assignment, so both
+  delays change at the same sample boundary;
+* the **watchdog** (one thread) latches a fault (motors off) when the loop stops ticking, and the
+  loop itself latches one on an overrun or a sensor timeout;
+* **connection threads** parse, authenticate and validate requests off the real-time path and hand a
+  validated pair to the loop through a one-slot mailbox;
+* the **audit log** thread appends every request, reply and event.
+
+The plant is the linear cart-pendulum of eq. (15), discretised with a zero-order hold (the rig is
+emulated; a real controller replaces :meth:`Rig._read_sensor` and the actuator write). Its state is
+clipped at the physical stops (track +/- 0.5 m, pendulum +/- 90 degrees) so that a forced unstable
+pair cannot overflow it; the motor voltage saturates at +/- 12 V.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import hmac
+import math
+import os
+import secrets
+import socket
+import threading
+import time
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg
+
+from jaxctcr import INHERENT_DELAY, SAMPLE_PERIOD, cart_pendulum
+from jaxctcr._protocol import (
+    MAX_FRAME,
+    REPLY_PREFIX,
+    REQUEST_PREFIX,
+    TOO_LONG,
+    VERSION,
+    ProtocolError,
+    SerialLink,
+    SocketLink,
+    decode_frame,
+    delay_samples,
+    encode_frame,
+    is_number,
+    load_key,
+)
+
+from ._audit import AuditLog
+
+_HEX = frozenset("0123456789abcdef")
+_TRACE = 1 << 13  # samples of (n1, n2) history kept for inspection
+_TRACK = 0.5  # m
+_ANGLE = math.pi / 2  # rad
+_V_MAX = 12.0  # V
+
+
+@dataclasses.dataclass(frozen=True)
+class RigConfig:
+    """Rig settings (seconds).
+
+    Attributes:
+        max_delay: the longest delay the ring buffers hold.
+        safe: the pair in force at start-up and after a lease expires; ``None`` means motors off on
+            lease expiry (start-up then uses the inherent delay on both channels).
+        window: accepted |host timestamp - rig clock|.
+        overrun_limit: a sample starting later than this, or the loop not ticking for this long,
+            latches a fault (motors off).
+        sensor_timeout: consecutive time without a sensor reading that latches a fault.
+        ack_timeout: how long a request waits for the loop to take a new pair.
+        max_connections, idle_timeout: TCP resource bounds.
+        min_lease, max_lease: bounds on the heartbeat period of a supervised lease.
+        x0: initial plant state (x, theta, x', theta').
+    """
+
+    max_delay: float = 0.5
+    safe: tuple | None = (0.007, 0.007)
+    window: float = 10.0
+    overrun_limit: float = 0.1
+    sensor_timeout: float = 0.005
+    ack_timeout: float = 1.0
+    max_connections: int = 8
+    idle_timeout: float = 300.0
+    min_lease: float = 0.01
+    max_lease: float = 3600.0
+    x0: tuple = (0.0, 0.02, 0.0, 0.0)
+
+    def __post_init__(self):
+        for name in ("max_delay", "window", "overrun_limit", "sensor_timeout", "ack_timeout",
+                     "idle_timeout", "min_lease", "max_lease"):
+            v = getattr(self, name)
+            if not is_number(v) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"RigConfig.{name} must be a finite number > 0 (seconds); got {v!r}")
+        if type(self.max_connections) is not int or self.max_connections < 1:
+            raise ValueError(f"RigConfig.max_connections must be an int >= 1; got {self.max_connections!r}")
+        if self.safe is not None and (not isinstance(self.safe, (tuple, list)) or len(self.safe) != 2):
+            raise ValueError(f"RigConfig.safe must be a pair of delays in seconds or None; got {self.safe!r}")
+
+
+class InForce(NamedTuple):
+    """The pair the loop uses: samples n1, n2, in force since sample ``since``."""
+
+    n1: int
+    n2: int
+    since: int
+    map_hash: str
+    origin: str  # "start", "push", "fallback"
+
+
+class _Swap:
+    __slots__ = ("n1", "n2", "map_hash", "done", "sample", "error", "gen")
+
+    def __init__(self, n1, n2, map_hash):
+        self.n1, self.n2, self.map_hash = n1, n2, map_hash
+        self.done = threading.Event()
+        self.sample = None
+        self.error = None
+        self.gen = None
+
+
+class _Lease:
+    __slots__ = ("holder", "period", "deadline")
+
+    def __init__(self, holder, period, deadline):
+        self.holder, self.period, self.deadline = holder, period, deadline
+
+
+class Session:
+    """The per-link state: the rig's nonce (set by hello), the last sequence number, the last reply."""
+
+    __slots__ = ("id", "peer", "nonce", "seq", "last")
+
+    def __init__(self, sid: int, peer: str):
+        self.id, self.peer = sid, peer
+        self.nonce = None
+        self.seq = 0
+        self.last = None  # (digest of the signed bytes, reply frame)
+
+
+_FIELDS = {
+    "hello": {"v", "op", "cn", "ts"},
+    "push": {"v", "op", "nonce", "seq", "ts", "tau", "map", "force", "reason"},
+    "read": {"v", "op", "nonce", "seq", "ts"},
+    "lease": {"v", "op", "nonce", "seq", "ts", "period"},
+    "heartbeat": {"v", "op", "nonce", "seq", "ts"},
+    "release": {"v", "op", "nonce", "seq", "ts"},
+}
+
+
+def _is_hex(s, n) -> bool:
+    return isinstance(s, str) and len(s) == n and set(s) <= _HEX
+
+
+def _check_structure(body: dict) -> str:
+    """The op of a well-formed request body; ProtocolError('malformed') otherwise."""
+    op = body.get("op")
+    if not isinstance(op, str) or op not in _FIELDS:
+        raise ProtocolError("malformed", f"unknown op {op!r:.40}; known ops: {sorted(_FIELDS)}")
+    want = _FIELDS[op]
+    missing, extra = want - set(body), set(body) - want
+    if missing:
+        raise ProtocolError("malformed", f"op {op!r} lacks field(s) {sorted(missing)}")
+    if extra:
+        raise ProtocolError("malformed", f"op {op!r} has unknown field(s) {sorted(extra)[:5]}")
+    if not is_number(body["ts"]) or not math.isfinite(body["ts"]):
+        raise ProtocolError("malformed", "ts must be a finite number (host clock, Unix seconds)")
+    if op == "hello":
+        if not _is_hex(body["cn"], 32):
+            raise ProtocolError("malformed", "cn must be 32 lowercase hex digits (a fresh client nonce)")
+        return op
+    if not _is_hex(body["nonce"], 32):
+        raise ProtocolError("malformed", "nonce must be the 32 hex digits the rig sent in its hello reply")
+    seq = body["seq"]
+    if type(seq) is not int or not 1 <= seq < 2 ** 63:
+        raise ProtocolError("malformed", "seq must be an integer in [1, 2**63)")
+    if op == "push":
+        tau = body["tau"]
+        if not isinstance(tau, list) or len(tau) != 2:
+            raise ProtocolError("malformed", "tau must be a list of the two delays [tau1, tau2] in seconds")
+        m = body["map"]
+        if not (m == "" or _is_hex(m, 64)):
+            raise ProtocolError("malformed", "map must be '' or the 64 hex digits of the map file's sha256")
+        if type(body["force"]) is not bool:
+            raise ProtocolError("malformed", "force must be true or false")
+        r = body["reason"]
+        if r is not None and (not isinstance(r, str) or len(r) > 1000):
+            raise ProtocolError("malformed", "reason must be null or a string of at most 1000 characters")
+    if op == "lease":
+        p = body["period"]
+        if not is_number(p) or not math.isfinite(p):
+            raise ProtocolError("malformed", "period must be a finite number of seconds")
+    return op
+
+
+def _zoh(A, B, dt):
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = A
+    M[:n, n] = B
+    E = scipy.linalg.expm(M * dt)
+    return E[:n, :n], E[:n, n]
+
+
+class Rig:
+    """The reference controller and emulator. Use as a context manager or call start()/stop().
+
+    Arguments:
+        key: raw key bytes or the path of the key file (at least 32 bytes).
+        config: a :class:`RigConfig`.
+        log: path of the append-only audit log (JSON lines); ``None`` keeps no file (tests only).
+    """
+
+    def __init__(self, key, config: RigConfig | None = None, log=None):
+        self._key = load_key(key)
+        self.config = cfg = config if config is not None else RigConfig()
+        self.dt = SAMPLE_PERIOD
+        self.min_samples = int(round(INHERENT_DELAY / self.dt))
+        self.max_samples = int(math.floor(cfg.max_delay / self.dt + 1e-9))
+        if self.max_samples < self.min_samples:
+            raise ValueError(
+                f"max_delay = {cfg.max_delay} s is below the inherent delay {INHERENT_DELAY} s; "
+                "the buffers must hold at least the inherent delay"
+            )
+        if cfg.safe is not None:
+            try:
+                s1 = self._samples(cfg.safe[0], "safe tau1")
+                s2 = self._samples(cfg.safe[1], "safe tau2")
+            except ProtocolError as exc:
+                raise ValueError(f"the configured safe pair is not pushable: {exc}") from None
+            self._safe = (s1, s2)
+        else:
+            self._safe = None
+        start = self._safe or (self.min_samples, self.min_samples)
+        self.boot = secrets.token_hex(8)
+
+        sysm = cart_pendulum()
+        Ad, Bd = _zoh(np.asarray(sysm.A), np.asarray(sysm.B), self.dt)
+        self._Ad = [[float(v) for v in row] for row in Ad]
+        self._Bd = [float(v) for v in Bd]
+        self._K1 = [float(v) for v in sysm.K1]
+        self._K2 = [float(v) for v in sysm.K2]
+        self._x = [float(v) for v in cfg.x0]
+        if len(self._x) != 4:
+            raise ValueError("RigConfig.x0 must have 4 entries (x, theta, x', theta')")
+
+        L = self.max_samples + 1
+        self._L = L
+        self._buf1 = [0.0] * L  # channel 1 (cart): u1 = K1 e
+        self._buf2 = [0.0] * L  # channel 2 (pendulum): u2 = K2 e
+        self._tr1 = [0] * _TRACE
+        self._tr2 = [0] * _TRACE
+
+        self._force = InForce(start[0], start[1], 0, "", "start")
+        self._gen = 0  # bumped whenever the rig changes the pair by itself
+        self._k = 0
+        self._mailbox = None
+        self._mb_lock = threading.Lock()
+        self._lease = None
+        self._lease_lock = threading.Lock()
+        self._lock = threading.Lock()  # request handling (sessions, caches)
+        self._last_push = None  # (digest, reply frame, gen)
+        self._applies = 0
+        self._fault = None
+        self._motors = True
+        self._late = 0
+        self._missed = 0
+        self._sensor_dead = False
+        self._stall = 0.0
+        self._last_tick = None
+        self._sid = 0
+        self._stopping = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._servers: list[socket.socket] = []
+        self._slots = threading.BoundedSemaphore(cfg.max_connections)
+        self._started = False
+        self.log = AuditLog(log)
+        self.log.record(
+            "event", event="boot", boot=self.boot, version=VERSION, dt=self.dt,
+            inherent=self.min_samples * self.dt, max_delay=self.max_samples * self.dt,
+            safe=None if self._safe is None else [n * self.dt for n in self._safe],
+        )
+
+    # -------------------------------------------------------------------------------------------
+    # life cycle
+    # -------------------------------------------------------------------------------------------
+
+    def start(self) -> "Rig":
+        if self._started:
+            return self
+        self._started = True
+        self._last_tick = time.perf_counter()
+        for target, name in ((self._run_loop, "rig-loop"), (self._run_watchdog, "rig-watchdog")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        if self._stopping.is_set():
+            return
+        self._stopping.set()
+        for s in self._servers:
+            try:
+                s.close()
+            except OSError:
+                pass
+        deadline = time.monotonic() + timeout
+        for t in list(self._threads):
+            t.join(max(0.0, deadline - time.monotonic()))
+        self.log.record("event", event="stop", boot=self.boot, sample=self._k)
+        self.log.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # -------------------------------------------------------------------------------------------
+    # the real-time loop
+    # -------------------------------------------------------------------------------------------
+
+    def _run_loop(self):
+        dt = self.dt
+        limit = self.config.overrun_limit
+        t0 = time.perf_counter()
+        k = 0
+        stop = self._stopping
+        while not stop.is_set():
+            target = t0 + k * dt
+            now = time.perf_counter()
+            if now < target:
+                time.sleep(target - now)
+                continue
+            late = now - target
+            if late > limit and self._fault is None:
+                self._set_fault(f"loop overrun: sample {k} started {late * 1e3:.0f} ms late "
+                                f"(limit {limit * 1e3:.0f} ms)", k)
+            elif late > 1.5 * dt:
+                self._late += 1
+            self._tick(k)
+            k += 1
+            self._k = k
+            self._last_tick = time.perf_counter()
+            if self._stall:
+                s, self._stall = self._stall, 0.0
+                time.sleep(s)
+
+    def _tick(self, k: int) -> None:
+        lease = self._lease
+        if lease is not None and time.monotonic() > lease.deadline:
+            self._expire_lease(lease, k)
+        sw = self._mailbox
+        if sw is not None and self._mb_lock.acquire(False):
+            try:
+                sw, self._mailbox = self._mailbox, None
+            finally:
+                self._mb_lock.release()
+            if sw is not None:
+                if self._fault is not None:
+                    sw.error = self._fault
+                else:
+                    self._force = InForce(sw.n1, sw.n2, k, sw.map_hash, "push")
+                    self._applies += 1
+                    sw.sample = k
+                    sw.gen = self._gen
+                sw.done.set()
+        # sensor
+        x = self._read_sensor()
+        if x is None:
+            self._missed += 1
+            if self._missed * self.dt >= self.config.sensor_timeout and self._fault is None:
+                self._set_fault(f"sensor timeout: no reading for {self._missed} samples "
+                                f"(limit {self.config.sensor_timeout * 1e3:.0f} ms)", k)
+            x = self._x
+        else:
+            self._missed = 0
+        # the two feedback channels, each through its own ring buffer
+        f = self._force
+        K1, K2 = self._K1, self._K2
+        u1 = -(K1[0] * x[0] + K1[1] * x[1] + K1[2] * x[2] + K1[3] * x[3])
+        u2 = -(K2[0] * x[0] + K2[1] * x[1] + K2[2] * x[2] + K2[3] * x[3])
+        L = self._L
+        i = k % L
+        self._buf1[i] = u1
+        self._buf2[i] = u2
+        V = self._buf1[(k - f.n1) % L] + self._buf2[(k - f.n2) % L]
+        j = k % _TRACE
+        self._tr1[j] = f.n1
+        self._tr2[j] = f.n2
+        if not self._motors:
+            V = 0.0
+        elif V > _V_MAX:
+            V = _V_MAX
+        elif V < -_V_MAX:
+            V = -_V_MAX
+        self._plant_step(V)
+
+    def _read_sensor(self):
+        """The encoders (emulated: the plant state); None when the reading timed out."""
+        if self._sensor_dead:
+            return None
+        return self._x
+
+    def _plant_step(self, V: float) -> None:
+        x, A, B = self._x, self._Ad, self._Bd
+        y = [A[r][0] * x[0] + A[r][1] * x[1] + A[r][2] * x[2] + A[r][3] * x[3] + B[r] * V for r in range(4)]
+        if y[0] > _TRACK or y[0] < -_TRACK:
+            y[0] = math.copysign(_TRACK, y[0])
+            y[2] = 0.0
+        if y[1] > _ANGLE or y[1] < -_ANGLE:
+            y[1] = math.copysign(_ANGLE, y[1])
+            y[3] = 0.0
+        self._x = y
+
+    def _set_fault(self, message: str, k: int) -> None:
+        if self._fault is None:
+            self._motors = False
+            self._fault = message
+            self.log.record_nowait("event", event="fault", message=message, sample=k)
+
+    def _expire_lease(self, lease: _Lease, k: int) -> None:
+        with self._lease_lock:
+            if self._lease is not lease or time.monotonic() <= lease.deadline:
+                return
+            self._lease = None
+        self._gen += 1
+        if self._safe is not None:
+            self._force = InForce(self._safe[0], self._safe[1], k, "", "fallback")
+            self.log.record_nowait(
+                "event", event="lease-expired", sample=k, period=lease.period,
+                fallback=[self._safe[0] * self.dt, self._safe[1] * self.dt],
+            )
+        else:
+            self.log.record_nowait("event", event="lease-expired", sample=k, period=lease.period,
+                                   fallback="motors-off")
+            self._set_fault(f"supervised lease expired at sample {k} (host silent for more than "
+                            f"{lease.period} s); motors off", k)
+
+    def _run_watchdog(self):
+        limit = self.config.overrun_limit
+        while not self._stopping.wait(min(0.01, limit / 4)):
+            last = self._last_tick
+            if self._fault is None and last is not None and time.perf_counter() - last > limit:
+                self._set_fault(f"watchdog: the loop has not ticked for more than {limit * 1e3:.0f} ms "
+                                f"(stalled after sample {self._k})", self._k)
+
+    # -------------------------------------------------------------------------------------------
+    # inspection and fault injection (in-process only; not reachable over the protocol)
+    # -------------------------------------------------------------------------------------------
+
+    @property
+    def sample(self) -> int:
+        return self._k
+
+    @property
+    def applies(self) -> int:
+        """How many pushes the loop has applied."""
+        return self._applies
+
+    @property
+    def fault(self):
+        return self._fault
+
+    def in_force(self) -> InForce:
+        return self._force
+
+    def trace(self, start: int | None = None, stop: int | None = None) -> list[tuple[int, int, int]]:
+        """(k, n1, n2) actually used by the loop for samples start..stop-1 (the last 8192 at most)."""
+        now = self._k
+        lo = max(0, now - _TRACE + 1) if start is None else max(start, now - _TRACE + 1, 0)
+        hi = now if stop is None else min(stop, now)
+        return [(k, self._tr1[k % _TRACE], self._tr2[k % _TRACE]) for k in range(lo, hi)]
+
+    def inject(self, fault: str, seconds: float = 0.0) -> None:
+        """Emulate a fault: ``"sensor"`` (encoders stop answering) or ``"stall"`` (one sample hangs)."""
+        if fault == "sensor":
+            self._sensor_dead = True
+        elif fault == "stall":
+            self._stall = float(seconds)
+        else:
+            raise ValueError(f"unknown fault {fault!r}; use 'sensor' or 'stall'")
+
+    def wait_sample(self, k: int, timeout: float = 5.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while self._k < k:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.001)
+        return True
+
+    # -------------------------------------------------------------------------------------------
+    # requests (connection threads; never the loop)
+    # -------------------------------------------------------------------------------------------
+
+    def _samples(self, tau, name) -> int:
+        return delay_samples(tau, name, self.dt, self.min_samples, self.max_samples)
+
+    def new_session(self, peer: str) -> Session:
+        with self._lock:
+            self._sid += 1
+            sid = self._sid
+        self.log.record("event", event="connect", conn=sid, peer=peer)
+        return Session(sid, peer)
+
+    def end_session(self, sess: Session) -> None:
+        self.log.record("event", event="disconnect", conn=sess.id, peer=sess.peer)
+
+    def _reply(self, body: dict) -> bytes:
+        return encode_frame(self._key, REPLY_PREFIX, {"v": VERSION, "boot": self.boot, **body})
+
+    def _error(self, code, message, req=None, sess=None) -> bytes:
+        return self._reply({
+            "ok": False, "error": code, "message": message,
+            "op": req.get("op") if isinstance(req, dict) and isinstance(req.get("op"), str) else None,
+            "re": req.get("seq") if isinstance(req, dict) and type(req.get("seq")) is int else None,
+            "nonce": req.get("nonce") if isinstance(req, dict) and _is_hex(req.get("nonce"), 32) else None,
+            "cn": req.get("cn") if isinstance(req, dict) and _is_hex(req.get("cn"), 32) else None,
+        })
+
+    def handle_line(self, sess: Session, line) -> bytes:
+        """The reply frame to one received line (every line gets exactly one reply)."""
+        if line is TOO_LONG:
+            shown = "<over-long line dropped>"
+        else:
+            shown = line[: MAX_FRAME + 2].decode("ascii", "backslashreplace")
+        self.log.record("in", conn=sess.id, frame=shown)
+        try:
+            reply = self._handle(sess, line)
+        except Exception as exc:  # noqa: BLE001 - the rig must never crash on input
+            reply = self._error("internal", f"internal error while handling the frame ({type(exc).__name__}); "
+                                "nothing was applied; report this with the audit log")
+        self.log.record("out", conn=sess.id, frame=reply.decode("ascii").rstrip("\n"))
+        return reply
+
+    def _handle(self, sess: Session, line) -> bytes:
+        if line is TOO_LONG:
+            return self._error("malformed", f"frame longer than {MAX_FRAME} bytes was dropped; nothing applied")
+        try:
+            body, signed = decode_frame(self._key, REQUEST_PREFIX, line)
+        except ProtocolError as exc:
+            return self._error(exc.code, f"{exc}; nothing applied")
+        digest = hashlib.sha256(signed).digest()
+        with self._lock:
+            lp = self._last_push
+            if lp is not None and lp[2] == self._gen and hmac.compare_digest(lp[0], digest):
+                self.log.record("event", event="resend", conn=sess.id, what="last applied push")
+                return lp[1]
+            if sess.last is not None and hmac.compare_digest(sess.last[0], digest):
+                self.log.record("event", event="resend", conn=sess.id, what="last request of this session")
+                return sess.last[1]
+            try:
+                op = _check_structure(body)
+            except ProtocolError as exc:
+                return self._error(exc.code, f"{exc}; nothing applied", body)
+            skew = body["ts"] - time.time()
+            if abs(skew) > self.config.window:
+                return self._error(
+                    "replay",
+                    f"stale timestamp: the frame's ts is {skew:+.1f} s off the rig's clock (window "
+                    f"+/- {self.config.window:g} s); rejected as a replay. If this is a fresh request, "
+                    "synchronise the host clock with the rig (NTP)", body)
+            if op == "hello":
+                sess.nonce = secrets.token_hex(16)
+                sess.seq = 0
+                sess.last = None
+                return self._reply({
+                    "ok": True, "op": "hello", "cn": body["cn"], "nonce": sess.nonce, "re": None,
+                    "dt": self.dt, "inherent": self.min_samples * self.dt,
+                    "max_delay": self.max_samples * self.dt, "time": time.time(),
+                })
+            if sess.nonce is None or body["nonce"] != sess.nonce:
+                return self._error(
+                    "stale_session",
+                    "the frame belongs to another session (an earlier connection, or the rig restarted "
+                    "since); rejected as a replay. A live host starts a new session with hello", body)
+            if body["seq"] <= sess.seq:
+                return self._error(
+                    "replay",
+                    f"old sequence number {body['seq']} (this session is at {sess.seq}); rejected as a "
+                    "replay. Send each new request with a larger seq", body)
+            sess.seq = body["seq"]
+            self._renew(sess)
+            if op == "push":
+                reply, gen = self._op_push(sess, body)
+                if gen is not None:
+                    self._last_push = (digest, reply, gen)
+            else:
+                reply = getattr(self, "_op_" + op)(sess, body)
+            sess.last = (digest, reply)
+            return reply
+
+    def _renew(self, sess):
+        with self._lease_lock:
+            lease = self._lease
+            if lease is not None and lease.holder == sess.nonce:
+                lease.deadline = time.monotonic() + lease.period
+
+    def _base(self, body, **extra) -> dict:
+        return {"ok": True, "op": body["op"], "re": body["seq"], "nonce": body["nonce"], **extra}
+
+    def _op_push(self, sess, body):
+        """(reply, generation of the applied pair or None when nothing was applied)."""
+        if body["force"] and not (body["reason"] or "").strip():
+            return self._error("force_reason", "force is set without a reason; give a reason (it goes into "
+                               "the rig's audit log) or drop force", body), None
+        try:
+            n1 = self._samples(body["tau"][0], "tau1")
+            n2 = self._samples(body["tau"][1], "tau2")
+        except ProtocolError as exc:
+            return self._error(exc.code, f"{exc}; nothing applied", body), None
+        if self._fault is not None:
+            return self._error("fault", f"the rig is in a latched fault ({self._fault}); motors are off and "
+                               "nothing was applied. Inspect the rig, then restart the controller", body), None
+        sw = _Swap(n1, n2, body["map"])
+        with self._mb_lock:
+            self._mailbox = sw
+        if not sw.done.wait(self.config.ack_timeout):
+            with self._mb_lock:
+                withdrawn = self._mailbox is sw
+                if withdrawn:
+                    self._mailbox = None
+            if withdrawn:
+                return self._error("timeout", f"the loop did not take the pair within {self.config.ack_timeout} s "
+                                   "(stalled or stopped); nothing was applied. Read the rig status", body), None
+            if not sw.done.wait(5.0):  # taken by the loop: it finishes within the same sample
+                return self._error("internal", "the loop took the pair but did not confirm it; read the rig "
+                                   "status to see what is in force", body), None
+        if sw.error is not None:
+            return self._error("fault", f"the rig is in a latched fault ({sw.error}); nothing was applied",
+                               body), None
+        self.log.record("event", event="apply", conn=sess.id, samples=[n1, n2], sample=sw.sample,
+                        map=body["map"], force=body["force"], reason=body["reason"])
+        reply = self._reply(self._base(body, applied=[n1 * self.dt, n2 * self.dt], samples=[n1, n2],
+                                       sample=sw.sample, map=body["map"]))
+        return reply, sw.gen
+
+    def _status(self, sess=None) -> dict:
+        f = self._force
+        lease = self._lease
+        mode = "fault" if self._fault is not None else ("fallback" if f.origin == "fallback" else "run")
+        return {
+            "tau": [f.n1 * self.dt, f.n2 * self.dt], "samples": [f.n1, f.n2], "sample": f.since,
+            "now": self._k, "map": f.map_hash, "origin": f.origin, "mode": mode, "fault": self._fault,
+            "lease": None if lease is None else {
+                "period": lease.period, "yours": sess is not None and lease.holder == sess.nonce,
+                "expires_in": max(0.0, lease.deadline - time.monotonic()),
+            },
+            "late_samples": self._late,
+        }
+
+    def status(self) -> dict:
+        return self._status()
+
+    def _op_read(self, sess, body) -> bytes:
+        return self._reply(self._base(body, **self._status(sess)))
+
+    def _op_lease(self, sess, body) -> bytes:
+        p = float(body["period"])
+        lo, hi = self.config.min_lease, self.config.max_lease
+        if not lo <= p <= hi:
+            return self._error("bad_value", f"lease period {p!r} s is outside [{lo:g}, {hi:g}] s; pick a "
+                               "heartbeat period in that range", body)
+        with self._lease_lock:
+            previous = self._lease
+            self._lease = _Lease(sess.nonce, p, time.monotonic() + p)
+        self.log.record("event", event="lease", conn=sess.id, period=p,
+                        replaced=previous is not None and previous.holder != sess.nonce)
+        fb = "motors-off" if self._safe is None else [self._safe[0] * self.dt, self._safe[1] * self.dt]
+        return self._reply(self._base(body, period=p, fallback=fb))
+
+    def _no_lease(self, body) -> bytes:
+        return self._error("no_lease", "this session holds no supervised lease (it expired and the rig fell "
+                           "back, it was released, or another host took it over); read the status and "
+                           "open a new lease", body)
+
+    def _op_heartbeat(self, sess, body) -> bytes:
+        with self._lease_lock:
+            lease = self._lease
+            if lease is None or lease.holder != sess.nonce:
+                return self._no_lease(body)
+            left = lease.deadline - time.monotonic()
+        return self._reply(self._base(body, expires_in=left))
+
+    def _op_release(self, sess, body) -> bytes:
+        with self._lease_lock:
+            lease = self._lease
+            if lease is None or lease.holder != sess.nonce:
+                return self._no_lease(body)
+            self._lease = None
+        self.log.record("event", event="release", conn=sess.id)
+        return self._reply(self._base(body, released=True))
+
+    # -------------------------------------------------------------------------------------------
+    # transports
+    # -------------------------------------------------------------------------------------------
+
+    def serve_tcp(self, host: str = "127.0.0.1", port: int = 0) -> int:
+        """Listen on host:port (loopback by default); returns the port. Starts the loop if needed."""
+        self.start()
+        srv = socket.create_server((host, port))
+        srv.settimeout(0.2)
+        self._servers.append(srv)
+        port = srv.getsockname()[1]
+        self.log.record("event", event="listen", transport=f"tcp://{host}:{port}")
+        t = threading.Thread(target=self._accept, args=(srv,), name="rig-accept", daemon=True)
+        t.start()
+        self._threads.append(t)
+        return port
+
+    def _accept(self, srv):
+        while not self._stopping.is_set():
+            try:
+                conn, addr = srv.accept()
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            peer = f"tcp:{addr[0]}:{addr[1]}"
+            if not self._slots.acquire(blocking=False):
+                try:
+                    conn.settimeout(1.0)
+                    conn.sendall(self._error("busy", f"the rig already serves {self.config.max_connections} "
+                                             "connections; close one and retry"))
+                except OSError:
+                    pass
+                conn.close()
+                self.log.record("event", event="refused-connection", peer=peer)
+                continue
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            t = threading.Thread(target=self._serve_socket, args=(conn, peer), name="rig-conn", daemon=True)
+            t.start()
+            self._threads = [x for x in self._threads if x.is_alive()] + [t]
+
+    def _serve_socket(self, conn, peer):
+        try:
+            self._serve_link(SocketLink(conn, peer), peer, idle=self.config.idle_timeout)
+        finally:
+            self._slots.release()
+
+    def serve_serial(self, port, baud: int = 115200) -> None:
+        """Serve one pyserial port (an open port object, a device path or any pyserial URL)."""
+        self.start()
+        if isinstance(port, str):
+            import serial
+
+            port = (serial.serial_for_url(port, baudrate=baud, timeout=0.2) if "://" in port
+                    else serial.Serial(port, baudrate=baud, timeout=0.2))
+        name = getattr(port, "portstr", None) or getattr(port, "name", None) or "serial"
+        self.log.record("event", event="listen", transport=f"serial:{name}")
+        t = threading.Thread(target=self._serve_link, args=(SerialLink(port, name), f"serial:{name}"),
+                             kwargs={"idle": None}, name="rig-serial", daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _serve_link(self, link, peer, idle=None):
+        sess = self.new_session(peer)
+        last = time.monotonic()
+        try:
+            while not self._stopping.is_set():
+                try:
+                    line = link.readline(time.monotonic() + 0.2)
+                except TimeoutError:
+                    if idle is not None and time.monotonic() - last > idle:
+                        self.log.record("event", event="idle-close", conn=sess.id)
+                        return
+                    continue
+                except (OSError, ValueError):
+                    return
+                last = time.monotonic()
+                reply = self.handle_line(sess, line)
+                try:
+                    link.send(reply)
+                except (OSError, ValueError):
+                    return
+        finally:
+            link.close()
+            self.end_session(sess)
+
+
+def key_file_warning(path) -> str | None:
+    """A warning when the key file can be read by group or others (POSIX)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    if os.name == "posix" and mode & 0o077:
+        return f"key file {path} is readable by group/others (mode {oct(mode & 0o777)}); chmod 600 it"
+    return None
