@@ -147,3 +147,83 @@ def read_map(path):
             fixed={int(k): float(v) for k, v in json.loads(fh.attrs.get("fixed", "{}")).items()},
             settings=json.loads(fh.attrs.get("settings", "{}")),
         )
+
+
+# --------------------------------------------------------------------------------------------
+# jaxctcr info: a summary of any result file
+# --------------------------------------------------------------------------------------------
+
+def _system_summary(text):
+    try:
+        data = json.loads(text)
+    except (TypeError, json.JSONDecodeError):
+        return {"kind": "unreadable"}
+    if data.get("kind") == "state-space":
+        A0 = data.get("A0") or []
+        return {"kind": "state-space", "states": len(A0), "delays": len(data.get("delayed") or [])}
+    if data.get("kind") == "quasi-polynomial":
+        terms = data.get("terms") or [{}]
+        return {"kind": "quasi-polynomial", "terms": len(terms),
+                "delays": len(terms[0].get("exponents", []))}
+    return {"kind": str(data.get("kind"))}
+
+
+def _attr(v):
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, str):
+        try:
+            return json.loads(v)
+        except json.JSONDecodeError:
+            return v
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def describe_file(path) -> dict:
+    """A JSON-able summary of a jaxctcr result file (map, sweep checkpoint, simulation, ...)."""
+    path = os.fspath(path)
+    with _open(path) as fh:
+        attrs = {k: _attr(v) for k, v in fh.attrs.items()}
+        if "jaxctcr_version" not in attrs and "sweep_signature" not in attrs:
+            raise ResultFileError(f"{path}: no jaxctcr_version attribute; not a jaxctcr result file")
+        kind = attrs.get("kind", "unknown")
+        info = {"file": path, "kind": kind, "jaxctcr_version": attrs.get("jaxctcr_version")}
+        if "system" in attrs:
+            info["system"] = _system_summary(fh.attrs["system"])
+        if "tile_done" in fh:
+            done = fh["tile_done"][()]
+            info["checkpoint"] = {"tiles_done": int(done.sum()), "tiles": int(done.size),
+                                  "resume_with": "jaxctcr map ... --resume"}
+        if kind == "map" and "tau1" in fh and "rightmost_re" in fh:
+            t1, t2 = fh["tau1"][()], fh["tau2"][()]
+            re = fh["rightmost_re"][()]
+            im = fh["rightmost_im"][()]
+            info["grid"] = {"tau1": [float(t1.min()), float(t1.max()), int(t1.size)],
+                            "tau2": [float(t2.min()), float(t2.max()), int(t2.size)],
+                            "axes": attrs.get("axes"), "fixed": attrs.get("fixed")}
+            stable = (fh["stable"][()].astype(bool) if "stable" in fh else re < 0)
+            info["stable_fraction"] = float(np.mean(stable))
+            if np.isfinite(re).any():
+                i, j = np.unravel_index(np.nanargmin(re), re.shape)
+                fixed = {int(k): v for k, v in (attrs.get("fixed") or {}).items()}
+                axes = attrs.get("axes") or [1, 2]
+                tau = [0.0] * (len(fixed) + 2)
+                for k, v in fixed.items():
+                    tau[k - 1] = v
+                tau[axes[0] - 1], tau[axes[1] - 1] = float(t1[i]), float(t2[j])
+                info["best"] = {"tau": tau, "rightmost": {"re": float(re[i, j]), "im": float(im[i, j])},
+                                "gamma": float(-1.0 / re[i, j]) if re[i, j] < 0 else float("inf")}
+            info["datasets"] = sorted(fh.keys())
+            if "curves" in fh:
+                info["curves"] = len(fh["curves"])
+        else:
+            info["datasets"] = sorted(fh.keys())
+        info["settings"] = attrs.get("settings", {k[7:]: v for k, v in attrs.items() if k.startswith("method_")})
+        for key in ("summary", "tau", "duration"):
+            if key in attrs:
+                info[key] = attrs[key]
+        return info

@@ -50,7 +50,9 @@ def plot_dominant_map(dmap, ax=None, quantity: str = "gamma", points=None, label
     if quantity == "gamma":
         data = np.ma.masked_invalid(np.where(np.isfinite(dmap.gamma), dmap.gamma, np.nan))
         finite = data.compressed()
-        norm = (mcolors.LogNorm(vmin=max(finite.min(), 1e-3), vmax=finite.max())
+        # near the stability boundary gamma -> inf: clip the colour range at the 98th percentile
+        top = np.percentile(finite, 98) if finite.size else 1.0
+        norm = (mcolors.LogNorm(vmin=max(finite.min(), 1e-3), vmax=max(top, finite.min() * 1.01))
                 if finite.size and finite.max() > finite.min() else None)
         label = r"dominant time constant $\gamma$ (s)"
     else:
@@ -66,7 +68,7 @@ def plot_dominant_map(dmap, ax=None, quantity: str = "gamma", points=None, label
     else:
         mesh = ax.scatter(np.repeat(x, y.size), np.tile(y, x.size), c=data.ravel(), cmap=cm, norm=norm)
         cont = None
-    cbar = ax.figure.colorbar(mesh, ax=ax, label=label)
+    cbar = ax.figure.colorbar(mesh, ax=ax, label=label, extend="max" if quantity == "gamma" else "neither")
     marks = mark_points(ax, points, labels)
     _axis_labels(ax, dmap)
     return {"ax": ax, "mesh": mesh, "contour": cont, "colorbar": cbar, "points": marks}

@@ -94,6 +94,10 @@ def _add_map(sub):
     p.add_argument("--out", required=True, metavar="FILE.h5", help="HDF5 result file")
     p.add_argument("--plot", metavar="FILE.png", help="also save a figure")
     p.add_argument("--order", type=int, default=None, help="first collocation order N")
+    p.add_argument("--resume", action="store_true",
+                   help="continue a killed run from the finished tiles in FILE.h5.partial")
+    p.add_argument("--tile-rows", type=int, default=16,
+                   help="tau1 rows per checkpointed tile (default 16)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=_run_map)
 
@@ -106,8 +110,7 @@ def _map_extras(system, dmap, args):
 
 def _run_map(args):
     import os
-    from ._io import write_map
-    from ._maps import dominant_map
+    from ._sweep import run_tiled_map
     from ._system import parse_grid
 
     system = _load_system(args.system)
@@ -117,10 +120,21 @@ def _run_map(args):
     out_dir = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(out_dir):
         raise CLIError(f"--out: folder {out_dir} does not exist; create it first")
-    dmap = dominant_map(system, tau1, tau2, fix=fix, order=args.order,
-                        progress=None if sys.stderr.isatty() else False)
-    writer, overlay, summary = _map_extras(system, dmap, args)
-    write_map(args.out, dmap, extra=writer)
+    map_kwargs = {"order": args.order}
+    extra_state = {"overlay": None, "summary": {}}
+
+    def extras(fh, dmap):
+        writer, extra_state["overlay"], extra_state["summary"] = _map_extras(system, dmap, args)
+        if writer is not None:
+            writer(fh)
+
+    def on_tile(done, total):
+        if not sys.stderr.isatty():
+            print(f"tile {done}/{total} done", file=sys.stderr, flush=True)
+
+    dmap = run_tiled_map(system, tau1, tau2, args.out, fix=fix, tile_rows=args.tile_rows,
+                         resume=args.resume, extras=extras, on_tile=on_tile, **map_kwargs)
+    overlay, summary = extra_state["overlay"], extra_state["summary"]
     if args.plot:
         import matplotlib
         matplotlib.use("Agg")
@@ -229,6 +243,27 @@ def _run_rig_status(args):
     return 0
 
 # --- info ---------------------------------------------------------------------------------------
+
+def _add_info(sub):
+    p = sub.add_parser("info", help="summarise a result file (map, checkpoint, simulation)")
+    p.add_argument("file", help="an HDF5 file written by jaxctcr")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=_run_info)
+
+
+def _run_info(args):
+    from ._io import describe_file
+
+    info = describe_file(args.file)
+    if args.json:
+        _print_json(info)
+        return 0
+    print(f"{info['file']}: jaxctcr {info['kind']} file (version {info.get('jaxctcr_version')})")
+    for key in ("system", "grid", "stable_fraction", "best", "checkpoint", "curves", "tau", "duration",
+                "summary", "settings", "datasets"):
+        if key in info:
+            print(f"  {key}: {json.dumps(info[key])}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
