@@ -49,4 +49,6 @@ from ._io import (
     write_map as write_map,
     read_map as read_map,
     read_system as read_system,
+    describe_file as describe_file,
 )
+from ._sweep import run_tiled_map as run_tiled_map, PartialFileError as PartialFileError
