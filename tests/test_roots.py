@@ -188,3 +188,12 @@ def test_bad_delays(rig, taus, msg):
 def test_bad_count(rig):
     with pytest.raises(ValueError, match="count"):
         rightmost_roots(rig, [0.1, 0.1], count=0)
+
+
+def test_double_root_is_flagged():
+    # s + a e^{-s tau} with a tau = 1/e has the double root s = -1/tau (Lambert W branch point)
+    sys_ = DelaySystem([[0.0]], [[[-np.exp(-1.0)]]])
+    r = rightmost_roots(sys_, [1.0], count=2)
+    assert r.multiple[0] and not r.multiple[1]
+    assert abs(r.roots[0] + 1.0) < 1e-7          # Newton keeps about half the digits here
+    assert r.verified and r.nu == 0
