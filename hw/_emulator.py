@@ -220,6 +220,7 @@ class Rig:
         self._key = load_key(key)
         self.config = cfg = config if config is not None else RigConfig()
         self.dt = SAMPLE_PERIOD
+        self._hz = round(1.0 / SAMPLE_PERIOD)
         self.min_samples = int(round(INHERENT_DELAY / self.dt))
         self.max_samples = int(math.floor(cfg.max_delay / self.dt + 1e-9))
         if self.max_samples < self.min_samples:
@@ -282,8 +283,8 @@ class Rig:
         self.log = AuditLog(log)
         self.log.record(
             "event", event="boot", boot=self.boot, version=VERSION, dt=self.dt,
-            inherent=self.min_samples * self.dt, max_delay=self.max_samples * self.dt,
-            safe=None if self._safe is None else [n * self.dt for n in self._safe],
+            inherent=self._sec(self.min_samples), max_delay=self._sec(self.max_samples),
+            safe=None if self._safe is None else [self._sec(n) for n in self._safe],
         )
 
     # -------------------------------------------------------------------------------------------
@@ -435,7 +436,7 @@ class Rig:
             self._force = InForce(self._safe[0], self._safe[1], k, "", "fallback")
             self.log.record_nowait(
                 "event", event="lease-expired", sample=k, period=lease.period,
-                fallback=[self._safe[0] * self.dt, self._safe[1] * self.dt],
+                fallback=[self._sec(self._safe[0]), self._sec(self._safe[1])],
             )
         else:
             self.log.record_nowait("event", event="lease-expired", sample=k, period=lease.period,
@@ -498,6 +499,10 @@ class Rig:
     # -------------------------------------------------------------------------------------------
     # requests (connection threads; never the loop)
     # -------------------------------------------------------------------------------------------
+
+    def _sec(self, n: int) -> float:
+        """Samples -> seconds, exactly as the decimal (9 -> 0.009, not 9 * 0.001)."""
+        return n / self._hz
 
     def _samples(self, tau, name) -> int:
         return delay_samples(tau, name, self.dt, self.min_samples, self.max_samples)
@@ -572,8 +577,8 @@ class Rig:
                 sess.last = None
                 return self._reply({
                     "ok": True, "op": "hello", "cn": body["cn"], "nonce": sess.nonce, "re": None,
-                    "dt": self.dt, "inherent": self.min_samples * self.dt,
-                    "max_delay": self.max_samples * self.dt, "time": time.time(),
+                    "dt": self.dt, "inherent": self._sec(self.min_samples),
+                    "max_delay": self._sec(self.max_samples), "time": time.time(),
                 })
             if sess.nonce is None or body["nonce"] != sess.nonce:
                 return self._error(
@@ -637,7 +642,7 @@ class Rig:
                                body), None
         self.log.record("event", event="apply", conn=sess.id, samples=[n1, n2], sample=sw.sample,
                         map=body["map"], force=body["force"], reason=body["reason"])
-        reply = self._reply(self._base(body, applied=[n1 * self.dt, n2 * self.dt], samples=[n1, n2],
+        reply = self._reply(self._base(body, applied=[self._sec(n1), self._sec(n2)], samples=[n1, n2],
                                        sample=sw.sample, map=body["map"]))
         return reply, sw.gen
 
@@ -646,7 +651,7 @@ class Rig:
         lease = self._lease
         mode = "fault" if self._fault is not None else ("fallback" if f.origin == "fallback" else "run")
         return {
-            "tau": [f.n1 * self.dt, f.n2 * self.dt], "samples": [f.n1, f.n2], "sample": f.since,
+            "tau": [self._sec(f.n1), self._sec(f.n2)], "samples": [f.n1, f.n2], "sample": f.since,
             "now": self._k, "map": f.map_hash, "origin": f.origin, "mode": mode, "fault": self._fault,
             "lease": None if lease is None else {
                 "period": lease.period, "yours": sess is not None and lease.holder == sess.nonce,
@@ -672,7 +677,7 @@ class Rig:
             self._lease = _Lease(sess.nonce, p, time.monotonic() + p)
         self.log.record("event", event="lease", conn=sess.id, period=p,
                         replaced=previous is not None and previous.holder != sess.nonce)
-        fb = "motors-off" if self._safe is None else [self._safe[0] * self.dt, self._safe[1] * self.dt]
+        fb = "motors-off" if self._safe is None else [self._sec(self._safe[0]), self._sec(self._safe[1])]
         return self._reply(self._base(body, period=p, fallback=fb))
 
     def _no_lease(self, body) -> bytes:
