@@ -1,0 +1,276 @@
+"""Sampled-data stability of the digital rig, exactly: spectral radius of the discrete-time loop.
+
+The rig of Section IV is a digital loop: the plant x' = A x + B V of eq. (15) is sampled every
+h = 1 ms, the controller's voltage is held over each sample (zero-order hold), and each channel's
+feedback is delayed by a whole number of samples d_j = tau_j / h (the 7 ms inherent delay is part
+of tau_j). With the convention
+
+    u[k] = K1 e[k - d1] + K2 e[k - d2],   e = x_d - x,   V(t) = u[k] for t in [kh, (k+1)h),
+
+and the ZOH discretisation x[k+1] = Ad x[k] + Bd u[k] (Ad = e^{Ah}, Bd = int_0^h e^{As} ds B),
+the regulated loop (x_d = 0) is a finite-dimensional discrete-time system. For single-input
+feedback its characteristic polynomial is scalar: by the matrix determinant lemma,
+
+    det(zI - Ad + Bd (K1 z^-d1 + K2 z^-d2)) = a(z) + z^-d1 n1(z) + z^-d2 n2(z),
+
+with a(z) = det(zI - Ad) and n_j(z) = K_j adj(zI - Ad) Bd = det(zI - Ad + Bd K_j) - a(z), so
+
+    p(z) = z^D a(z) + z^(D - d1) n1(z) + z^(D - d2) n2(z),   D = max(d1, d2),
+
+a polynomial of degree 4 + D (far cheaper than the 4 (D + 1)-dimensional lifted state matrix,
+whose eigenvalues it shares). The loop is asymptotically stable iff its spectral radius
+rho = max |z| < 1; ``rate = ln(rho) / h`` (1/s) is the equivalent continuous-time decay rate
+that compares with Re(s_dominant) of eq. (20).
+
+With the filtered differentiator of the simulator (``velocity_bandwidth`` = omega_c, backward
+Euler: v[k] = (v[k-1] + omega_c (p[k] - p[k-1])) / (1 + omega_c h)) the velocity estimate is
+D(z) p with D(z) = omega_c (z - 1) / ((1 + omega_c h) z - 1), and the numerators split into a
+position part and a velocity part; p(z) gains one degree.
+
+Where the sampled and the continuous maps differ (measured with this module and
+:func:`jaxctcr.rightmost_roots`): at T1 and T2 the equivalent rates are -2.760 and -2.979 against
+Re(s_dom) = -2.758 and -2.978 of the continuous model; but at (30, 7) ms the continuous map says
+-3.08 while the digital loop decays at only -0.81 /s. There a fast root (about 175 rad/s) sits
+near the tau2 ~ 8 ms stability boundary, and the hold adds about half a sample of delay
+(phase omega h / 2 = 5 degrees at 175 rad/s), which pushes it most of the way across. The maps
+differ wherever a crossing of high frequency omega_c is close: the shift of the boundary is about
+h / 2 in each delay, and the rates differ most where the rightmost root is fast.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import scipy.linalg
+from tqdm.auto import tqdm
+
+from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
+from ._system import check_taus
+
+__all__ = [
+    "SampledStability",
+    "sampled_characteristic_polynomial",
+    "sampled_spectral_radius",
+    "sampled_map",
+    "zoh_discretise",
+    "delays_in_samples",
+]
+
+#: Delay points beyond this many (grouped by degree) show a progress bar.
+_PROGRESS_POINTS = 2000
+#: Companion matrices per batched eigenvalue call (memory: chunk * (D + 5)^2 * 8 bytes).
+_CHUNK = 256
+
+
+def zoh_discretise(A, B, h: float):
+    """Ad = e^{A h} and Bd = int_0^h e^{A s} ds B (exact zero-order-hold discretisation)."""
+    A = np.asarray(A, dtype=np.float64)
+    B = np.asarray(B, dtype=np.float64).reshape(-1)
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = A
+    M[:n, n] = B
+    E = scipy.linalg.expm(M * h)
+    return E[:n, :n], E[:n, n]
+
+
+def delays_in_samples(taus, h: float, name: str = "taus") -> np.ndarray:
+    """Delays (..., 2) in seconds as whole numbers of samples; refuses off-grid delays."""
+    if not (np.isfinite(h) and h > 0):
+        raise ValueError(f"sample_period must be a positive number of seconds; got {h!r}")
+    arr = check_taus(taus, 2, name)
+    d = np.rint(arr / h)
+    bad = np.abs(arr / h - d) > 1e-6 * np.maximum(1.0, d)
+    if np.any(bad):
+        t = float(arr[bad].flat[0])
+        lo, hi = np.floor(t / h) * h, np.ceil(t / h) * h
+        raise ValueError(
+            f"{name} contains {t:.6g} s, which is not a whole number of samples (h = {h * 1e3:g} ms): "
+            f"the digital controller delays by whole samples; round it to {lo:.6g} or {hi:.6g} s"
+        )
+    return d.astype(np.int64)
+
+
+def _rig(rig) -> CartPendulum:
+    r = cart_pendulum() if rig is None else rig
+    if not isinstance(r, CartPendulum):
+        raise TypeError(f"rig must be a CartPendulum (jaxctcr.cart_pendulum()); got {type(r).__name__}")
+    return r
+
+
+def _check_bandwidth(velocity_bandwidth):
+    if velocity_bandwidth is None:
+        return None
+    w = float(velocity_bandwidth)
+    if not (np.isfinite(w) and w > 0):
+        raise ValueError(
+            f"velocity_bandwidth must be a positive number of rad/s (or None for ideal velocities); "
+            f"got {velocity_bandwidth!r}"
+        )
+    return w
+
+
+def _pad(p, length):
+    p = np.asarray(p, dtype=np.float64)
+    return np.concatenate([np.zeros(length - p.size), p])
+
+
+class _Loop:
+    """The polynomial pieces of one rig at one sample period (independent of the delays)."""
+
+    def __init__(self, rig: CartPendulum, h: float, bandwidth):
+        Ad, Bd = zoh_discretise(rig.A, rig.B, h)
+        a = np.poly(Ad)
+
+        def num(K):
+            return _pad(np.poly(Ad - np.outer(Bd, K)) - a, 5)
+
+        if bandwidth is None:
+            self.base = a                                    # degree 4
+            self.channel = [num(rig.K1), num(rig.K2)]       # degree <= 3 (padded to 5)
+        else:
+            w = bandwidth
+            nD = w * np.array([1.0, -1.0])                   # omega_c (z - 1)
+            dD = np.array([1.0 + w * h, -1.0])               # (1 + omega_c h) z - 1
+            self.base = np.polymul(a, dD)                    # degree 5
+            self.channel = []
+            for K in (rig.K1, rig.K2):
+                Kp = K * np.array([1.0, 1.0, 0.0, 0.0])      # gains on measured positions
+                Kv = np.array([K[2], K[3], 0.0, 0.0])        # velocity gains, acting on D(z) p
+                term = np.polyadd(np.polymul(num(Kp), dD), np.polymul(num(Kv), nD))
+                self.channel.append(_pad(term, 6))
+        self.width = self.base.size                          # 5 (ideal) or 6 (filter)
+
+    def polynomial(self, d1: int, d2: int) -> np.ndarray:
+        D = max(d1, d2)
+        p = np.zeros(D + self.width)
+        p[: self.width] += self.base
+        p[d1: d1 + self.width] += self.channel[0]
+        p[d2: d2 + self.width] += self.channel[1]
+        return p
+
+
+def sampled_characteristic_polynomial(d1: int, d2: int, *, rig=None, sample_period: float = SAMPLE_PERIOD,
+                                      velocity_bandwidth=None) -> np.ndarray:
+    """p(z) of the digital loop with whole-sample delays d1, d2 (coefficients, highest first).
+
+    ``velocity_bandwidth`` (rad/s) adds the simulator's filtered differentiator; None means ideal
+    velocities (the sampled plant state itself). See the module docstring for the construction.
+    """
+    for name, d in (("d1", d1), ("d2", d2)):
+        if not isinstance(d, (int, np.integer)) or d < 0:
+            raise ValueError(f"{name} must be a non-negative whole number of samples; got {d!r}")
+    return _Loop(_rig(rig), float(sample_period), _check_bandwidth(velocity_bandwidth)).polynomial(int(d1), int(d2))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SampledStability:
+    """Spectral radius of the digital loop at each delay point.
+
+    Attributes (shape ``taus.shape[:-1]``):
+        taus: (..., 2) total delays tau1, tau2, seconds (whole samples).
+        delays: (..., 2) the same in samples, d_j = tau_j / h.
+        rho: spectral radius max |z| of p(z); the loop is stable iff rho < 1.
+        dominant: the root z of largest modulus (Im >= 0 of a conjugate pair).
+        rate: ln(rho) / h, 1/s: the equivalent continuous-time decay rate (compare Re(s_dom)).
+        stable: rho < 1.
+        sample_period: h, seconds; velocity_bandwidth: omega_c, rad/s, or None (ideal).
+    """
+
+    taus: np.ndarray
+    delays: np.ndarray
+    rho: np.ndarray
+    dominant: np.ndarray
+    sample_period: float
+    velocity_bandwidth: float | None
+
+    @property
+    def rate(self) -> np.ndarray:
+        return np.log(self.rho) / self.sample_period
+
+    @property
+    def stable(self) -> np.ndarray:
+        return self.rho < 1.0
+
+    @property
+    def equivalent_root(self) -> np.ndarray:
+        """ln(z_dominant) / h: the continuous-time root the dominant z stands for (1/s)."""
+        return np.log(self.dominant.astype(np.complex128)) / self.sample_period
+
+
+def _largest_roots(polys: np.ndarray) -> np.ndarray:
+    """The root of largest modulus of each row of a (N, n + 1) stack of polynomials (companion)."""
+    N, n1 = polys.shape
+    n = n1 - 1
+    lead = polys[:, :1]
+    C = np.zeros((N, n, n))
+    C[:, 0, :] = -polys[:, 1:] / lead
+    if n > 1:
+        idx = np.arange(n - 1)
+        C[:, idx + 1, idx] = 1.0
+    ev = np.linalg.eigvals(C)
+    mod = np.abs(ev)
+    # Of a conjugate pair take the member with Im >= 0 (ties on |z| within rounding).
+    top = mod.max(axis=1, keepdims=True)
+    score = np.where(mod >= top * (1 - 1e-12), ev.imag, -np.inf)
+    pick = np.argmax(score, axis=1)
+    return ev[np.arange(N), pick]
+
+
+def sampled_spectral_radius(taus, *, rig=None, sample_period: float = SAMPLE_PERIOD, velocity_bandwidth=None,
+                            progress: bool | None = None) -> SampledStability:
+    """Spectral radius of the rig's digital loop at each delay point (exact, whole samples).
+
+    Arguments:
+        taus: (..., 2) total delays (tau1 for x, x'; tau2 for theta, theta') in seconds; each
+            must be a whole number of samples.
+        rig: a :class:`~jaxctcr.CartPendulum` (plant A, B and gains K1, K2); Table I by default.
+        sample_period: h, seconds (1 ms on the rig).
+        velocity_bandwidth: omega_c of the filtered differentiator, rad/s; None for ideal velocities.
+        progress: show a progress bar (None: only for large grids).
+
+    Returns a :class:`SampledStability`. Accuracy: the companion eigenvalues agree with the
+    eigenvalues of the lifted 4 (D + 1)-dimensional state matrix to about 1e-6 in ``rate`` (1/s).
+    """
+    h = float(sample_period)
+    d = delays_in_samples(taus, h)
+    arr = check_taus(taus, 2)
+    loop = _Loop(_rig(rig), h, _check_bandwidth(velocity_bandwidth))
+    flat = d.reshape(-1, 2)
+    dom = np.zeros(flat.shape[0], dtype=np.complex128)
+    Dmax = flat.max(axis=1) if flat.size else np.zeros(0, dtype=np.int64)
+    show = (flat.shape[0] > _PROGRESS_POINTS) if progress is None else bool(progress)
+    groups = np.unique(Dmax)
+    with tqdm(total=flat.shape[0], desc="sampled-data radius", unit="pt", disable=not show) as bar:
+        for D in groups:
+            idx = np.nonzero(Dmax == D)[0]
+            for start in range(0, idx.size, _CHUNK):
+                chunk = idx[start:start + _CHUNK]
+                polys = np.stack([loop.polynomial(int(flat[i, 0]), int(flat[i, 1])) for i in chunk])
+                dom[chunk] = _largest_roots(polys)
+                bar.update(chunk.size)
+    shape = d.shape[:-1]
+    dom = dom.reshape(shape)
+    return SampledStability(taus=arr, delays=d, rho=np.abs(dom), dominant=dom, sample_period=h,
+                            velocity_bandwidth=_check_bandwidth(velocity_bandwidth))
+
+
+def sampled_map(tau1_max: float = 0.180, tau2_max: float = 0.170, *, step: float = SAMPLE_PERIOD, rig=None,
+                sample_period: float = SAMPLE_PERIOD, velocity_bandwidth=None,
+                progress: bool | None = None) -> SampledStability:
+    """:func:`sampled_spectral_radius` on the grid tau_j = 0, step, ..., tau_j_max (integer samples).
+
+    The result's arrays have shape (n1, n2) with tau1 along the first axis (``taus[..., 0]``).
+    ``step`` must itself be a whole number of samples (1 ms, 2 ms, ...).
+    """
+    h = float(sample_period)
+    ks = delays_in_samples([[step, step]], h, "step")[0, 0]
+    if ks < 1:
+        raise ValueError(f"step must be at least one sample ({h:g} s); got {step!r}")
+    m1 = delays_in_samples([[tau1_max, tau2_max]], h, "tau_max")[0]
+    t1 = np.arange(0, m1[0] + 1, ks) * h
+    t2 = np.arange(0, m1[1] + 1, ks) * h
+    grid = np.stack(np.meshgrid(t1, t2, indexing="ij"), axis=-1)
+    return sampled_spectral_radius(grid, rig=rig, sample_period=h, velocity_bandwidth=velocity_bandwidth,
+                                   progress=progress)

@@ -1,0 +1,974 @@
+"""The rig in the time domain: the nonlinear cart-pendulum under its delayed digital controller.
+
+What is simulated (the paper's notation, SI units, delays in seconds):
+
+* **Plant**, eqs. (1)-(2) with the motor eq. (5), F = alpha V - beta x',
+
+      (M + m) x'' + m l theta'' cos(theta) - m l theta'^2 sin(theta) + F_fric = F
+      (I + m l^2) theta'' + T_fric + m l x'' cos(theta) = m g l sin(theta),   I = m l^2 / 3,
+
+  friction eqs. (6)-(7) on the cart, F_fric = b x' + F_c with Coulomb F_c = b_0 sgn(x') and
+  stiction (eq. (7): F_c = F while x' = 0, breaking away at b_0, eq. (9)), and eqs. (11)-(12) on
+  the hub, T_fric = c theta' + c_0 sgn(theta'). Stiction is a Karnopp model: inside the band
+  |x'| <= ``STICK_VELOCITY`` the cart sticks when the friction needed to hold it, |F_c| <= b_0,
+  and its residual velocity is relaxed to zero with time constant 5 dt. Or (``linear=True``) the
+  linear model eq. (15) without its friction term E, which with the continuous-time law is
+  eq. (19) exactly.
+* **Digital controller** of Section IV, at 1 kHz with zero-order hold:
+
+      u[k] = K1 e[k - d1] + K2 e[k - d2],  e = x_d - y,  V(t) = sat(u[k]) on [kh, (k+1)h),
+
+  with d_j = tau_j / h whole samples held in ring buffers; tau_j is the TOTAL delay from sensing to
+  actuation, the 7 ms inherent part included (the rig cannot go below 7 ms; the model accepts
+  it). The measurement y has quantised positions (theta: 4096 counts/rev, the paper's 0.088 deg;
+  x: the paper's 23 um, both parameters) and velocities from a filtered differentiator
+  v[k] = (v[k-1] + omega_c (p[k] - p[k-1])) / (1 + omega_c h) (backward Euler of
+  omega_c s / (s + omega_c); ``velocity_bandwidth`` = omega_c). The same loop with ideal sensors is
+  the one :func:`jaxctcr.sampled_spectral_radius` analyses exactly.
+* **Continuous controller** (the default with ``linear=True``): V(t) = K1 e(t - tau1) +
+  K2 e(t - tau2) evaluated at every integration stage (delayed values interpolated linearly
+  between integration steps): eq. (19), for validation against the rightmost roots.
+* **Reference** eq. (24): x_d = 10 sin(0.1 pi t) cm, theta_d = 0, and e uses x_d' as well.
+  The delay lines start empty (zero error before t = 0) with the rig at rest at ``x0``.
+* **Disturbances** of Section IV-B, impulsive (an instantaneous jump of the velocities,
+  M(theta) dq' = J, with M the mass matrix of eqs. (1)-(2)) at the sample nearest their time:
+  ``motor``: an impulsive torque on the DC motor, SIZE given as the impulse it delivers at the rack
+  (N s; the shaft's torque impulse is SIZE r / n); ``pendulum``: a horizontal impulsive force at
+  the pendulum's tip (N s; generalised impulse (SIZE, 2 l cos(theta) SIZE)).
+* **Integration**: classical RK4 with a fixed step dt = h / ``substeps`` (10 by default, 0.1 ms)
+  that divides the sample period.
+
+Defaults, with the reasons:
+
+* ``voltage_limit`` = 10 V: the full-scale output of the +-10 V analogue output that drives the
+  power amplifier of a rig of this class. The paper states the actuator never saturates in its
+  experiments; the eq. (24) trajectory needs about 0.5 V and the default disturbances stay below
+  the limit in the stable pairs, so it only acts once a loop is unstable (``saturation`` reports
+  the fraction of samples at the limit).
+* ``velocity_bandwidth`` = 200 rad/s (32 Hz): "much larger than the system bandwidth" (7 times
+  the fastest closed-loop root at T1, -27 rad/s, and 70 times the dominant pair), and the highest
+  round value at which the quantisation noise leaves the actuator in its linear range, as the paper
+  reports: one theta count makes a velocity step of omega_c dtheta / (1 + omega_c h), times
+  K_4 = 32 V s/rad. Measured at T1 and T2 over 10 s: 200 rad/s never reaches the 10 V limit
+  (V 99th percentile 7.6 V); 300 rad/s saturates 2-3 % of the samples, 500 rad/s 3-6 %,
+  1000 rad/s 7-10 %. The filter is not innocent: with :func:`jaxctcr.sampled_spectral_radius` the
+  digital loop's rate is -3.10 at T1 and -3.35 at T2 with it (ideal velocities: -2.760 and
+  -2.979; 500 rad/s: -2.89, -3.12), T2 still the faster, and (30, 7) ms turns unstable.
+
+Everything is JAX (lax.scan over samples, vmap over delay pairs) in float64; the time loop runs
+in segments so that long runs show a progress bar and keep their memory small.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import os
+import tempfile
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from ._charfun import x64
+from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
+from ._system import check_taus
+
+__all__ = [
+    "Disturbance",
+    "SimulationResult",
+    "simulate",
+    "load_simulation",
+    "parse_disturbance",
+    "DISTURBANCE_SIZES",
+    "THETA_RESOLUTION",
+    "X_RESOLUTION",
+    "VELOCITY_BANDWIDTH",
+    "VOLTAGE_LIMIT",
+    "BOUNDS",
+]
+
+#: Encoder resolution of theta: 4096 counts per revolution (the paper's 0.088 deg), rad.
+THETA_RESOLUTION = 2 * math.pi / 4096
+#: Encoder resolution of x: the paper's 23 um, m.
+X_RESOLUTION = 23e-6
+#: Filtered-differentiator bandwidth omega_c, rad/s (see the module docstring for the choice).
+VELOCITY_BANDWIDTH = 200.0
+#: Voltage limit of the amplifier input, V (see the module docstring for the choice).
+VOLTAGE_LIMIT = 10.0
+#: eq. (24): x_d = A sin(omega t) with A = 0.10 m and omega = 0.1 pi rad/s.
+REFERENCE_AMPLITUDE = 0.10
+REFERENCE_FREQUENCY = 0.1 * math.pi
+#: Integration steps per sample.
+SUBSTEPS = 10
+#: ``stable`` bounds, the linear operating range: |x_d - x| <= 0.05 m (half the amplitude of
+#: eq. (24)) and |theta| <= 0.1 rad (5.7 degrees, 65 encoder counts, against the +-2 counts of
+#: Figs. 4b/5b). The saturated limit cycle of an unstable pair (about 9 degrees, 9 cm at
+#: (100, 100) ms with the 10 V limit) is bounded in the mathematical sense; these bounds call it
+#: unstable, as the rig's operator would.
+BOUNDS = {"tracking_error_m": 0.05, "theta_rad": 0.10}
+#: Default disturbance sizes, N s: a clearly visible, linear-range response at T2, below the
+#: voltage limit: the motor impulse moves the cart about 5 mm off its track (peak V about 6 V), the
+#: pendulum impulse tips the pendulum about 2 degrees (peak V about 7 V).
+DISTURBANCE_SIZES = {"motor": 0.1, "pendulum": 0.008}
+#: Karnopp stiction band on the cart velocity, m/s (above the velocity change of one step).
+STICK_VELOCITY = 1e-4
+#: rms_tracking_error_m skips the first seconds (start-up transient), s.
+RMS_SKIP = 2.0
+#: Past this absolute size of any state a run is frozen (diverged) to avoid overflow.
+_FREEZE = 1e6
+
+_KINDS = ("motor", "pendulum")
+
+
+# --------------------------------------------------------------------------------------------
+# Disturbances
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class Disturbance:
+    """An impulsive disturbance of Section IV-B.
+
+    Attributes:
+        kind: "motor" (impulsive torque on the DC motor) or "pendulum" (impulsive force on the
+            pendulum, horizontal, at its tip).
+        time: seconds from the start of the run (applied at the nearest sample).
+        size: the impulse in N s (motor: as delivered at the rack); None takes
+            ``DISTURBANCE_SIZES[kind]``.
+    """
+
+    kind: str
+    time: float
+    size: float | None = None
+
+    def __post_init__(self):
+        if self.kind not in _KINDS:
+            raise ValueError(f"disturbance kind must be 'motor' or 'pendulum'; got {self.kind!r}")
+        t = float(self.time)
+        if not (math.isfinite(t) and t >= 0):
+            raise ValueError(f"disturbance time must be a finite number of seconds >= 0; got {self.time!r}")
+        object.__setattr__(self, "time", t)
+        size = DISTURBANCE_SIZES[self.kind] if self.size is None else float(self.size)
+        if not math.isfinite(size):
+            raise ValueError(f"disturbance size must be a finite impulse in N s; got {self.size!r}")
+        object.__setattr__(self, "size", size)
+
+    def spec(self) -> str:
+        return f"{self.kind}@{self.time:g}:{self.size:g}"
+
+
+def parse_disturbance(spec: str) -> Disturbance:
+    """``KIND@TIME[:SIZE]`` (seconds, N s), e.g. ``motor@10``, ``pendulum@12.5:0.03``."""
+    text = str(spec).strip()
+    hint = ("expected KIND@TIME[:SIZE] with KIND 'motor' or 'pendulum', TIME in seconds and the "
+            "optional SIZE an impulse in N s (e.g. motor@10 or pendulum@12.5:0.03)")
+    kind, sep, rest = text.partition("@")
+    if not sep or kind not in _KINDS or not rest:
+        raise ValueError(f"bad disturbance {spec!r}: {hint}")
+    time_s, sep2, size_s = rest.partition(":")
+    try:
+        time = float(time_s)
+        size = float(size_s) if sep2 else None
+    except ValueError:
+        raise ValueError(f"bad disturbance {spec!r}: {hint}") from None
+    if sep2 and not size_s:
+        raise ValueError(f"bad disturbance {spec!r}: {hint}")
+    try:
+        return Disturbance(kind, time, size)
+    except ValueError as exc:
+        raise ValueError(f"bad disturbance {spec!r}: {exc}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# The kernel: one delay pair, R runs (the run and its undisturbed twin) side by side
+# --------------------------------------------------------------------------------------------
+
+class _Config(NamedTuple):
+    """Static (shape- and branch-defining) settings; one compilation per distinct value."""
+
+    linear: bool
+    digital: bool
+    substeps: int
+    record_every: int
+    seg_blocks: int
+    buffer: int          # ring-buffer length (samples if digital, integration steps if not)
+    n_dist: int
+    runs: int            # 1, or 2 with the undisturbed twin
+    filtered: bool
+    limited: bool
+    friction: bool
+    stiction: bool
+
+
+class _Params(NamedTuple):
+    """Traced parameters shared by every delay pair (a pytree of float64 / int64 arrays)."""
+
+    M: jax.Array
+    m: jax.Array
+    l: jax.Array
+    J: jax.Array          # I + m l^2
+    g: jax.Array
+    alpha: jax.Array
+    beta: jax.Array
+    b: jax.Array
+    b0: jax.Array
+    c: jax.Array
+    c0: jax.Array
+    A: jax.Array          # (4, 4) eq. (15)
+    B: jax.Array          # (4,)
+    K: jax.Array          # (2, 4): K1, K2 (zero without control)
+    h: jax.Array
+    dt: jax.Array
+    amp: jax.Array
+    omega: jax.Array
+    res: jax.Array        # (2,) encoder resolutions (x, theta); 0 = exact
+    wc: jax.Array
+    vlim: jax.Array
+    veps: jax.Array
+    tau_stick: jax.Array
+    dist_k: jax.Array     # (n_dist,) sample index
+    dist_pend: jax.Array  # (n_dist,) 1.0 for a pendulum impulse, 0.0 for the motor
+    dist_size: jax.Array  # (n_dist,) N s
+    k_rms0: jax.Array
+    n_total: jax.Array
+    x_bound: jax.Array
+    th_bound: jax.Array
+
+
+class _Carry(NamedTuple):
+    q: jax.Array          # (R, 4) plant state (x, theta, x', theta')
+    buf: jax.Array        # (R, L, 2) channel outputs u_j = K_j e
+    p_prev: jax.Array     # (R, 2) last measured positions
+    v_est: jax.Array      # (R, 2) velocity estimates
+    frozen: jax.Array     # (R,) bool
+    freeze_k: jax.Array   # (R,) first sample frozen, -1 if never
+    sse: jax.Array
+    cnt: jax.Array
+    max_th: jax.Array
+    max_err: jax.Array
+    exceed_k: jax.Array
+    n_sat: jax.Array
+
+
+def _reference(prm: _Params, t):
+    """eq. (24) as the full reference state r = (x_d, 0, x_d', 0)."""
+    s, c = jnp.sin(prm.omega * t), jnp.cos(prm.omega * t)
+    z = jnp.zeros_like(s)
+    return jnp.stack([prm.amp * s, z, prm.amp * prm.omega * c, z], axis=-1)
+
+
+def _rhs(cfg: _Config, prm: _Params, q, V):
+    """q' for R runs: q (R, 4), V (R,)."""
+    if cfg.linear:
+        return q @ prm.A.T + V[:, None] * prm.B
+    x, th, v, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    s, co = jnp.sin(th), jnp.cos(th)
+    mlc = prm.m * prm.l * co
+    a11 = prm.M + prm.m
+    Q1 = prm.alpha * V - prm.beta * v + prm.m * prm.l * w * w * s - prm.b * v
+    Q2 = prm.m * prm.g * prm.l * s - prm.c * w
+    if cfg.friction:
+        Q2 = Q2 - prm.c0 * jnp.sign(w)
+        if cfg.stiction:
+            xdd_s = -v / prm.tau_stick
+            thdd_s = (Q2 - mlc * xdd_s) / prm.J
+            F_hold = Q1 - a11 * xdd_s - mlc * thdd_s       # friction that would hold the cart
+            zone = jnp.abs(v) <= prm.veps
+            stuck = zone & (jnp.abs(F_hold) <= prm.b0)
+            F_slip = prm.b0 * jnp.where(zone, jnp.sign(F_hold), jnp.sign(v))
+            Fc = jnp.where(stuck, F_hold, F_slip)
+        else:
+            Fc = prm.b0 * jnp.sign(v)
+        Q1 = Q1 - Fc
+    det = a11 * prm.J - mlc * mlc
+    xdd = (prm.J * Q1 - mlc * Q2) / det
+    thdd = (a11 * Q2 - mlc * Q1) / det
+    return jnp.stack([v, w, xdd, thdd], axis=-1)
+
+
+def _rk4(cfg, prm, q, V_at):
+    """One RK4 step of dt; V_at(stage_fraction, q_stage) gives the voltage at each stage."""
+    dt = prm.dt
+    k1 = _rhs(cfg, prm, q, V_at(0.0, q))
+    q2 = q + 0.5 * dt * k1
+    k2 = _rhs(cfg, prm, q2, V_at(0.5, q2))
+    q3 = q + 0.5 * dt * k2
+    k3 = _rhs(cfg, prm, q3, V_at(0.5, q3))
+    q4 = q + dt * k3
+    k4 = _rhs(cfg, prm, q4, V_at(1.0, q4))
+    return q + (dt / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _impulse(cfg, prm, q, k):
+    """Velocity jump of run 0 from the disturbances at sample k: M(theta) dq' = J."""
+    if cfg.n_dist == 0:
+        return q
+    hit = (prm.dist_k == k).astype(q.dtype)
+    Jx = jnp.sum(hit * prm.dist_size)
+    co = jnp.float64(1.0) if cfg.linear else jnp.cos(q[0, 1])
+    Jth = jnp.sum(hit * prm.dist_size * prm.dist_pend) * 2.0 * prm.l * co
+    mlc = prm.m * prm.l * co
+    a11 = prm.M + prm.m
+    det = a11 * prm.J - mlc * mlc
+    dv = (prm.J * Jx - mlc * Jth) / det
+    dw = (a11 * Jth - mlc * Jx) / det
+    return q.at[0, 2].add(dv).at[0, 3].add(dw)
+
+
+def _limit(cfg, prm, V):
+    return jnp.clip(V, -prm.vlim, prm.vlim) if cfg.limited else V
+
+
+def _sample(cfg: _Config, prm: _Params, d, carry: _Carry, k):
+    """One controller sample [kh, (k+1)h) for the R runs of one delay pair."""
+    L = cfg.buffer
+    q = _impulse(cfg, prm, carry.q, k)
+    t = k * prm.h
+    r = _reference(prm, t)
+    p_prev, v_est, buf = carry.p_prev, carry.v_est, carry.buf
+    if cfg.digital:
+        pos = q[:, :2]
+        res = prm.res
+        pm = jnp.where(res > 0, res * jnp.round(pos / jnp.where(res > 0, res, 1.0)), pos)
+        if cfg.filtered:
+            v = (v_est + prm.wc * (pm - p_prev)) / (1.0 + prm.wc * prm.h)
+        else:
+            v = q[:, 2:]
+        e = r[None, :] - jnp.concatenate([pm, v], axis=-1)
+        buf = buf.at[:, k % L, :].set(e @ prm.K.T)
+        V_raw = buf[:, (k - d[0]) % L, 0] + buf[:, (k - d[1]) % L, 1]
+        V = _limit(cfg, prm, V_raw)
+        p_prev, v_est = pm, v
+
+        def sub(_, qq):
+            return _rk4(cfg, prm, qq, lambda frac, qs: V)
+
+        qn = jax.lax.fori_loop(0, cfg.substeps, sub, q, unroll=True)
+    else:
+        def sub(i, state):
+            qq, bb, V0, V0raw = state
+            n = k * cfg.substeps + i
+            tn = n * prm.dt
+            bb = bb.at[:, n % L, :].set((_reference(prm, tn)[None, :] - qq) @ prm.K.T)
+            lag0 = jnp.stack([bb[:, (n - d[j]) % L, j] for j in range(2)], axis=-1)
+            lag1 = jnp.stack([bb[:, (n - d[j] + 1) % L, j] for j in range(2)], axis=-1)
+            now = d[None, :] == 0
+
+            def V_at_raw(frac, qs):
+                cur = (_reference(prm, tn + frac * prm.dt)[None, :] - qs) @ prm.K.T
+                if frac == 0.0:
+                    lag = lag0
+                elif frac == 1.0:
+                    lag = lag1
+                else:
+                    lag = 0.5 * (lag0 + lag1)
+                return jnp.sum(jnp.where(now, cur, lag), axis=-1)
+
+            v0raw = V_at_raw(0.0, qq)
+            qq = _rk4(cfg, prm, qq, lambda frac, qs: _limit(cfg, prm, V_at_raw(frac, qs)))
+            first = i == 0
+            return (qq, bb, jnp.where(first, _limit(cfg, prm, v0raw), V0),
+                    jnp.where(first, v0raw, V0raw))
+
+        zero = jnp.zeros(q.shape[0], q.dtype)
+        qn, buf, V, V_raw = jax.lax.fori_loop(0, cfg.substeps, sub, (q, buf, zero, zero))
+
+    bad = ~jnp.all(jnp.isfinite(qn), axis=-1) | (jnp.max(jnp.abs(qn), axis=-1) > _FREEZE)
+    frozen = carry.frozen | bad
+    freeze_k = jnp.where((carry.freeze_k < 0) & bad, k, carry.freeze_k)
+    qn = jnp.where(frozen[:, None], q, qn)
+
+    # run-0 statistics at the sample instant t_k
+    valid = k < prm.n_total
+    err = r[0] - q[0, 0]
+    in_rms = valid & (k >= prm.k_rms0)
+    finite = jnp.all(jnp.isfinite(q[0])) & ~carry.frozen[0]
+    out = valid & (~finite | (jnp.abs(q[0, 1]) > prm.th_bound) | (jnp.abs(err) > prm.x_bound))
+    new = _Carry(
+        q=qn, buf=buf, p_prev=p_prev, v_est=v_est, frozen=frozen, freeze_k=freeze_k,
+        sse=carry.sse + jnp.where(in_rms, err * err, 0.0),
+        cnt=carry.cnt + in_rms.astype(carry.cnt.dtype),
+        max_th=jnp.maximum(carry.max_th, jnp.where(valid, jnp.abs(q[0, 1]), 0.0)),
+        max_err=jnp.maximum(carry.max_err, jnp.where(valid, jnp.abs(err), 0.0)),
+        exceed_k=jnp.where((carry.exceed_k < 0) & out, k, carry.exceed_k),
+        n_sat=carry.n_sat + (valid & (jnp.abs(V_raw[0]) > prm.vlim)).astype(carry.n_sat.dtype),
+    )
+    if cfg.runs == 2:
+        dev = jnp.hypot(q[0, 0] - q[1, 0], prm.l * (q[0, 1] - q[1, 1]))
+    else:
+        dev = jnp.zeros((), q.dtype)
+    return new, (q[0], V[0], dev)
+
+
+def _segment(cfg: _Config, prm: _Params, carry: _Carry, k0, d):
+    """seg_blocks blocks of record_every samples from sample k0: the recorded series per block."""
+
+    def block(c, b):
+        ks = k0 + b * cfg.record_every + jnp.arange(cfg.record_every)
+        c, (qs, Vs, devs) = jax.lax.scan(functools.partial(_sample, cfg, prm, d), c, ks)
+        return c, (qs[0], Vs[0], jnp.max(devs))
+
+    return jax.lax.scan(block, carry, jnp.arange(cfg.seg_blocks))
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled(cfg: _Config):
+    kernel = functools.partial(_segment, cfg)
+    return jax.jit(jax.vmap(kernel, in_axes=(None, 0, None, 0)))
+
+
+# --------------------------------------------------------------------------------------------
+# The result
+# --------------------------------------------------------------------------------------------
+
+_SUMMARY_FIELDS = ("tau", "stable", "rms_tracking_error_m", "max_abs_theta_rad", "settling_time_s",
+                   "decay_rate")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SimulationResult:
+    """Time series and summary of :func:`simulate` for a batch of delay pairs.
+
+    Arrays carry the batch shape ``taus.shape[:-1]`` first (empty for one pair); the recorded time
+    axis ``t`` has one entry per ``record_every`` samples (the plant state at that sample).
+
+    Time series:
+        t (T,), s; x_d (T,), m (eq. (24)); state (..., T, 4): x, theta, x', theta' (properties
+        ``x``, ``theta``, ``x_dot``, ``theta_dot``); V (..., T), the voltage held from that
+        sample on, V; deviation (..., T), m: the largest, over each recorded block, of
+        sqrt(dx^2 + (l dtheta)^2) between the run and its undisturbed twin (see ``decay_rate``).
+
+    Summary (batch shape; see :meth:`summary` for the JSON):
+        stable: the run stayed bounded: finite, |x_d - x| <= ``bounds['tracking_error_m']`` and
+            |theta| <= ``bounds['theta_rad']`` at every sample (0.3 m and 0.35 rad by default). A
+            slowly growing response can stay inside the bound over a short run: ``decay_rate``
+            > 0 says so.
+        rms_tracking_error_m: sqrt(mean((x_d - x)^2)) over the samples with t >= 2 s (NaN for
+            runs of 2 s or less).
+        max_abs_theta_rad: max |theta| over the run.
+        settling_time_s: time from the last disturbance (or from t = 0 without one) until the
+            deviation (below) stays within max(2 % of its peak, floor). The floor is the larger of
+            two encoder counts, 2 sqrt(dx_q^2 + (l dtheta_q)^2) (0 with exact sensors), and the
+            level the deviation settles into when it stops decaying (quantisation and stick-slip
+            keep the run and its twin apart by about 1-3 mm): the 95th percentile of the last 20 %
+            of the run when its second half is not below half its first half. NaN when it has not
+            settled by the end of the run.
+        decay_rate: 1/s, the least-squares slope of log(envelope) of the deviation after the last
+            disturbance (or after t = 0 without one). The deviation is sqrt(dx^2 + (l dtheta)^2)
+            between the run and its undisturbed twin, run alongside: the same run without its
+            disturbances or, without any, the run started on the periodic steady state of eq. (24)
+            (of the linear loop eq. (19)), so that the start-up is the disturbance. Decaying: the
+            envelope is the running maximum from the right, fitted between
+            min(0.1, max(1e-3, sqrt(lo / peak))) of its peak and lo = max(1e-7 peak, 1.5 floor),
+            late enough for the faster roots to have died out. Growing (peak in the last 20 % of
+            the run, tenfold): the running maximum from the left, from 0.2 s after the disturbance
+            to the peak (or to where a run diverged past 1e6). Negative when it decays, so that it
+            compares with Re(s_dominant) of eq. (20): eq. (19) reproduces it to about 2 % once
+            the run is long enough to fall to 1e-7 (7 s at T2); with quantisation and friction
+            the floor limits the fit to the first decade or so, and the rate is rough. NaN when
+            there is no deviation (no disturbance, a start on the steady state).
+        saturation: fraction of samples with |V| at the voltage limit.
+        exceed_time_s: first time the bound was left (NaN if never).
+    """
+
+    taus: np.ndarray
+    t: np.ndarray
+    x_d: np.ndarray
+    state: np.ndarray
+    V: np.ndarray
+    deviation: np.ndarray
+    stable: np.ndarray
+    rms_tracking_error_m: np.ndarray
+    max_abs_theta_rad: np.ndarray
+    settling_time_s: np.ndarray
+    decay_rate: np.ndarray
+    saturation: np.ndarray
+    exceed_time_s: np.ndarray
+    settings: dict
+
+    @property
+    def batch_shape(self) -> tuple:
+        return self.taus.shape[:-1]
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.state[..., 0]
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.state[..., 1]
+
+    @property
+    def x_dot(self) -> np.ndarray:
+        return self.state[..., 2]
+
+    @property
+    def theta_dot(self) -> np.ndarray:
+        return self.state[..., 3]
+
+    @property
+    def tracking_error(self) -> np.ndarray:
+        """x_d - x, m."""
+        return self.x_d - self.x
+
+    @property
+    def disturbances(self) -> tuple:
+        return tuple(parse_disturbance(s) for s in self.settings.get("disturbances", ()))
+
+    def __getitem__(self, index) -> "SimulationResult":
+        """One delay pair (or a sub-batch) of a batched result."""
+        if not self.batch_shape:
+            raise IndexError("this result holds a single delay pair; there is nothing to index")
+        idx = index if isinstance(index, tuple) else (index,)
+        pick = lambda a: np.asarray(a)[idx]
+        return dataclasses.replace(
+            self, taus=pick(self.taus), state=pick(self.state), V=pick(self.V),
+            deviation=pick(self.deviation), stable=pick(self.stable),
+            rms_tracking_error_m=pick(self.rms_tracking_error_m),
+            max_abs_theta_rad=pick(self.max_abs_theta_rad), settling_time_s=pick(self.settling_time_s),
+            decay_rate=pick(self.decay_rate), saturation=pick(self.saturation),
+            exceed_time_s=pick(self.exceed_time_s))
+
+    def summary(self):
+        """The JSON summary: one dict for a single pair, else a list in batch (C) order.
+
+        Keys: tau ([tau1, tau2], s), stable, rms_tracking_error_m, max_abs_theta_rad,
+        settling_time_s, decay_rate (NaN written as null).
+        """
+        def num(v):
+            v = float(v)
+            return v if math.isfinite(v) else None
+
+        flat_taus = self.taus.reshape(-1, 2)
+        rows = []
+        for i in range(flat_taus.shape[0]):
+            rows.append({
+                "tau": [float(v) for v in flat_taus[i]],
+                "stable": bool(np.ravel(self.stable)[i]),
+                "rms_tracking_error_m": num(np.ravel(self.rms_tracking_error_m)[i]),
+                "max_abs_theta_rad": num(np.ravel(self.max_abs_theta_rad)[i]),
+                "settling_time_s": num(np.ravel(self.settling_time_s)[i]),
+                "decay_rate": num(np.ravel(self.decay_rate)[i]),
+            })
+        return rows[0] if not self.batch_shape else rows
+
+    def plot(self, index=None, fig=None, **kwargs):
+        """Figures in the paper's manner (Figs. 4-7); see :func:`jaxctcr._plot_simulation.plot_simulation`."""
+        from ._plot_simulation import plot_simulation
+
+        res = self if index is None else self[index]
+        if res.batch_shape:
+            raise ValueError(f"a batched result ({res.batch_shape} pairs): pass index= to pick one pair")
+        return plot_simulation(res, fig=fig, **kwargs)
+
+    def to_hdf5(self, path) -> str:
+        """Write the time series (t, x, theta, x_d, V, and x', theta', deviation) and the summary.
+
+        Written to a temporary file in the same folder and renamed into place, so that a reader
+        never sees a half-written file. Returns the path.
+        """
+        import h5py
+
+        path = os.fspath(path)
+        folder = os.path.dirname(os.path.abspath(path))
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".h5", dir=folder)
+        os.close(fd)
+        try:
+            with h5py.File(tmp, "w") as f:
+                f.attrs["format"] = "jaxctcr.simulation/1"
+                f.attrs["settings"] = _json_dumps(self.settings)
+                f["taus"] = self.taus
+                f["t"] = self.t
+                f["x_d"] = self.x_d
+                f["x"] = self.x
+                f["theta"] = self.theta
+                f["x_dot"] = self.x_dot
+                f["theta_dot"] = self.theta_dot
+                f["V"] = self.V
+                f["deviation"] = self.deviation
+                g = f.create_group("summary")
+                for name in ("stable", "rms_tracking_error_m", "max_abs_theta_rad", "settling_time_s",
+                             "decay_rate", "saturation", "exceed_time_s"):
+                    g[name] = np.asarray(getattr(self, name))
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return path
+
+
+def _json_dumps(obj) -> str:
+    import json
+
+    return json.dumps(obj)
+
+
+def load_simulation(path) -> SimulationResult:
+    """Read a file written by :meth:`SimulationResult.to_hdf5`."""
+    import json
+
+    import h5py
+
+    with h5py.File(os.fspath(path), "r") as f:
+        if f.attrs.get("format") != "jaxctcr.simulation/1":
+            raise ValueError(f"{os.fspath(path)} is not a jaxctcr simulation file (format attribute missing)")
+        state = np.stack([f[k][()] for k in ("x", "theta", "x_dot", "theta_dot")], axis=-1)
+        g = f["summary"]
+        return SimulationResult(
+            taus=f["taus"][()], t=f["t"][()], x_d=f["x_d"][()], state=state, V=f["V"][()],
+            deviation=f["deviation"][()],
+            **{k: g[k][()] for k in ("stable", "rms_tracking_error_m", "max_abs_theta_rad",
+                                     "settling_time_s", "decay_rate", "saturation", "exceed_time_s")},
+            settings=json.loads(f.attrs["settings"]),
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Post-processing: settling time and decay rate from the deviation envelope
+# --------------------------------------------------------------------------------------------
+
+def _fit_slope(t, y):
+    if t.size < 3 or np.ptp(t) <= 0:
+        return math.nan
+    A = np.stack([t - t.mean(), np.ones_like(t)], axis=1)
+    coef, *_ = np.linalg.lstsq(A, np.log(y), rcond=None)
+    return float(coef[0])
+
+
+def _noise_floor(yy):
+    """The level a deviation settles into (quantisation, stick-slip), or 0 while it still decays.
+
+    The last 20 % of the series is a floor when its second half is not below half of its first
+    half (median against median); the floor is then its 95th percentile."""
+    n = yy.size
+    tail = yy[n - max(8, n // 5):]
+    half = tail.size // 2
+    m1, m2 = np.median(tail[:half]), np.median(tail[half:])
+    if m1 > 0 and m2 >= 0.5 * m1:
+        return float(np.percentile(tail, 95))
+    return 0.0
+
+
+def _decay_and_settling(t, dev, t0, settle_floor, stop_index=None):
+    """(decay_rate, settling_time) of one deviation series (definitions: SimulationResult)."""
+    sel = t >= t0 - 1e-12
+    if stop_index is not None:
+        sel &= np.arange(t.size) < stop_index
+    tt, yy = t[sel], dev[sel]
+    bad = ~np.isfinite(yy)
+    if bad.any():
+        tt, yy = tt[: np.argmax(bad)], yy[: np.argmax(bad)]
+    if yy.size < 8 or not np.any(yy > 0):
+        return math.nan, math.nan
+    peak = float(yy.max())
+    ip = int(np.argmax(yy))
+    idx = np.arange(yy.size)
+    growing = ip >= 0.8 * (yy.size - 1) and yy[-1] > 10 * max(yy[0], settle_floor)
+    if growing:
+        env = np.maximum.accumulate(yy)
+        w = (tt >= tt[0] + 0.2) & (idx <= ip) & (env > 0)
+        return _fit_slope(tt[w], env[w]), math.nan
+    floor = max(settle_floor, _noise_floor(yy))
+    env = np.maximum.accumulate(yy[::-1])[::-1]
+    lo = max(peak * 1e-7, 1.5 * floor)
+    # The lower half (in log) of the available range, from 0.1 to 1e-3 of the peak at most: late
+    # enough for the faster roots to have died out, long enough to average the oscillation.
+    start = min(0.1, max(1e-3, math.sqrt(lo / peak))) * peak
+    w = (idx >= ip) & (env <= start) & (env >= lo) & (env > 0)
+    if w.sum() < 4:                     # a short way down to the floor: fit what there is
+        w = (idx >= ip) & (env <= 0.5 * peak) & (env >= lo) & (env > 0)
+    if w.sum() < 4:
+        w = (idx >= ip) & (env > 0)
+    rate = _fit_slope(tt[w], env[w])
+    band = max(0.02 * peak, floor)
+    above = np.nonzero(yy > band)[0]
+    if above.size == 0:
+        settle = 0.0
+    elif above[-1] >= yy.size - 1:
+        settle = math.nan
+    else:
+        settle = float(tt[above[-1] + 1] - t0)
+    return rate, settle
+
+
+# --------------------------------------------------------------------------------------------
+# The public entry
+# --------------------------------------------------------------------------------------------
+
+_AUTO = "auto"
+
+
+def _steady_state(rig: CartPendulum, taus, amp, omega):
+    """X with x_ss(t) = Im(X e^{i omega t}) for the linear loop eq. (19) tracking eq. (24)."""
+    A, B = rig.A, rig.B
+    R = amp * np.array([1.0, 0.0, 1j * omega, 0.0])
+    out = np.zeros(taus.shape[:-1] + (4,), dtype=np.complex128)
+    for i, (t1, t2) in enumerate(taus.reshape(-1, 2)):
+        Kw = rig.K1 * np.exp(-1j * omega * t1) + rig.K2 * np.exp(-1j * omega * t2)
+        X = np.linalg.solve(1j * omega * np.eye(4) - A + np.outer(B, Kw), B * (Kw @ R))
+        out.reshape(-1, 4)[i] = X
+    return out
+
+
+def _delay_steps(taus, step, what):
+    d = np.rint(taus / step)
+    bad = np.abs(taus / step - d) > 1e-6 * np.maximum(1.0, d)
+    if np.any(bad):
+        t = float(taus[bad].flat[0])
+        lo, hi = np.floor(t / step) * step, np.ceil(t / step) * step
+        raise ValueError(
+            f"tau = {t:.6g} s is not a whole number of {what} ({step * 1e3:g} ms); delays are held in "
+            f"whole-{what[:-1]} ring buffers: round it to {lo:.6g} or {hi:.6g} s"
+        )
+    return d.astype(np.int64)
+
+
+def simulate(taus, duration: float = 20.0, *, disturbances: Sequence = (), linear: bool = False,
+             controller: str | None = None, rig: CartPendulum | None = None, x0=None,
+             amplitude: float = REFERENCE_AMPLITUDE, omega: float = REFERENCE_FREQUENCY,
+             friction: bool = True, stiction: bool = True, control: bool = True,
+             x_resolution=_AUTO, theta_resolution=_AUTO, velocity_bandwidth=_AUTO, voltage_limit=_AUTO,
+             substeps: int = SUBSTEPS, sample_period: float = SAMPLE_PERIOD, record_every: int = 1,
+             bounds: dict | None = None, max_delay: float | None = None,
+             progress: bool | None = None) -> SimulationResult:
+    """Simulate the rig tracking eq. (24) under delayed feedback, for one or many delay pairs.
+
+    Arguments:
+        taus: (2,) or (..., 2) total delays (tau1 for x, x'; tau2 for theta, theta'), seconds,
+            whole samples (digital) or whole integration steps (continuous). Batched with vmap.
+        duration: seconds (a whole number of samples).
+        disturbances: :class:`Disturbance` objects or ``"KIND@TIME[:SIZE]"`` strings.
+        linear: the linear model eq. (15) (no Coulomb friction); with the default continuous
+            controller this is eq. (19).
+        controller: "digital" (Section IV; default for the nonlinear model) or "continuous"
+            (eq. (19)'s law; default with ``linear``).
+        rig: a :class:`~jaxctcr.CartPendulum`: its ``params`` (Table I) define the plant, its
+            ``K1``, ``K2`` the controller, ``A``, ``B`` the linear model.
+        x0: initial plant state (x, theta, x', theta'), at rest at the origin by default.
+        amplitude, omega: eq. (24), m and rad/s (0.10 m, 0.1 pi rad/s).
+        friction: the Coulomb terms of eqs. (7) and (12) (viscous b, c and the back-emf stay; they
+            are part of eq. (15)). Nonlinear model only. stiction: the cart's stiction of eq. (7).
+        control: False runs the plant open loop (V = 0).
+        x_resolution, theta_resolution: encoder resolutions, m and rad (23 um, 2 pi / 4096); 0 is
+            exact. velocity_bandwidth: rad/s of the filtered differentiator (500), None for the
+            exact velocities. voltage_limit: V (10), None for none. These four are the digital
+            controller's; "auto" gives the defaults above for it and the ideal values for the
+            continuous one (which accepts only those, and a voltage limit).
+        substeps: RK4 steps per sample (the integration step is sample_period / substeps).
+        sample_period: h, seconds (1 ms).
+        record_every: keep every n-th sample in the time series (summary statistics use all).
+        bounds: ``{"tracking_error_m": ..., "theta_rad": ...}`` for ``stable`` (:data:`BOUNDS`).
+        max_delay: size the delay buffers for delays up to this many seconds (default: the
+            largest delay given); equal values let differently-delayed calls share a compilation.
+        progress: show a progress bar (None: for long runs only).
+
+    Returns a :class:`SimulationResult` (its docstring defines every summary field).
+    """
+    # ---- validation (before any tracing) ----
+    rig = cart_pendulum() if rig is None else rig
+    if not isinstance(rig, CartPendulum):
+        raise TypeError(f"rig must be a CartPendulum (jaxctcr.cart_pendulum()); got {type(rig).__name__}")
+    taus = check_taus(taus, 2)
+    controller = ("continuous" if linear else "digital") if controller is None else controller
+    if controller not in ("digital", "continuous"):
+        raise ValueError(f"controller must be 'digital' or 'continuous'; got {controller!r}")
+    digital = controller == "digital"
+    h = float(sample_period)
+    if not (math.isfinite(h) and h > 0):
+        raise ValueError(f"sample_period must be a positive number of seconds; got {sample_period!r}")
+    if not isinstance(substeps, (int, np.integer)) or substeps < 1:
+        raise ValueError(f"substeps must be a positive integer (RK4 steps per sample); got {substeps!r}")
+    if not isinstance(record_every, (int, np.integer)) or record_every < 1:
+        raise ValueError(f"record_every must be a positive integer number of samples; got {record_every!r}")
+    dur = float(duration)
+    if not (math.isfinite(dur) and dur > 0):
+        raise ValueError(f"duration must be a positive number of seconds; got {duration!r}")
+    n_samples = int(round(dur / h))
+    if abs(dur / h - n_samples) > 1e-6 * max(1, n_samples) or n_samples < 1:
+        raise ValueError(f"duration {dur:g} s is not a whole number of samples (h = {h * 1e3:g} ms)")
+    dt = h / substeps
+    d = _delay_steps(taus, h, "samples") if digital else _delay_steps(taus, dt, "integration steps")
+
+    dist = []
+    for item in disturbances:
+        dd = item if isinstance(item, Disturbance) else parse_disturbance(item)
+        if dd.time >= dur:
+            raise ValueError(f"disturbance {dd.spec()} is at or after the end of the run ({dur:g} s); "
+                             "move it earlier or lengthen --duration")
+        dist.append(dd)
+    dist.sort(key=lambda z: z.time)
+
+    def pick(value, digital_default, ideal, name):
+        if isinstance(value, str):
+            if value != _AUTO:
+                raise ValueError(f"{name} must be a number, None or 'auto'; got {value!r}")
+            return digital_default if digital else ideal
+        if not digital and value != ideal and name != "voltage_limit":
+            raise ValueError(f"{name}={value!r} needs the digital controller; pass controller='digital' "
+                             f"(the continuous law of eq. (19) has exact sensors)")
+        return value
+
+    x_res = pick(x_resolution, X_RESOLUTION, 0.0, "x_resolution")
+    th_res = pick(theta_resolution, THETA_RESOLUTION, 0.0, "theta_resolution")
+    wc = pick(velocity_bandwidth, VELOCITY_BANDWIDTH, None, "velocity_bandwidth")
+    vlim = pick(voltage_limit, VOLTAGE_LIMIT, None, "voltage_limit")
+    for name, v in (("x_resolution", x_res), ("theta_resolution", th_res)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0 (0 = exact); got {v!r}")
+    if wc is not None and not (math.isfinite(float(wc)) and float(wc) > 0):
+        raise ValueError(f"velocity_bandwidth must be a positive number of rad/s or None; got {wc!r}")
+    if vlim is not None and not (math.isfinite(float(vlim)) and float(vlim) > 0):
+        raise ValueError(f"voltage_limit must be a positive number of volts or None; got {vlim!r}")
+    bnd = dict(BOUNDS)
+    if bounds is not None:
+        unknown = set(bounds) - set(BOUNDS)
+        if unknown:
+            raise ValueError(f"unknown bounds {sorted(unknown)}; the keys are {sorted(BOUNDS)}")
+        bnd.update({k: float(v) for k, v in bounds.items()})
+    x0 = np.zeros(4) if x0 is None else np.asarray(x0, dtype=np.float64)
+    if x0.shape != (4,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"x0 must be a finite (x, theta, x', theta') state of shape (4,); got {x0!r}")
+    for name, v in (("amplitude", amplitude), ("omega", omega)):
+        if not math.isfinite(float(v)):
+            raise ValueError(f"{name} must be finite; got {v!r}")
+
+    step = h if digital else dt
+    if max_delay is not None:
+        dm = _delay_steps(np.asarray([float(max_delay)]), step, "samples" if digital else "integration steps")[0]
+        if d.size and d.max() > dm:
+            raise ValueError(f"max_delay = {max_delay:g} s is below the largest delay given ({d.max() * step:g} s)")
+    else:
+        dm = int(d.max()) if d.size else 0
+    L = int(64 * math.ceil((dm + 2) / 64))
+
+    batch_shape = taus.shape[:-1]
+    flat_taus = taus.reshape(-1, 2)
+    flat_d = d.reshape(-1, 2)
+    N = flat_taus.shape[0]
+    runs = 2
+    ss_start = not dist
+    seg_blocks_target = max(1, int(round(1.0 / (h * record_every))))   # about one second per segment
+    n_blocks = -(-n_samples // record_every)
+    seg_blocks = min(n_blocks, seg_blocks_target)
+    n_seg = -(-n_blocks // seg_blocks)
+
+    cfg = _Config(linear=bool(linear), digital=digital, substeps=int(substeps), record_every=int(record_every),
+                  seg_blocks=int(seg_blocks), buffer=L, n_dist=len(dist), runs=runs,
+                  filtered=digital and wc is not None, limited=vlim is not None,
+                  friction=bool(friction) and not linear, stiction=bool(stiction))
+    p = rig.params
+    K = np.stack([rig.K1, rig.K2]) if control else np.zeros((2, 4))
+    settle_floor = 2.0 * math.hypot(x_res, p.l * th_res)
+
+    with x64():
+        f64 = lambda v: jnp.asarray(v, dtype=jnp.float64)
+        prm = _Params(
+            M=f64(p.M), m=f64(p.m), l=f64(p.l), J=f64(p.I + p.m * p.l ** 2), g=f64(p.g),
+            alpha=f64(p.alpha), beta=f64(p.beta), b=f64(p.b), b0=f64(p.b_0), c=f64(p.c), c0=f64(p.c_0),
+            A=f64(rig.A), B=f64(rig.B), K=f64(K), h=f64(h), dt=f64(dt), amp=f64(amplitude),
+            omega=f64(omega), res=f64([x_res, th_res]), wc=f64(wc if wc is not None else 1.0),
+            vlim=f64(vlim if vlim is not None else np.inf), veps=f64(STICK_VELOCITY),
+            tau_stick=f64(5 * dt),
+            dist_k=jnp.asarray([int(round(z.time / h)) for z in dist], dtype=jnp.int64).reshape(-1),
+            dist_pend=f64([1.0 if z.kind == "pendulum" else 0.0 for z in dist]).reshape(-1),
+            dist_size=f64([z.size for z in dist]).reshape(-1),
+            k_rms0=jnp.asarray(int(round(RMS_SKIP / h)), dtype=jnp.int64),
+            n_total=jnp.asarray(n_samples, dtype=jnp.int64),
+            x_bound=f64(bnd["tracking_error_m"]), th_bound=f64(bnd["theta_rad"]),
+        )
+        carry = _initial_carry(cfg, rig, flat_taus, flat_d, x0, amplitude, omega, h, dt, K, ss_start,
+                               (x_res, th_res))
+        fn = _compiled(cfg)
+        dj = jnp.asarray(flat_d, dtype=jnp.int64)
+        show = (N * n_samples * (1 if digital else 2) > 3_000_000) if progress is None else bool(progress)
+        qs, Vs, devs = [], [], []
+        with tqdm(total=n_seg * seg_blocks * record_every * h, desc="simulate", unit="s sim",
+                  disable=not show, bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]") as bar:
+            for s in range(n_seg):
+                k0 = jnp.asarray(s * seg_blocks * record_every, dtype=jnp.int64)
+                carry, (q_b, V_b, dev_b) = fn(prm, carry, k0, dj)
+                qs.append(np.asarray(q_b))
+                Vs.append(np.asarray(V_b))
+                devs.append(np.asarray(dev_b))
+                bar.update(seg_blocks * record_every * h)
+        carry = jax.tree_util.tree_map(np.asarray, carry)
+
+    state = np.concatenate(qs, axis=1)[:, :n_blocks]
+    V = np.concatenate(Vs, axis=1)[:, :n_blocks]
+    dev = np.concatenate(devs, axis=1)[:, :n_blocks]
+    t = np.arange(n_blocks) * record_every * h
+    x_d = amplitude * np.sin(omega * t)
+
+    cnt = carry.cnt
+    rms = np.where(cnt > 0, np.sqrt(carry.sse / np.maximum(cnt, 1)), np.nan)
+    stable = carry.exceed_k < 0
+    exceed_t = np.where(stable, np.nan, carry.exceed_k * h)
+    t0 = dist[-1].time if dist else 0.0
+    t0 = round(t0 / h) * h
+    rates = np.full(N, np.nan)
+    settle = np.full(N, np.nan)
+    for i in range(N):
+        fk = carry.freeze_k[i]
+        stop = None if np.all(fk < 0) else int(fk[fk >= 0].min()) // record_every
+        rates[i], settle[i] = _decay_and_settling(t, dev[i], t0, settle_floor, stop)
+
+    settings = {
+        "model": "linear" if linear else "nonlinear", "controller": controller, "duration": dur,
+        "sample_period": h, "substeps": int(substeps), "record_every": int(record_every),
+        "disturbances": [z.spec() for z in dist], "x0": x0.tolist(), "amplitude": float(amplitude),
+        "omega": float(omega), "friction": bool(friction) and not linear, "stiction": bool(stiction),
+        "control": bool(control), "x_resolution": x_res, "theta_resolution": th_res,
+        "velocity_bandwidth": wc, "voltage_limit": vlim, "bounds": bnd, "settle_floor": settle_floor,
+        "K1": rig.K1.tolist(), "K2": rig.K2.tolist(),
+    }
+    shp = lambda a: np.asarray(a).reshape(batch_shape + np.asarray(a).shape[1:])
+    return SimulationResult(
+        taus=taus, t=t, x_d=x_d, state=shp(state), V=shp(V), deviation=shp(dev), stable=shp(stable),
+        rms_tracking_error_m=shp(rms), max_abs_theta_rad=shp(carry.max_th), settling_time_s=shp(settle),
+        decay_rate=shp(rates), saturation=shp(carry.n_sat / n_samples), exceed_time_s=shp(exceed_t),
+        settings=settings,
+    )
+
+
+def _initial_carry(cfg, rig, flat_taus, flat_d, x0, amp, omega, h, dt, K, ss_start, res):
+    """Run 0 at rest at x0 with empty delay lines; run 1 the same, or on the steady state."""
+    N, R, L = flat_taus.shape[0], cfg.runs, cfg.buffer
+    q = np.broadcast_to(x0, (N, R, 4)).copy()
+    buf = np.zeros((N, R, L, 2))
+    res = np.asarray(res, dtype=np.float64)
+
+    def quant(p):
+        return np.where(res > 0, res * np.round(p / np.where(res > 0, res, 1.0)), p)
+
+    p_prev = np.broadcast_to(quant(x0[:2]), (N, R, 2)).copy()
+    v_est = np.broadcast_to(x0[2:], (N, R, 2)).copy()
+    if ss_start and R == 2:
+        X = _steady_state(rig, flat_taus, amp, omega)                  # (N, 4)
+
+        def x_ss(t):                                                   # t (T,) -> (N, T, 4)
+            return np.imag(X[:, None, :] * np.exp(1j * omega * t)[None, :, None])
+
+        def r_of(t):
+            return amp * np.stack([np.sin(omega * t), 0 * t, omega * np.cos(omega * t), 0 * t], axis=-1)
+
+        q[:, 1] = x_ss(np.zeros(1))[:, 0]
+        step = h if cfg.digital else dt
+        n_hist = L - 1
+        kk = -np.arange(1, n_hist + 1)                                 # k = -1 .. -(L-1)
+        tk = kk * step
+        e = r_of(tk)[None] - x_ss(tk)                                  # (N, T, 4)
+        u = e @ K.T                                                    # (N, T, 2)
+        buf[:, 1, kk % L, :] = u
+        p_prev[:, 1] = quant(x_ss(np.array([-h]))[:, 0, :2])
+        v_est[:, 1] = x_ss(np.zeros(1))[:, 0, 2:]
+    z = np.zeros(N)
+    return _Carry(
+        q=jnp.asarray(q), buf=jnp.asarray(buf), p_prev=jnp.asarray(p_prev), v_est=jnp.asarray(v_est),
+        frozen=jnp.zeros((N, R), dtype=bool), freeze_k=jnp.full((N, R), -1, dtype=jnp.int64), sse=jnp.asarray(z), cnt=jnp.zeros(N, dtype=jnp.int64),
+        max_th=jnp.asarray(z), max_err=jnp.asarray(z), exceed_k=jnp.full(N, -1, dtype=jnp.int64),
+        n_sat=jnp.zeros(N, dtype=jnp.int64),
+    )
