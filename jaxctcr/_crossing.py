@@ -351,7 +351,19 @@ def _affine_kernel2(arrs, G, w):
     return margin, th
 
 
+def _residual_point(arrs, x, wscale):
+    """(relative residual, sigma_min of the scaled Jacobian / scale) at a kernel-coordinate point."""
+    v, scale = _ce(arrs, x[0], x[1:])
+    scale = jnp.maximum(scale, 1e-300)
+    J, _ = _scaled_jac(arrs, x, wscale)
+    M = J @ J.T
+    tr, det = M[0, 0] + M[1, 1], M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    lmin = 0.5 * (tr - jnp.sqrt(jnp.maximum(tr * tr - 4.0 * det, 0.0)))
+    return jnp.abs(v) / scale, jnp.sqrt(jnp.maximum(lmin, 0.0)) / scale
+
+
 # jitted, vmapped entry points (arrays as arguments: one compilation per shape)
+_residual_batch = jax.jit(jax.vmap(_residual_point, in_axes=(None, 0, None)))
 _project_batch = jax.jit(jax.vmap(_project_point, in_axes=(None, 0, None)))
 _project_face_batch = jax.jit(jax.vmap(_project_on_face, in_axes=(None, 0, None, 0, 0)))
 _affine_margin_batch = jax.jit(jax.vmap(_affine_margin, in_axes=(None, None, 0)))
@@ -359,7 +371,11 @@ _affine_kernel2_batch = jax.jit(jax.vmap(_affine_kernel2, in_axes=(None, None, 0
 
 
 def _bucket(n: int) -> int:
-    return max(64, 1 << max(0, (int(n) - 1)).bit_length())
+    """Static batch sizes: powers of 4 from 256 (few shapes, so few compilations; <= 4x padding)."""
+    b = 256
+    while b < n:
+        b *= 4
+    return b
 
 
 def _padded(fn, n, consts, batched):
@@ -584,7 +600,7 @@ def _trace(arrs, x0, tdir, wscale, hmax, maxp: int):
         d = (y - x0) / D
         d = d.at[1:].set(jnp.mod(d[1:] + jnp.pi, TWO_PI) - jnp.pi)
         closed = ok & (i >= 8) & (jnp.linalg.norm(d) < 1.5 * h) & (jnp.dot(tn, t0) > 0.5)
-        buf = jax.lax.dynamic_update_slice(buf, y[None, :], (i + 1, 0))
+        buf = jax.lax.dynamic_update_slice(buf, y[None, :], (i + 1, jnp.int32(0)))
         i = jnp.where(ok, i + 1, i)
         x = jnp.where(ok, y, x)
         t = jnp.where(ok, tn, t)
@@ -715,9 +731,10 @@ def _crossing_set_affine(red: Reduced, omega_max, n_omega):
     vals = np.asarray(_affine_margin_batch(arrs, G, jnp.asarray(grid)))
     if red.mf == 1:
         # one free delay: crossings are the zeros of (|a_1| - |a_0|) / (|a_0| + |a_1|)
-        vals = -vals
+        _, _, fun = _root_tools("affine1")
         params = (arrs, G)
-        zs, touches = _zeros_1d("affine_neg", params, grid, vals)
+        vals = _padded(lambda p, w: fun(p, w), grid.size, (params,), (grid,))
+        zs, touches = _zeros_1d("affine1", params, grid, vals)
         pts = np.sort(np.concatenate([zs, touches]))
         return np.stack([pts, pts], axis=1), grid, vals, touches
     zs, touches = _zeros_1d("affine", (arrs, G), grid, vals)
@@ -737,13 +754,16 @@ def _crossing_points_general1(red: Reduced, omega_max, n_omega):
     return np.stack([pts, pts], axis=1), touches
 
 
-# The affine one-delay margin with its sign flipped (crossings where |a_0| = |a_1|)
-def _affine_margin_neg(arrs, G, w):
-    return -_affine_margin(arrs, G, w)
+def _affine_margin1(arrs, G, w):
+    """One free delay, CE = a_0 + a_1 z: (|a_1| - |a_0|) / (|a_0| + |a_1|), zero exactly at the
+    crossing frequencies (|z| = |a_0 / a_1| = 1) and changing sign there."""
+    a = G @ _coef(arrs, w)
+    A = jnp.abs(a)
+    return (A[1] - A[0]) / jnp.maximum(A[0] + A[1], 1e-300)
 
 
 def _tools_fun(kind):
-    return {"affine": _affine_margin, "affine_neg": _affine_margin_neg, "general1": _general1_margin}[kind]
+    return {"affine": _affine_margin, "affine1": _affine_margin1, "general1": _general1_margin}[kind]
 
 
 @functools.lru_cache(maxsize=None)
@@ -895,8 +915,23 @@ def _seeds_general(red: Reduced, omega_max, n_omega: int, n_theta: int, wscale):
     return X[ok], w, column_has
 
 
+_LOOP_CACHE: dict = {}
+
+
 def _loops_general(red: Reduced, omega_max, n_omega: int = 768, n_theta: int = 256,
                    hmax: float = 0.02, maxp: int = 16384):
+    """General path (memoised on the reduced coefficients): see :func:`_loops_general_uncached`."""
+    key = (red.coeffs.tobytes(), red.exps.tobytes(), red.hfix.tobytes(), red.exps.shape, float(omega_max),
+           n_omega, n_theta, hmax, maxp)
+    if key not in _LOOP_CACHE:
+        if len(_LOOP_CACHE) > 64:
+            _LOOP_CACHE.clear()
+        _LOOP_CACHE[key] = _loops_general_uncached(red, omega_max, n_omega, n_theta, hmax, maxp)
+    loops, wscale = _LOOP_CACHE[key]
+    return [_Loop(L.X.copy(), L.closed, L.winding.copy(), L.bad.copy()) for L in loops], wscale
+
+
+def _loops_general_uncached(red: Reduced, omega_max, n_omega: int, n_theta: int, hmax: float, maxp: int):
     """General path: trace every kernel curve by continuation from the seeds of the (omega, theta_1)
     sweep; a seed within reach of a traced curve is covered."""
     from scipy.spatial import cKDTree
@@ -1096,8 +1131,8 @@ def _pieces_2d(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
         X, bad = loop.X, loop.bad
         if X.shape[0] >= 2:
             X, bad = _densify(arrs, X, lo, hi, wscale, ndiv, bad)
-            loop.X, loop.bad = X, bad
-        for Y, b in _offspring_polylines(loop, lo, hi):
+        dense = _Loop(X, loop.closed, loop.winding, bad)
+        for Y, b in _offspring_polylines(dense, lo, hi):
             for s, e, pre, post in _clip(arrs, Y, b, lo, hi, wscale):
                 raw.append((Y, b, li, s, e, pre, post))
     # edge points, refined in one batch
@@ -1150,11 +1185,17 @@ def _finalize(red: Reduced, pieces, wscale):
     X = np.concatenate([p[0] for p in pieces])
     bad = np.concatenate([p[1] for p in pieces])
     sizes = [p[0].shape[0] for p in pieces]
-    # residual and singularity at every point (a projection from the point itself: it stays put on
-    # a converged point, and polishes any interpolated one)
-    Xp, res, sing = _project(arrs, X, wscale)
-    moved = np.abs(Xp - X).max(axis=1) <= 1e-9 * np.maximum(1.0, np.abs(X).max(axis=1))
-    X = np.where(moved[:, None], Xp, X)
+    # residual and singularity at every point; points above the tolerance get a Newton polish
+    res, sing = _padded(lambda a, x: _residual_batch(a, x, jnp.float64(wscale)), X.shape[0], (arrs,), (X,))
+    moved = np.ones(X.shape[0], bool)
+    redo = np.flatnonzero(~(res < RESIDUAL_TOL))
+    if redo.size:
+        Xp, rp, sp = _project(arrs, X[redo], wscale)
+        close = np.abs(Xp - X[redo]).max(axis=1) <= 1e-6 * np.maximum(1.0, np.abs(X[redo]).max(axis=1))
+        X[redo] = np.where(close[:, None], Xp, X[redo])
+        res[redo] = np.where(close, rp, res[redo])
+        sing[redo] = np.where(close, sp, sing[redo])
+        moved[redo] = close
     omega = X[:, 0]
     tau = red.full_taus(omega, X[:, 1:])
     qpa = qp_arrays(red.qp)
@@ -1224,8 +1265,22 @@ def _np_coef(red: Reduced, w):
 # Public entry points
 # --------------------------------------------------------------------------------------------
 
+_SET_CACHE: dict = {}
+
+
 def _slice_crossing_set(red: Reduced, omega_max, n_omega, method):
-    """Crossing set of the reduced problem. Returns (intervals (I, 2), exact flag, extras)."""
+    """Crossing set of the reduced problem (memoised on its coefficients). Returns (intervals, exact)."""
+    key = (red.coeffs.tobytes(), red.exps.tobytes(), red.hfix.tobytes(), red.exps.shape, float(omega_max),
+           int(n_omega), method if method == "general" else "auto")
+    if key not in _SET_CACHE:
+        if len(_SET_CACHE) > 256:
+            _SET_CACHE.clear()
+        _SET_CACHE[key] = _slice_crossing_set_uncached(red, omega_max, n_omega, method)
+    iv, exact = _SET_CACHE[key]
+    return (None if iv is None else iv.copy()), exact
+
+
+def _slice_crossing_set_uncached(red: Reduced, omega_max, n_omega, method):
     if red.mf == 1:
         if red.affine:
             pts, *_ = _crossing_set_affine(red, omega_max, n_omega)
@@ -1249,30 +1304,32 @@ def _merge_intervals(iv):
     return np.array(out, dtype=np.float64).reshape(-1, 2)
 
 
-def _fold_refine(red: Reduced, X0, wscale):
-    """Refine an omega-extremum of a traced kernel curve: CE = 0 and det dCE/dphi = 0 (a fold)."""
-    arrs = red.arrays()
+def _fold_point(arrs, x):
+    """Newton on (CE = 0, det dCE/dphi = 0): an omega-extremum (fold) of a kernel curve."""
 
-    def G(x):
-        F = _F(arrs, x)
-        J = jax.jacfwd(lambda y: _F(arrs, y))(x)
+    def G(y):
+        F = _F(arrs, y)
+        J = jax.jacfwd(lambda u: _F(arrs, u))(y)
         return jnp.concatenate([F, jnp.reshape(jnp.linalg.det(J[:, 1:]), (1,))])
 
-    @jax.jit
-    def newton(x):
-        def body(_, x):
-            dx = -jnp.linalg.solve(jax.jacfwd(G)(x), G(x))
-            return jnp.where(jnp.all(jnp.isfinite(dx)), x + dx, x)
+    def body(_, y):
+        dy = -jnp.linalg.solve(jax.jacfwd(G)(y), G(y))
+        return jnp.where(jnp.all(jnp.isfinite(dy)), y + dy, y)
 
-        return jax.lax.fori_loop(0, 12, body, x)
+    y = jax.lax.fori_loop(0, 12, body, x)
+    v, scale = _ce(arrs, y[0], y[1:])
+    return y, jnp.abs(v) / jnp.maximum(scale, 1e-300)
 
-    out = []
-    for x0 in X0:
-        x = np.asarray(newton(jnp.asarray(x0)))
-        v, scale = _ce(arrs, x[0], x[1:])
-        ok = float(jnp.abs(v) / scale) < RESIDUAL_TOL and abs(x[0] - x0[0]) < 0.05 * max(1.0, x0[0])
-        out.append(x[0] if ok else x0[0])
-    return np.array(out)
+
+_fold_batch = jax.jit(jax.vmap(_fold_point, in_axes=(None, 0)))
+
+
+def _fold_refine(red: Reduced, X0, wscale):
+    """Refine the omega-extrema of traced kernel curves to the folds (the crossing-interval ends)."""
+    X0 = np.asarray(X0, dtype=np.float64)
+    Y, res = _padded(lambda a, x: _fold_batch(a, x), X0.shape[0], (red.arrays(),), (X0,))
+    ok = (res < RESIDUAL_TOL) & (np.abs(Y[:, 0] - X0[:, 0]) < 0.05 * np.maximum(1.0, X0[:, 0]))
+    return np.where(ok, Y[:, 0], X0[:, 0])
 
 
 def _loop_intervals(red: Reduced, loops, wscale):
@@ -1337,7 +1394,7 @@ def crossing_set(system, *, n_omega: int = N_OMEGA, method: str = "auto"):
 
 @with_x64
 def crossing_curves(system, window, *, fix: Mapping[int, float] | None = None, n_omega: int = N_OMEGA,
-                    ndiv: int = 2000, method: str = "auto") -> CrossingCurves:
+                    ndiv: int = 1000, method: str = "auto") -> CrossingCurves:
     """Every crossing curve of ``system`` inside a delay window (CTCR: Proposition 1, eq. (21)).
 
     Arguments:

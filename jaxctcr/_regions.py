@@ -204,7 +204,7 @@ def _check_grid(g, name):
 
 @with_x64
 def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None, validate: int = 0,
-                  n_omega: int = N_OMEGA, ndiv: int = 2000, method: str = "auto", seed: int = 0) -> StabilityMap:
+                  n_omega: int = N_OMEGA, ndiv: int = 1000, method: str = "auto", seed: int = 0) -> StabilityMap:
     """NU, the number of unstable roots, at every point of the grid tau1 x tau2 (seconds), exactly.
 
     D-subdivision: NU at zero delay plus the signed crossings (2 RT_j each, eqs. (22)-(23)) of the

@@ -53,8 +53,10 @@ _sens_batch = jax.jit(jax.vmap(_sens_single, in_axes=(None, 0, 0)))
 
 
 def _bucketed(qp, omega, taus):
+    from ._crossing import _bucket
+
     n = omega.shape[0]
-    N = max(64, 1 << max(0, n - 1).bit_length())
+    N = _bucket(n)
     if N > n:
         omega = np.concatenate([omega, np.repeat(omega[-1:], N - n)])
         taus = np.concatenate([taus, np.repeat(taus[-1:], N - n, axis=0)])
