@@ -227,3 +227,103 @@ def describe_file(path) -> dict:
             if key in attrs:
                 info[key] = attrs[key]
         return info
+
+
+# --------------------------------------------------------------------------------------------
+# CTCR regions and curves (issue 3): /nu, /stable and /curves/ in the same map file
+# --------------------------------------------------------------------------------------------
+#
+#   /nu                 (n1, n2) int32, unstable roots by CTCR (D-subdivision), axis 0 along tau1
+#   /stable             (n1, n2) bool, NU = 0 (and no persistent root at s = 0)
+#   /curves/            attrs: crossing_frequencies (I, 2) rad/s, omega_max, method, window (m, 2) s,
+#                       free (1-based), fixed (JSON), nu0, nu_origin, zero_root
+#   /curves/curve_000/  tau (P, m) s, omega (P) rad/s, rt (P, m) int8, kernel (P) uint8,
+#                       degenerate (P) uint8, re_ds_dtau (P, m) 1/s^2 (Re ds/dtau_j, for the arrows)
+
+def write_stability(fh, smap) -> None:
+    """Write a :class:`~jaxctcr._regions.StabilityMap` into an open HDF5 file or group.
+
+    Writes /tau1 and /tau2 too when the group has none yet (a stand-alone stability file)."""
+    if "tau1" not in fh:
+        for name, g in (("tau1", smap.tau1), ("tau2", smap.tau2)):
+            ds = fh.create_dataset(name, data=g)
+            ds.attrs["units"] = "s"
+            ds.make_scale(name)
+    t1, t2 = fh["tau1"], fh["tau2"]
+    if t1.shape != (smap.tau1.size,) or t2.shape != (smap.tau2.size,) or not (
+            np.allclose(t1[()], smap.tau1, rtol=0, atol=1e-15) and np.allclose(t2[()], smap.tau2, rtol=0, atol=1e-15)):
+        raise ResultFileError("write_stability: the stability map's grids differ from the file's tau1/tau2")
+    for name, arr in (("nu", smap.nu.astype(np.int32)), ("stable", np.asarray(smap.stable, dtype=bool))):
+        ds = fh.create_dataset(name, data=arr, compression="gzip", compression_opts=4)
+        try:
+            ds.dims[0].attach_scale(t1)
+            ds.dims[1].attach_scale(t2)
+        except (TypeError, ValueError, RuntimeError):      # grids that are not dimension scales
+            pass
+    cur = smap.curves
+    grp = fh.create_group("curves")
+    grp.attrs["crossing_frequencies"] = np.asarray(cur.crossing_frequencies, dtype=np.float64).reshape(-1, 2)
+    grp.attrs["omega_max"] = float(cur.omega_max)
+    grp.attrs["method"] = cur.method
+    grp.attrs["window"] = np.asarray(cur.window, dtype=np.float64)
+    grp.attrs["free"] = np.asarray([j + 1 for j in cur.free], dtype=np.int64)
+    grp.attrs["fixed"] = json.dumps({str(k): float(v) for k, v in cur.fix.items()})
+    grp.attrs["nu0"] = int(smap.nu0)
+    grp.attrs["nu_origin"] = int(smap.nu_origin)
+    grp.attrs["zero_root"] = bool(smap.zero_root)
+    grp.attrs["units"] = json.dumps({"tau": "s", "omega": "rad/s", "re_ds_dtau": "1/s^2"})
+    for i, c in enumerate(cur.curves):
+        g = grp.create_group(f"curve_{i:03d}")
+        g.create_dataset("tau", data=np.asarray(c.tau, dtype=np.float64))
+        g.create_dataset("omega", data=np.asarray(c.omega, dtype=np.float64))
+        g.create_dataset("rt", data=np.asarray(c.rt, dtype=np.int8))
+        g.create_dataset("kernel", data=np.asarray(c.kernel, dtype=np.uint8))
+        g.create_dataset("degenerate", data=np.asarray(c.degenerate, dtype=np.uint8))
+        g.create_dataset("re_ds_dtau", data=np.asarray(c.sensitivity.real, dtype=np.float64))
+
+
+def read_stability(source):
+    """Read /nu, /stable and /curves/ (a path or an open HDF5 file/group) back into a StabilityMap."""
+    import h5py
+
+    from ._crossing import CrossingCurves, Curve
+    from ._regions import StabilityMap
+
+    if isinstance(source, (h5py.File, h5py.Group)):
+        return _read_stability_group(source, None, CrossingCurves, Curve, StabilityMap)
+    system = read_system(source)
+    with _open(source) as fh:
+        return _read_stability_group(fh, system, CrossingCurves, Curve, StabilityMap, name=os.fspath(source))
+
+
+def _read_stability_group(fh, system, CrossingCurves, Curve, StabilityMap, name="file"):
+    missing = [k for k in ("tau1", "tau2", "nu", "curves") if k not in fh]
+    if missing:
+        raise ResultFileError(f"{name}: missing {missing}; not a jaxctcr file with CTCR regions "
+                              "(written by `jaxctcr map` or write_stability)")
+    if system is None and "system" in fh.attrs:
+        system = system_from_json(json.loads(fh.attrs["system"]), source=f"{name}:system")
+    g = fh["curves"]
+    curves = []
+    for key in sorted(k for k in g.keys() if k.startswith("curve_")):
+        c = g[key]
+        tau = c["tau"][()]
+        curves.append(Curve(omega=c["omega"][()], tau=tau, rt=c["rt"][()].astype(np.int8),
+                            kernel=c["kernel"][()].astype(bool), degenerate=c["degenerate"][()].astype(bool),
+                            residual=np.full(tau.shape[0], np.nan),
+                            sensitivity=(c["re_ds_dtau"][()] if "re_ds_dtau" in c else np.zeros(tau.shape)) + 0j))
+    fix = {int(k): float(v) for k, v in json.loads(g.attrs.get("fixed", "{}")).items()}
+    free = tuple(int(v) - 1 for v in g.attrs.get("free", (1, 2)))
+    cc = CrossingCurves(system=system, window=np.asarray(g.attrs["window"]), fix=fix, free=free,
+                        omega_max=float(g.attrs["omega_max"]),
+                        crossing_frequencies=np.asarray(g.attrs["crossing_frequencies"]).reshape(-1, 2),
+                        slice_frequencies=np.asarray(g.attrs["crossing_frequencies"]).reshape(-1, 2),
+                        crossing_set_exact=True, curves=curves, kernel_loops=[], method=str(g.attrs["method"]),
+                        zero_root=bool(g.attrs.get("zero_root", False)))
+    nu = fh["nu"][()]
+    tau1, tau2 = fh["tau1"][()], fh["tau2"][()]
+    if nu.shape != (tau1.size, tau2.size):
+        raise ResultFileError(f"{name}: nu has shape {nu.shape}, expected ({tau1.size}, {tau2.size}); the file is corrupt")
+    return StabilityMap(system=system, tau1=tau1, tau2=tau2, axes=tuple(j + 1 for j in free), fix=fix, nu=nu,
+                        nu0=int(g.attrs.get("nu0", -1)), nu_origin=int(g.attrs.get("nu_origin", -1)), curves=cc,
+                        zero_root=bool(g.attrs.get("zero_root", False)))

@@ -105,7 +105,17 @@ def _add_map(sub):
 def _map_extras(system, dmap, args):
     """Hook for more datasets in the map file (CTCR regions add theirs here). Returns
     (writer(fh) or None, plot-overlay(ax) or None, summary dict)."""
-    return None, None, {}
+    from ._io import write_stability
+    from ._plot_ctcr import plot_crossing_curves
+    from ._regions import stability_map
+
+    smap = stability_map(system, dmap.tau1, dmap.tau2, fix=dmap.fixed)
+    near = np.abs(dmap.rightmost.real) < 1e-7          # on a curve to rounding: either count is right
+    summary = {"ctcr": {"stable_fraction": float(np.mean(smap.stable)), "curves": len(smap.curves.curves),
+                        "crossing_frequencies": smap.curves.to_json()["crossing_frequencies"],
+                        "nu_mismatch_spectral": int(np.sum((smap.nu != dmap.nu_spectral) & ~near & dmap.verified))}}
+    overlay = lambda ax: plot_crossing_curves(smap.curves, ax=ax, arrows=False, legend=False)  # noqa: E731
+    return (lambda fh: write_stability(fh, smap)), overlay, summary
 
 
 def _run_map(args):
@@ -160,6 +170,57 @@ def _run_map(args):
 
 
 # --- curves (CTCR) ------------------------------------------------------------------------------
+
+def _parse_window(items):
+    """--window LO:HI [LO:HI ...] (seconds) -> [(lo, hi), ...]."""
+    out = []
+    for item in items:
+        parts = str(item).split(":")
+        if len(parts) != 2:
+            raise CLIError(f"--window expects LO:HI in seconds for each free delay, e.g. 0:0.18; got {item!r}")
+        try:
+            out.append((float(parts[0]), float(parts[1])))
+        except ValueError:
+            raise CLIError(f"--window expects numbers LO:HI (seconds); got {item!r}") from None
+    return out
+
+
+def _add_curves(sub):
+    p = sub.add_parser(
+        "curves", help="every CTCR crossing curve in a delay window, with root tendencies",
+        description="The crossing set (omega intervals, rad/s) of the system and every crossing curve "
+        "(kernel and offspring, eq. (21)) inside the window, with RT_j = sgn Re(ds/dtau_j) per point. "
+        "Delays in seconds.")
+    p.add_argument("system", help="'cart-pendulum' or a JSON system file")
+    p.add_argument("--window", nargs="+", required=True, metavar="LO:HI",
+                   help="one LO:HI per free delay (seconds), e.g. --window 0:0.18 0:0.17")
+    p.add_argument("--fix", action="append", metavar="J=VALUE",
+                   help="fix delay J (1-based) at VALUE seconds (2-D slices of systems with 3+ delays)")
+    p.add_argument("--method", choices=("auto", "closed-form", "general"), default="auto",
+                   help="kernel solver (default auto: closed form where CE is affine in each exponential)")
+    p.add_argument("--json", action="store_true", help="print the crossing set and the curves as JSON")
+    p.set_defaults(func=_run_curves)
+
+
+def _run_curves(args):
+    from ._crossing import crossing_curves
+
+    system = _load_system(args.system)
+    res = crossing_curves(system, _parse_window(args.window), fix=_parse_fix(args.fix), method=args.method)
+    if args.json:
+        _print_json(res.to_json())
+        return 0
+    bands = ", ".join(f"[{a:.6g}, {b:.6g}]" for a, b in res.crossing_frequencies) or "empty"
+    print(f"crossing set (rad/s): {bands}   (omega_max bound {res.omega_max:.6g}; {res.method})")
+    om, tau, rt, ker, deg = res.points()
+    print(f"{len(res.curves)} curves, {om.size} points in the window ({int(ker.sum())} kernel, "
+          f"{int(deg.sum())} degenerate)")
+    for i, c in enumerate(res.curves):
+        j = [k + 1 for k in res.free]
+        ends = " -> ".join("(" + ", ".join(f"{1e3 * c.tau[p, k - 1]:.3f}" for k in j) + ") ms" for p in (0, -1))
+        print(f"  curve {i}: {len(c)} points, omega {c.omega.min():.4f}..{c.omega.max():.4f} rad/s, {ends}")
+    return 0
+
 
 # --- simulate (time domain) ---------------------------------------------------------------------
 
