@@ -226,6 +226,67 @@ def _run_curves(args):
 
 # --- schedule -----------------------------------------------------------------------------------
 
+def _parse_schedule_window(items, m):
+    """--window LO:HI per delay (seconds) -> [(lo, hi), ...]; LO may equal HI (a fixed delay)."""
+    if len(items) != m:
+        raise CLIError(f"--window needs one LO:HI per delay ({m} for this system); got {len(items)}: {items}")
+    out = []
+    for item in items:
+        parts = str(item).split(":")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            out.append((float(parts[0]), float(parts[1])))
+        except ValueError:
+            raise CLIError(f"--window expects LO:HI in seconds for each delay, e.g. 0.007:0.18; got {item!r}") from None
+    return out
+
+
+def _add_schedule(sub):
+    p = sub.add_parser(
+        "schedule", help="delay scheduling: the delays >= the inherent ones that settle fastest",
+        description="Choose tau_j >= inherent_j inside the window minimising Re(s_dom) (gamma = -1/Re(s_dom), "
+        "eq. (25)); with --uncertainty, minimise the worst Re(s_dom) over the +/- box, which must lie in one "
+        "stable pocket. Global map, then trust-region LP refinement with implicit root gradients; the "
+        "margin is the L-inf distance to the nearest crossing curve. Delays in seconds.")
+    p.add_argument("system", help="'cart-pendulum' or a JSON system file")
+    p.add_argument("--inherent", nargs="+", type=float, required=True, metavar="T",
+                   help="the unavoidable delays, seconds (the rig: 0.007 0.007)")
+    p.add_argument("--window", nargs="+", required=True, metavar="LO:HI",
+                   help="one LO:HI per delay, seconds, containing the inherent value (e.g. 0:0.18 0:0.17)")
+    p.add_argument("--uncertainty", nargs="+", type=float, metavar="D",
+                   help="+/- bound on each real delay, seconds: selects the robust objective")
+    p.add_argument("--step", type=float, default=None, metavar="S",
+                   help="snap to the grid k*S seconds (the rig samples at 0.001) and re-verify")
+    p.add_argument("--model", choices=("continuous", "sampled"), default="continuous",
+                   help="re-verify/choose on the sampled-data model of the digital loop (sampled)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=_run_schedule)
+
+
+def _run_schedule(args):
+    from ._schedule import SampledModelUnavailable, schedule
+
+    system = _load_system(args.system)
+    m = system.n_delays
+    if len(args.inherent) != m:
+        raise CLIError(f"--inherent needs {m} delays (seconds) for this system; got {len(args.inherent)}")
+    unc = args.uncertainty
+    if unc is not None and len(unc) not in (1, m):
+        raise CLIError(f"--uncertainty needs {m} bounds (seconds), one per delay; got {len(unc)}")
+    window = _parse_schedule_window(args.window, m)
+    try:
+        res = schedule(system, args.inherent, window, objective="robust" if unc is not None else "decay",
+                       uncertainty=unc, step=args.step, model=args.model)
+    except SampledModelUnavailable as exc:
+        raise CLIError(str(exc)) from None
+    if args.json:
+        _print_json(res.to_json())
+    else:
+        print(res.describe())
+    return 0
+
+
 # --- push / rig-status (hardware) ---------------------------------------------------------------
 
 _RIG_HELP = "rig address: tcp://HOST:PORT, serial:DEVICE?baud=N or a pyserial URL (socket://, loop://)"

@@ -1,0 +1,1186 @@
+"""Delay scheduling: choose delays tau_j >= the inherent ones for the fastest disturbance rejection,
+optionally robust to uncertain delays (Section IV-B of the paper, eq. (25)).
+
+The rig's loop has an unavoidable delay (7 ms in both channels: T1, Re(s_dom) = -2.758 1/s); adding
+artificial delay can move it to a faster-settling point (T2 = (54, 48) ms, Re(s_dom) = -2.978 1/s).
+:func:`schedule` turns that into a search over the admissible set
+
+    A = {tau : inherent_j <= tau_j <= hi_j}          (delays can only be added; seconds)
+
+for one of two objectives:
+
+* ``"decay"``:  minimise Re s_dom(tau), i.e. the dominant time constant gamma = -1/Re(s_dom)
+  (eq. (25)), s_dom the rightmost root of CE(s; tau) = 0 (eq. (20));
+* ``"robust"``: minimise the worst case W(tau) = max_{|u_j| <= delta_j} Re s_dom(tau + u) over the
+  uncertainty box around the chosen point (it models the real delays, so it may reach below the
+  inherent values; it is clipped at 0 s), which must lie entirely in one stable pocket (W < 0).
+
+Stages:
+
+1. **global**: certified rightmost roots (:func:`jaxctcr.dominant_map`) on a grid anchored on the
+   inherent point; the stable admissible grid points split into pockets (connected components) and
+   every pocket contributes its best local minima as starts;
+2. **local**: a trust-region sequence of linear programs on the max of the linearised real parts of
+   the k rightmost roots (for ``"robust"``, of the roots at the worst points of the box). The
+   gradient of each root is the implicit derivative of CE(s; tau) = 0,
+   ds/dtau_j = -(dCE/dtau_j) / (dCE/ds)  (eq. (22) with its sign), dCE/dtau_j by JAX autodiff
+   (:func:`jaxctcr._charfun.root_sensitivity`). Where two roots share the rightmost real part
+   Re s_dom is not differentiable; the LP over the bundle of their linearisations is the steepest
+   descent of the max, and its value at the end (``stationarity``) certifies Clarke stationarity.
+   A multiple root (infinite sensitivity) falls back to gradient sampling at nearby points.
+   The result says which roots are active (``nonsmooth``, ``active_roots``);
+3. **verification**: the chosen point is recomputed with its argument-principle certificate; its
+   L-infinity distance to the nearest crossing curve (``margin``, seconds) is measured; the box is
+   checked on a dense grid by the argument principle (NU = 0 at every point); ``step`` snaps to the
+   sample grid (k * step) and re-verifies; ``model="sampled"`` re-makes the choice on the
+   sampled-data model of the digital loop (:mod:`jaxctcr._sampled`) among points that the
+   continuous model also certifies.
+
+All delays in seconds, roots in 1/s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import warnings
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.ndimage
+import scipy.optimize
+
+from ._charfun import qp_arrays, root_sensitivity, with_x64
+from ._roots import count_right_roots, rightmost_roots
+from ._system import check_taus, to_quasi_polynomial
+
+OBJECTIVES = ("decay", "robust")
+MODELS = ("continuous", "sampled")
+#: k: rightmost roots tracked per point (the pieces of the max whose linearisations the LP sees).
+ROOTS_PER_POINT = 4
+#: Grid points per axis of the box check (NU and Re s_dom on an n^m grid over the box).
+BOX_CHECK_POINTS = 11
+#: Static batch sizes (one compilation each) for the spectral engine.
+_BUCKETS = (8, 16, 32, 64, 128, 256, 512, 1024)
+
+
+class ScheduleError(ValueError):
+    """No admissible point meets the request (no stable pocket, no stable box, ...)."""
+
+
+class SnapError(ScheduleError):
+    """Snapping to the sample grid cannot keep the point stable. ``.result`` holds the unsnapped
+    (continuous) :class:`ScheduleResult`."""
+
+    def __init__(self, message, result=None):
+        super().__init__(message)
+        self.result = result
+
+
+class SampledModelUnavailable(NotImplementedError):
+    """``model="sampled"`` needs the sampled-data model (:mod:`jaxctcr._sampled`) and the rig."""
+
+
+# --------------------------------------------------------------------------------------------
+# The engine: certified roots and their delay sensitivities at batches of points
+# --------------------------------------------------------------------------------------------
+
+def _bucket(n: int) -> int:
+    for b in _BUCKETS:
+        if n <= b:
+            return b
+    return -(-n // _BUCKETS[-1]) * _BUCKETS[-1]
+
+
+@jax.jit
+def _sensitivity_batch(qp, roots, taus):
+    """ds_i/dtau_j at roots (P, K) of CE(.; taus[p]) (P, m) -> (P, K, m) complex."""
+    per_point = jax.vmap(root_sensitivity, in_axes=(None, 0, None))
+    return jax.vmap(per_point, in_axes=(None, 0, 0))(qp, roots, taus)
+
+
+def _pad(arr, size):
+    if arr.shape[0] == size:
+        return arr
+    return np.concatenate([arr, np.repeat(arr[-1:], size - arr.shape[0], axis=0)], axis=0)
+
+
+class _Engine:
+    """Certified k rightmost roots (:func:`rightmost_roots`) and their sensitivities ds/dtau at
+    batches of delay points, padded to a few static batch sizes so that nothing recompiles."""
+
+    def __init__(self, system, count: int = ROOTS_PER_POINT):
+        self.system = system
+        self.qp = qp_arrays(system)
+        self.m = to_quasi_polynomial(system).n_delays
+        self.count = count
+        self.points = 0
+        self.uncertified = 0
+
+    def roots(self, pts):
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, self.m)
+        P = pts.shape[0]
+        if P == 0:
+            return np.zeros((0, self.count), complex), np.zeros(0, bool)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            res = rightmost_roots(self.system, _pad(pts, _bucket(P)), count=self.count, progress=False)
+        self.points += P
+        ver = np.asarray(res.verified[:P])
+        self.uncertified += int((~ver).sum())
+        return np.asarray(res.roots[:P]), ver
+
+    def sensitivities(self, pts, roots):
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, self.m)
+        roots = np.asarray(roots, dtype=np.complex128).reshape(pts.shape[0], -1)
+        P = pts.shape[0]
+        if P == 0:
+            return np.zeros((0, roots.shape[1], self.m), complex)
+        good = np.isfinite(roots)
+        safe = np.where(good, roots, 0.0)
+        B = _bucket(P)
+        S = np.array(_sensitivity_batch(self.qp, jnp.asarray(_pad(safe, B)), jnp.asarray(_pad(pts, B))))[:P]
+        S[~good] = np.nan
+        return S
+
+    def rightmost_re(self, pts):
+        r, _ = self.roots(pts)
+        return r[:, 0].real
+
+
+# --------------------------------------------------------------------------------------------
+# The gradient of Re s_dom (public)
+# --------------------------------------------------------------------------------------------
+
+class DecayGradient(NamedTuple):
+    """The rightmost root and its delay gradient at one point.
+
+    rightmost: s_dom (1/s, Im >= 0). gradient: (m,) d Re(s_dom) / d tau_j, 1/s^2 (the real part
+    of eq. (22) with its sign). roots: the k rightmost roots; sensitivities: (k, m) complex
+    ds_i/dtau_j. nonsmooth: another root shares Re(s_dom) (within ``tie``), so Re s_dom has no
+    gradient there and ``gradient`` is that of the first listed root only. multiple: s_dom is a
+    multiple root (the sensitivity is infinite; ``gradient`` is NaN).
+    """
+
+    rightmost: complex
+    gradient: np.ndarray
+    roots: np.ndarray
+    sensitivities: np.ndarray
+    nonsmooth: bool
+    multiple: bool
+
+
+@with_x64
+def decay_gradient(system, tau, count: int = ROOTS_PER_POINT, tie: float = 1e-8) -> DecayGradient:
+    """Gradient of Re(s_dom) with respect to the delays at one point tau (seconds).
+
+    By implicit differentiation of CE(s; tau) = 0 at s = s_dom: ds/dtau_j = -(dCE/dtau_j)/(dCE/ds),
+    dCE/dtau_j from JAX autodiff of the characteristic function (eq. (20)), dCE/ds in closed form.
+    ``tie`` (relative) decides when two roots share the rightmost real part.
+    """
+    qp = to_quasi_polynomial(system)
+    t = check_taus(tau, qp.n_delays, "tau")
+    if t.ndim != 1:
+        raise ValueError(f"tau must be one delay point of shape ({qp.n_delays},); got shape {t.shape}")
+    eng = _Engine(system, count)
+    roots, _ = eng.roots(t[None])
+    S = eng.sensitivities(t[None], roots)[0]
+    r = roots[0]
+    s_dom = complex(r[0])
+    second = r[1].real if r.size > 1 and np.isfinite(r[1]) else -np.inf
+    nonsmooth = bool(second >= s_dom.real - tie * max(1.0, abs(s_dom.real)))
+    grad = S[0].real
+    multiple = not bool(np.all(np.isfinite(grad)))
+    return DecayGradient(s_dom, grad, r, S, nonsmooth, multiple)
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------
+
+def _check_inputs(system, inherent, window, objective, uncertainty, step, model):
+    m = to_quasi_polynomial(system).n_delays
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}; got {objective!r}")
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}; got {model!r}")
+    inh = check_taus(inherent, m, "inherent")
+    if inh.shape != (m,):
+        raise ValueError(f"inherent must hold one delay per tau_j, shape ({m},) in seconds; got shape {inh.shape}")
+    try:
+        win = np.asarray(window, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"window must be {m} (lo, hi) pairs in seconds, one per delay; got {window!r:.80}") from None
+    if win.shape != (m, 2):
+        raise ValueError(f"window must be {m} (lo, hi) pairs in seconds, one per delay (shape ({m}, 2)); "
+                         f"got shape {win.shape}")
+    for j in range(m):
+        lo, hi = win[j]
+        name = f"window for tau{j + 1}"
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ValueError(f"{name} = ({lo}, {hi}) must be finite numbers of seconds (no NaN or inf)")
+        if lo < 0 or hi < 0:
+            raise ValueError(f"{name} = ({lo:g}, {hi:g}) s has a negative delay; delays are >= 0 s")
+        if hi < lo:
+            raise ValueError(f"{name} = ({lo:g}, {hi:g}) s is empty; give LO <= HI (seconds)")
+        if not lo <= inh[j] <= hi:
+            raise ValueError(
+                f"inherent tau{j + 1} = {inh[j]:g} s lies outside its window [{lo:g}, {hi:g}] s: the schedule "
+                f"can only add delay to the inherent one, so the window must contain it (widen the window)")
+    delta = None
+    if uncertainty is not None:
+        try:
+            delta = np.broadcast_to(np.asarray(uncertainty, dtype=np.float64), (m,)).copy()
+        except (TypeError, ValueError):
+            raise ValueError(f"uncertainty must be {m} +/- half-widths in seconds (one per delay); "
+                             f"got {uncertainty!r:.80}") from None
+        if not np.all(np.isfinite(delta)):
+            raise ValueError("uncertainty contains NaN or inf; give finite +/- half-widths in seconds")
+        if np.any(delta < 0):
+            raise ValueError(f"uncertainty must be >= 0 (a +/- half-width per delay, seconds); got {delta.tolist()}")
+    if objective == "robust" and delta is None:
+        raise ValueError("objective='robust' needs uncertainty=(d1, ..., dm): the +/- bound on each delay, seconds")
+    if objective == "decay" and delta is not None:
+        raise ValueError("an uncertainty box is optimised by objective='robust'; pass objective='robust' "
+                         "(or drop uncertainty for the nominal decay objective)")
+    if step is not None:
+        try:
+            step = float(step)
+        except (TypeError, ValueError):
+            raise ValueError(f"step must be a positive number of seconds (the sample grid, e.g. 0.001); got {step!r}") from None
+        if not (math.isfinite(step) and step > 0):
+            raise ValueError(f"step must be a positive number of seconds (the sample grid, e.g. 0.001); got {step!r}")
+        for j in range(m):
+            if _grid_values(inh[j], win[j, 1], step).size == 0:
+                raise ValueError(
+                    f"no multiple of step = {step:g} s lies in [{inh[j]:g}, {win[j, 1]:g}] s for tau{j + 1}: "
+                    f"use a finer step or a wider window")
+    return m, inh, win, delta, step
+
+
+def _grid_values(lo, hi, step):
+    """The multiples k * step in [lo, hi] (rounded to 1e-12 s so that 7 * 1 ms is 7 ms)."""
+    k0 = math.ceil(lo / step - 1e-9)
+    k1 = math.floor(hi / step + 1e-9)
+    vals = np.round(np.arange(k0, k1 + 1) * step, 12)
+    return vals[(vals >= lo - 1e-12) & (vals <= hi + 1e-12)]
+
+
+# --------------------------------------------------------------------------------------------
+# Local refinement: trust-region LP on the max of linearised root real parts (bundle step)
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class _Model:
+    """The objective at one point and the pieces of its max: value_i + grad_i . d."""
+
+    tau: np.ndarray
+    value: float
+    values: np.ndarray        # (n,)
+    grads: np.ndarray         # (n, m)
+    roots: np.ndarray         # (n,) the root behind each piece
+    offsets: np.ndarray       # (n, m) the box point behind each piece (0 for "decay")
+    verified: bool
+    worst: np.ndarray         # the point of the box where the max is attained (= tau for "decay")
+    sampling: bool = False    # the pieces come from gradient sampling (a multiple root)
+
+
+def _lp_step(values, grads, tau, lower, upper, radius):
+    """min_{d, t} t  s.t.  values_i + grads_i . d <= t,  lower <= tau + d <= upper,  |d|_inf <= radius."""
+    n, m = grads.shape
+    c = np.zeros(m + 1)
+    c[-1] = 1.0
+    A = np.hstack([grads, -np.ones((n, 1))])
+    bounds = [(max(lower[j] - tau[j], -radius), min(upper[j] - tau[j], radius)) for j in range(m)]
+    bounds = [(min(a, 0.0), max(b, 0.0)) for a, b in bounds] + [(None, None)]
+    res = scipy.optimize.linprog(c, A_ub=A, b_ub=-values, bounds=bounds, method="highs")
+    if res.status != 0:
+        return np.zeros(m), float(np.max(values)), np.zeros(n)
+    return res.x[:m], float(res.x[m]), -np.asarray(res.ineqlin.marginals)
+
+
+def _active_set(model: _Model, lower, upper, eps):
+    """Pieces within eps of the max, the steepest L-inf descent rate of their max at tau (1/s per s,
+    >= 0; 0 at a Clarke-stationary point of the box-constrained problem), and the LP multipliers."""
+    near = model.values >= model.value - eps
+    g = model.grads[near]
+    m = g.shape[1]
+    lo = np.where(model.tau <= lower + 1e-12, 0.0, -1.0)
+    hi = np.where(model.tau >= upper - 1e-12, 0.0, 1.0)
+    c = np.zeros(m + 1)
+    c[-1] = 1.0
+    A = np.hstack([g, -np.ones((g.shape[0], 1))])
+    res = scipy.optimize.linprog(c, A_ub=A, b_ub=np.zeros(g.shape[0]),
+                                 bounds=[(lo[j], hi[j]) for j in range(m)] + [(None, None)], method="highs")
+    if res.status != 0:
+        return near, np.nan, np.zeros(int(near.sum()))
+    return near, max(0.0, -float(res.x[m])), -np.asarray(res.ineqlin.marginals)
+
+
+def _distinct_pieces(model: _Model, near, duals):
+    """Active pieces with distinct gradients (one per root the max really switches between)."""
+    idx = np.nonzero(near)[0]
+    if idx.size == 0:
+        return idx
+    g = model.grads[idx]
+    scale = max(1.0, float(np.max(np.abs(g))))
+    order = np.argsort(-duals) if duals.size == idx.size else np.arange(idx.size)
+    chosen = []
+    for k in order:
+        if all(np.max(np.abs(g[k] - g[c])) > 1e-3 * scale for c in chosen):
+            chosen.append(k)
+    return idx[np.array(chosen, dtype=int)]
+
+
+def _trust_region(model_at, tau0, lower, upper, radius0, tol_tau, max_iter):
+    """Minimise the max-of-smooth objective from tau0 by trust-region LPs (a bundle method).
+
+    Each step solves the LP on the current model's pieces in the box |d|_inf <= radius; the step
+    is accepted when the true (certified) objective falls by at least 10% of the LP's prediction.
+    Stops when the radius falls below tol_tau (seconds) or the model predicts no decrease.
+    """
+    tau = np.clip(np.asarray(tau0, dtype=np.float64), lower, upper)
+    model = model_at(tau)
+    radius = float(radius0)
+    history = [(tau.copy(), model.value)]
+    evaluations = 1
+    for _ in range(max_iter):
+        if radius < tol_tau:
+            break
+        d, t, _ = _lp_step(model.values, model.grads, tau, lower, upper, radius)
+        predicted = model.value - t
+        if not predicted > 1e-13 * max(1.0, abs(model.value)) or not np.any(d):
+            radius *= 0.25
+            continue
+        trial = model_at(np.clip(tau + d, lower, upper))
+        evaluations += 1
+        rho = (model.value - trial.value) / predicted
+        if rho >= 0.1:
+            tau, model = trial.tau, trial
+            history.append((tau.copy(), model.value))
+            if rho >= 0.75 and np.max(np.abs(d)) >= 0.99 * radius:
+                radius *= 2.0
+        else:
+            radius = 0.25 * min(radius, float(np.max(np.abs(d))))
+    return model, radius, history, evaluations
+
+
+# --------------------------------------------------------------------------------------------
+# The two objectives as models
+# --------------------------------------------------------------------------------------------
+
+def _sampling_pieces(eng: _Engine, tau, radius, lower, upper, rng):
+    """Gradient sampling (Burke, Lewis & Overton) where s_dom is a multiple root: linearisations
+    of Re s_dom at random points within radius, moved to tau (cutting planes of the max)."""
+    m = tau.size
+    pts = np.clip(tau + radius * rng.uniform(-1, 1, size=(2 * m + 2, m)), lower, upper)
+    roots, _ = eng.roots(pts)
+    S = eng.sensitivities(pts, roots[:, :1])[:, 0].real
+    vals = roots[:, 0].real + np.sum(S * (tau - pts), axis=1)
+    ok = np.all(np.isfinite(S), axis=1) & np.isfinite(vals)
+    return vals[ok], S[ok], roots[ok, 0]
+
+
+def _decay_model_fn(eng: _Engine, lower, upper, seed=0):
+    rng = np.random.default_rng(seed)
+
+    def model_at(tau):
+        tau = np.asarray(tau, dtype=np.float64)
+        roots, ver = eng.roots(tau[None])
+        r = roots[0]
+        S = eng.sensitivities(tau[None], roots)[0].real
+        ok = np.isfinite(r) & np.all(np.isfinite(S), axis=1)
+        vals, grads, rts = r.real[ok], S[ok], r[ok]
+        sampling = not ok[0]
+        if sampling:
+            sv, sg, sr = _sampling_pieces(eng, tau, 1e-6 * max(1.0, float(np.max(upper - lower)) * 1e3),
+                                          lower, upper, rng)
+            vals, grads, rts = np.concatenate([vals, sv]), np.concatenate([grads, sg]), np.concatenate([rts, sr])
+        return _Model(tau=tau, value=float(r[0].real), values=vals, grads=grads, roots=rts,
+                      offsets=np.zeros_like(grads), verified=bool(ver[0]), worst=tau, sampling=sampling)
+
+    return model_at
+
+
+def _box_grid(delta, n):
+    axes = [np.linspace(-d, d, n) if d > 0 else np.zeros(1) for d in delta]
+    return np.array(list(itertools.product(*axes)), dtype=np.float64).reshape(-1, len(delta))
+
+
+def _worst_case(eng: _Engine, tau, delta, n_inner=5, rounds=3):
+    """W(tau) = max_{|u| <= delta} Re s_dom(tau + u) (the box clipped at 0 s): an n^m grid over the
+    box, then `rounds` of a 3^m stencil of halving spacing around the worst sample.
+
+    Returns (W, worst point, offsets (P, m), points (P, m), roots (P, k), verified (P,))."""
+    m = tau.size
+    U = _box_grid(delta, n_inner)
+    pts = np.maximum(tau + U, 0.0)
+    roots, ver = eng.roots(pts)
+    Us, Ps, Rs, Vs = [U], [pts], [roots], [ver]
+    f = roots[:, 0].real
+    best = int(np.nanargmax(f))
+    u_best, f_best = U[best], f[best]
+    spacing = np.where(delta > 0, 2 * delta / max(n_inner - 1, 1), 0.0)
+    stencil = np.array(list(itertools.product((-1.0, 0.0, 1.0), repeat=m)))
+    stencil = stencil[np.any(stencil != 0, axis=1)]
+    for _ in range(rounds):
+        spacing = spacing / 2
+        if not np.any(spacing > 0):
+            break
+        u = np.clip(u_best + stencil * spacing, -delta, delta)
+        p = np.maximum(tau + u, 0.0)
+        r, v = eng.roots(p)
+        Us.append(u), Ps.append(p), Rs.append(r), Vs.append(v)
+        fr = r[:, 0].real
+        k = int(np.nanargmax(fr))
+        if fr[k] > f_best:
+            u_best, f_best = u[k], fr[k]
+    U, P, R, V = (np.concatenate(a) for a in (Us, Ps, Rs, Vs))
+    return float(f_best), np.maximum(tau + u_best, 0.0), U, P, R, V
+
+
+def _robust_model_fn(eng: _Engine, delta, n_inner=3, rounds=1, top=16):
+    def model_at(tau):
+        tau = np.asarray(tau, dtype=np.float64)
+        W, worst, U, P, R, V = _worst_case(eng, tau, delta, n_inner, rounds)
+        f = R[:, 0].real
+        sel = np.argsort(-np.where(np.isfinite(f), f, -np.inf))[:top]
+        S = eng.sensitivities(P[sel], R[sel]).real                      # (top, k, m)
+        clipped = (tau + U[sel]) < 0                                     # moving tau does not move a clipped delay
+        S = np.where(clipped[:, None, :], 0.0, S)
+        vals = R[sel].real.reshape(-1)
+        grads = S.reshape(-1, tau.size)
+        rts = R[sel].reshape(-1)
+        offs = np.repeat(U[sel], R.shape[1], axis=0)
+        ok = np.isfinite(vals) & np.all(np.isfinite(grads), axis=1)
+        return _Model(tau=tau, value=W, values=vals[ok], grads=grads[ok], roots=rts[ok], offsets=offs[ok],
+                      verified=bool(V.all()), worst=worst)
+
+    return model_at
+
+
+# --------------------------------------------------------------------------------------------
+# Global stage
+# --------------------------------------------------------------------------------------------
+
+def _global_axes(inh, win, delta, grid):
+    """Per delay a uniform grid anchored on the inherent value: `grid` points over [inherent, hi],
+    extended with the same spacing down to the window's lower end (and the box's reach)."""
+    axes, spacing = [], []
+    for j in range(inh.size):
+        lo, hi = win[j]
+        d = 0.0 if delta is None else delta[j]
+        low = max(0.0, min(lo, inh[j] - d))
+        if hi > inh[j]:
+            h = (hi - inh[j]) / (grid - 1)
+        elif inh[j] - low > 0:
+            h = (inh[j] - low) / max(2, grid // 4)
+        else:
+            h = max(d / 2, 1e-3)
+        k_lo = -int(math.floor((inh[j] - low) / h + 1e-9))
+        k_hi = int(math.ceil((hi + d - inh[j]) / h - 1e-9))
+        ax = inh[j] + h * np.arange(k_lo, k_hi + 1)
+        ax = ax[ax >= -1e-15]
+        axes.append(np.maximum(ax, 0.0))
+        spacing.append(h)
+    return axes, np.array(spacing)
+
+
+def _global_map(system, axes, m):
+    """Rightmost roots on the product grid: a DominantMap for two delays (plotted by the result)."""
+    from ._maps import dominant_map
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        if m == 2:
+            dmap = dominant_map(system, axes[0], axes[1], progress=False)
+            return dmap, dmap.rightmost.real, dmap.verified
+        pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+        res = rightmost_roots(system, pts, count=1, progress=False)
+        return None, res.roots[..., 0].real, res.verified
+
+
+def _local_minima_starts(values, candidates, labels, starts, grid_shape):
+    """Per pocket (label) up to `starts` grid local minima of `values` among `candidates`, best
+    first, at least 3 cells apart. Returns [(pocket, index tuple, value)], pockets best first."""
+    F = np.where(candidates, values, np.inf)
+    m = F.ndim
+    locmin = candidates & (F <= scipy.ndimage.minimum_filter(F, size=3, mode="constant", cval=np.inf))
+    out = []
+    pockets = [lab for lab in np.unique(labels[candidates]) if lab > 0]
+    best_of = {lab: float(np.min(F[(labels == lab) & candidates])) for lab in pockets}
+    for lab in sorted(pockets, key=best_of.get):
+        idx = np.argwhere(locmin & (labels == lab))
+        idx = idx[np.argsort(F[tuple(idx.T)])]
+        chosen = []
+        for ix in idx:
+            if all(np.max(np.abs(ix - c)) >= 3 for c in chosen):
+                chosen.append(ix)
+            if len(chosen) >= starts:
+                break
+        out += [(int(lab), tuple(int(v) for v in c), float(F[tuple(c)])) for c in chosen]
+    return out, len(pockets)
+
+
+# --------------------------------------------------------------------------------------------
+# Margin: L-inf distance to the nearest crossing curve
+# --------------------------------------------------------------------------------------------
+
+def _square_directions(p):
+    """Points of the L-inf unit circle at perimeter parameter p in [0, 8) (corners at 0, 2, 4, 6)."""
+    p = np.mod(np.asarray(p, dtype=np.float64), 8.0)
+    side = np.minimum(np.floor(p / 2).astype(int), 3)
+    a = p - 2 * side - 1
+    d = np.empty(p.shape + (2,))
+    for s, (x, y) in enumerate([(1 + 0 * a, a), (-a, 1 + 0 * a), (-1 + 0 * a, -a), (a, -1 + 0 * a)]):
+        sel = side == s
+        d[sel, 0], d[sel, 1] = x[sel], y[sel]
+    return d
+
+
+def _sphere_directions(m, per_side):
+    if m == 1:
+        return np.array([[1.0], [-1.0]])
+    if m == 2:
+        return _square_directions(np.arange(4 * per_side) * (8.0 / (4 * per_side)))
+    g = np.linspace(-1, 1, max(3, per_side // 2 + 1))
+    dirs = []
+    for j in range(m):
+        for sgn in (-1.0, 1.0):
+            for rest in itertools.product(g, repeat=m - 1):
+                d = np.insert(np.array(rest), j, sgn)
+                dirs.append(d)
+    return np.unique(np.round(np.array(dirs), 12), axis=0)
+
+
+def _first_crossings(eng: _Engine, tau, dirs, scale, step, reach, tol):
+    """Per ray tau + t * scale * d (|d|_inf = 1) the first t in (0, reach] with Re s_dom >= 0, to tol;
+    inf where none (or where the ray leaves the orthant tau >= 0 first). Rays march in lockstep and
+    stop at the first step where any ray hits (the smaller hits cannot lie on the others)."""
+    dirs = np.asarray(dirs, dtype=np.float64)
+    vec = dirs * scale
+    with np.errstate(divide="ignore", invalid="ignore"):
+        exit_t = np.where(vec < 0, tau / -vec, np.inf).min(axis=1)
+    limit = np.minimum(exit_t, reach)
+    n_steps = int(math.ceil(reach / step))
+    hit = np.full(dirs.shape[0], np.inf)
+    lo = np.zeros(dirs.shape[0])
+    for k in range(1, n_steps + 1):
+        t = np.minimum(k * step, limit)
+        alive = (k - 1) * step < limit
+        if not np.any(alive):
+            break
+        re = eng.rightmost_re(tau + t[alive, None] * vec[alive])
+        hits = np.zeros(dirs.shape[0], bool)
+        hits[alive] = re >= 0
+        if np.any(hits):
+            hi_t = t.copy()
+            lo_t = np.full_like(t, (k - 1) * step)
+            idx = np.nonzero(hits)[0]
+            a, b = lo_t[idx], hi_t[idx]
+            while np.max(b - a) > tol:
+                mid = 0.5 * (a + b)
+                r = eng.rightmost_re(tau + mid[:, None] * vec[idx])
+                up = r >= 0
+                b = np.where(up, mid, b)
+                a = np.where(up, a, mid)
+            hit[idx] = b
+            return hit
+        lo = t
+    return hit
+
+
+def _spectral_margin(eng: _Engine, tau, scale=None, step=5e-4, reach=None, tol=1e-7, per_side=8):
+    """L-inf distance (scaled by `scale` per delay) from tau to the nearest point with
+    Re s_dom >= 0, by ray marching and bisection, then a fan of rays around the nearest one.
+
+    A fallback for the crossing curves: a crossing curve that only touches the imaginary axis
+    (tangency) and pieces thinner than the ray spacing can be missed."""
+    m = tau.size
+    scale = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
+    reach = 0.2 if reach is None else reach
+    dirs = _sphere_directions(m, per_side)
+    hits = _first_crossings(eng, tau, dirs, scale, step, reach, tol)
+    if not np.any(np.isfinite(hits)):
+        return np.inf, None
+    best = int(np.argmin(hits))
+    margin, where = hits[best], dirs[best]
+    if m == 2:
+        p_all = np.arange(4 * per_side) * (8.0 / (4 * per_side))
+        dp = 8.0 / (4 * per_side)
+        fan = p_all[best] + np.linspace(-dp, dp, 11)[1:-1]
+        fan_dirs = _square_directions(fan)
+        fh = _first_crossings(eng, tau, fan_dirs, scale, step / 2, min(reach, margin + step), tol)
+        if np.any(fh < margin):
+            k = int(np.argmin(fh))
+            margin, where = fh[k], fan_dirs[k]
+    return float(margin), tau + margin * scale * where
+
+
+def _segment_linf_distance(p, a, b, scale):
+    """Exact min over t in [0, 1] of max_j |a_j + t (b_j - a_j) - p_j| / scale_j for segments (S, m)."""
+    c = (a - p) / scale
+    e = (b - a) / scale
+    S, m = c.shape
+    cands = [np.zeros(S), np.ones(S)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for j in range(m):
+            cands.append(-c[:, j] / e[:, j])
+            for k in range(j + 1, m):
+                cands.append(-(c[:, j] - c[:, k]) / (e[:, j] - e[:, k]))
+                cands.append(-(c[:, j] + c[:, k]) / (e[:, j] + e[:, k]))
+    T = np.clip(np.nan_to_num(np.stack(cands, axis=1), nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)
+    vals = np.max(np.abs(c[:, None, :] + T[:, :, None] * e[:, None, :]), axis=2)
+    k = np.argmin(vals, axis=1)
+    return vals[np.arange(S), k], a + T[np.arange(S), k][:, None] * (b - a)
+
+
+def _crossing_curves_fn():
+    try:
+        from ._crossing import crossing_curves
+    except ImportError:
+        return None
+    return crossing_curves
+
+
+def _curve_margin(curves_obj, tau, scale):
+    best, where = np.inf, None
+    for curve in curves_obj.curves:
+        pts = np.asarray(curve.tau, dtype=np.float64)
+        if pts.shape[0] == 0:
+            continue
+        if pts.shape[0] == 1:
+            a = b = pts
+        else:
+            a, b = pts[:-1], pts[1:]
+        d, w = _segment_linf_distance(tau[None], a, b, scale)
+        k = int(np.argmin(d))
+        if d[k] < best:
+            best, where = float(d[k]), w[k]
+    return best, where
+
+
+def _margin(eng: _Engine, system, tau, win, scale=None, curves_cache=None):
+    """(margin, nearest point, method). The crossing curves of :mod:`jaxctcr._crossing` give the
+    exact distance when that module is present; otherwise the spectral ray fallback runs."""
+    m = tau.size
+    sc = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
+    cc_fn = _crossing_curves_fn()
+    if cc_fn is not None and m == 2:
+        try:
+            if curves_cache is not None and "curves" in curves_cache:
+                curves = curves_cache["curves"]
+            else:
+                ext = 0.25 * float(np.max(win[:, 1] - win[:, 0])) + float(np.max(sc)) * 0.01
+                cwin = np.stack([np.maximum(win[:, 0] - ext, 0.0), win[:, 1] + ext], axis=1)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    curves = cc_fn(system, cwin)
+                if curves_cache is not None:
+                    curves_cache["curves"] = curves
+            d, where = _curve_margin(curves, tau, sc)
+            return d, where, "crossing-curves"
+        except Exception as exc:  # the CTCR module is young; say so and fall back
+            warnings.warn(f"crossing_curves failed ({exc}); margin from the spectral ray fallback",
+                          RuntimeWarning, stacklevel=3)
+    reach = float(max(0.05, np.max(win[:, 1] - win[:, 0]))) / float(np.max(sc))
+    step = 5e-4 / float(np.max(sc)) if scale is None else 0.125
+    d, where = _spectral_margin(eng, tau, scale=sc, step=step, reach=reach,
+                                tol=1e-7 / float(np.max(sc)))
+    return d, where, "spectral-rays"
+
+
+# --------------------------------------------------------------------------------------------
+# The result
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ScheduleResult:
+    """The scheduled delays and the evidence for them.
+
+    Attributes:
+        tau: (m,) the chosen delays, seconds (each >= its inherent value, inside the window).
+        rightmost: s_dom at tau, 1/s (Im >= 0), certified by the argument principle.
+        objective, model: as requested. inherent (m,), window (m, 2): seconds.
+        uncertainty: (m,) the +/- half-widths (seconds) of the robust box, or None.
+        worst_case_re: max of Re s_dom over the box (1/s; None without a box); worst_case_tau where.
+        margin: L-inf distance (seconds) from tau to the nearest crossing curve (a root on the
+            imaginary axis); margin_method: "crossing-curves" (CTCR curves) or "spectral-rays".
+        box_margin: the same distance measured in units of the box half-widths (> 1: the box
+            touches no crossing curve), None without a box.
+        box_check: the dense check of the box (grid, max NU by the argument principle, max Re s_dom).
+        nonsmooth: at tau the objective is a max of several pieces that tie (two roots, or two
+            points of the box, share the worst real part): no gradient exists there.
+        active_roots: the roots of the tied pieces (complex, 1/s); active_offsets their box points.
+        stationarity: steepest L-inf descent rate of the active pieces' max at the continuous
+            optimum, (1/s)/s; 0 at a Clarke-stationary point.
+        active_bounds: per delay -1 (at its inherent value), +1 (at the window's upper end), 0.
+        continuous_tau, continuous_value: the optimum before snapping (value: Re s_dom or W).
+        step: the snapping grid (seconds) or None; sampled_rate: ln(rho)/h of the digital loop at
+            tau (1/s; model="sampled"), sampled_worst_rate: its max over the box's grid points.
+        pockets: stable pockets found in the admissible set by the global grid; candidates: one
+            dict per refined start (pocket, start, tau, value).
+        global_map: the global stage's DominantMap (two delays) for :meth:`plot`.
+        notes: what ran and what to know about the answer.
+    """
+
+    system: Any
+    tau: np.ndarray
+    rightmost: complex
+    objective: str
+    model: str
+    inherent: np.ndarray
+    window: np.ndarray
+    uncertainty: np.ndarray | None
+    worst_case_re: float | None
+    worst_case_tau: np.ndarray | None
+    margin: float
+    margin_method: str
+    margin_point: np.ndarray | None
+    box_margin: float | None
+    box_check: dict | None
+    nonsmooth: bool
+    active_roots: np.ndarray
+    active_offsets: np.ndarray
+    stationarity: float
+    active_bounds: np.ndarray
+    continuous_tau: np.ndarray
+    continuous_value: float
+    step: float | None
+    sampled_rate: float | None
+    sampled_worst_rate: float | None
+    pockets: int
+    candidates: tuple
+    global_map: Any
+    evaluations: int
+    notes: tuple
+
+    @property
+    def gamma(self) -> float:
+        """Dominant time constant gamma = -1/Re(s_dom), seconds (eq. (25))."""
+        re = float(np.real(self.rightmost))
+        return -1.0 / re if re < 0 else math.inf
+
+    @property
+    def stable(self) -> bool:
+        return float(np.real(self.rightmost)) < 0
+
+    def to_json(self) -> dict:
+        """The JSON of ``jaxctcr schedule --json`` (seconds, 1/s)."""
+        out = {"tau": [float(v) for v in self.tau],
+               "rightmost": {"re": float(np.real(self.rightmost)), "im": float(abs(np.imag(self.rightmost)))},
+               "gamma": float(self.gamma), "margin": float(self.margin)}
+        if self.uncertainty is not None:
+            out["worst_case_re"] = float(self.worst_case_re)
+        return out
+
+    def describe(self) -> str:
+        ms = lambda v: "(" + ", ".join(f"{x * 1e3:.4g}" for x in v) + ") ms"
+        lines = [f"tau = {ms(self.tau)}   Re(s_dom) = {np.real(self.rightmost):.6f} 1/s   "
+                 f"(Im {abs(np.imag(self.rightmost)):.4f} rad/s)   gamma = {self.gamma:.6f} s",
+                 f"margin = {self.margin * 1e3:.4g} ms to the nearest crossing curve ({self.margin_method})"]
+        if self.uncertainty is not None:
+            lines.append(f"worst case over the +/- {ms(self.uncertainty)} box: Re(s_dom) = {self.worst_case_re:.6f} 1/s"
+                         f" at {ms(self.worst_case_tau)}")
+        if self.sampled_rate is not None:
+            lines.append(f"sampled-data loop: rate ln(rho)/h = {self.sampled_rate:.6f} 1/s")
+        lines += [f"note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+    def plot(self, ax=None, quantity: str = "gamma", **kwargs):
+        """The global map with the admissible quadrant, the chosen point and its box (two delays)."""
+        from ._plot_schedule import plot_schedule
+        return plot_schedule(self, ax=ax, quantity=quantity, **kwargs)
+
+
+# --------------------------------------------------------------------------------------------
+# Snapping and the sampled-data model
+# --------------------------------------------------------------------------------------------
+
+def _neighbour_grid(tau, step, lower, upper, reach=2):
+    axes = []
+    for j in range(tau.size):
+        vals = _grid_values(max(lower[j], tau[j] - reach * step), min(upper[j], tau[j] + reach * step), step)
+        if vals.size == 0:   # the neighbourhood lies between grid points at a window end
+            vals = _grid_values(lower[j], upper[j], step)
+            vals = vals[np.argsort(np.abs(vals - tau[j]))[:2]]
+        axes.append(vals)
+    return np.array(list(itertools.product(*axes)), dtype=np.float64).reshape(-1, tau.size)
+
+
+def _sampled_module():
+    try:
+        from ._sampled import sampled_spectral_radius
+    except ImportError as exc:
+        raise SampledModelUnavailable(
+            "model='sampled' needs the sampled-data model of the digital loop (jaxctcr._sampled, "
+            f"sampled_spectral_radius), which is not installed in this build ({exc}); use model='continuous'"
+        ) from None
+    return sampled_spectral_radius
+
+
+def _check_sampled(system, step):
+    from ._rig import SAMPLE_PERIOD, CartPendulum
+
+    fn = _sampled_module()
+    if not isinstance(system, CartPendulum):
+        raise SampledModelUnavailable(
+            f"model='sampled' models the rig's digital loop (plant A, B and gains K1, K2 of a CartPendulum); "
+            f"a {type(system).__name__} has no sampled-data model: use model='continuous'")
+    if step is None:
+        step = SAMPLE_PERIOD
+    k = step / SAMPLE_PERIOD
+    if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
+        raise ValueError(f"model='sampled' needs step to be a whole number of samples "
+                         f"(h = {SAMPLE_PERIOD * 1e3:g} ms); got {step:g} s")
+    return fn, float(step)
+
+
+# --------------------------------------------------------------------------------------------
+# schedule
+# --------------------------------------------------------------------------------------------
+
+def _box_dense_check(eng: _Engine, system, tau, delta, n=BOX_CHECK_POINTS):
+    U = _box_grid(delta, n)
+    pts = np.maximum(tau + U, 0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        nu = np.asarray(count_right_roots(system, pts, 0.0))
+    re = eng.rightmost_re(pts)
+    k = int(np.argmax(re))
+    return {"grid": [int(n) if d > 0 else 1 for d in delta], "points": int(pts.shape[0]),
+            "nu_max": int(nu.max()), "uncertified": int((nu < 0).sum()), "re_max": float(re[k]),
+            "re_max_tau": pts[k].tolist(),
+            "method": "argument-principle NU and certified Re(s_dom) on a grid over the box"}
+
+
+@with_x64
+def schedule(system, inherent, window, objective: str = "decay", uncertainty=None, step=None,
+             model: str = "continuous", *, grid: int = 60, starts: int = 2, tol: float = 1e-7,
+             max_iter: int = 80) -> ScheduleResult:
+    """Delay scheduling: the delays tau_j >= inherent_j (seconds) in the window that settle fastest.
+
+    Arguments:
+        system: DelaySystem or QuasiPolynomial (e.g. :func:`jaxctcr.cart_pendulum`).
+        inherent: (m,) the unavoidable delays, seconds (7 ms each on the rig); delays can only be added.
+        window: m (lo, hi) pairs, seconds; it must contain the inherent point.
+        objective: "decay" minimises Re(s_dom) (gamma = -1/Re(s_dom), eq. (25)); "robust" minimises
+            the worst Re(s_dom) over the box tau +/- uncertainty, which must lie in one stable pocket.
+        uncertainty: (m,) +/- half-widths of the real delays around the chosen ones, seconds
+            (a scalar is broadcast); required by, and only by, "robust".
+        step: snap the result to the grid k * step (seconds; the rig samples at 1 ms) and re-verify.
+        model: "continuous" (eq. (20)) or "sampled": re-make the choice on the sampled-data model of
+            the rig's digital loop (step defaults to the 1 ms sample period), among points that the
+            continuous model also certifies.
+        grid: global-stage grid points per axis over [inherent, hi] (60: about 3 ms on the paper's window).
+        starts: local refinements per pocket (from its best grid local minima).
+        tol: trust-region radius (seconds) at which the local refinement stops.
+        max_iter: trust-region steps per start.
+
+    Raises ScheduleError when no admissible point is stable (or no box fits a pocket), SnapError
+    when no grid point near the optimum keeps stability, SampledModelUnavailable for
+    model="sampled" without the sampled-data model.
+    """
+    m, inh, win, delta, step = _check_inputs(system, inherent, window, objective, uncertainty, step, model)
+    if not (isinstance(grid, (int, np.integer)) and grid >= 3):
+        raise ValueError(f"grid must be an integer >= 3 (points per axis of the global stage); got {grid!r}")
+    if not (isinstance(starts, (int, np.integer)) and starts >= 1):
+        raise ValueError(f"starts must be a positive integer; got {starts!r}")
+    sampled_fn = None
+    if model == "sampled":
+        sampled_fn, step = _check_sampled(system, step)
+    lower, upper = inh.copy(), win[:, 1].copy()
+    notes = []
+    eng = _Engine(system)
+
+    # ---- 1. global
+    axes, spacing = _global_axes(inh, win, delta, grid)
+    dmap, re_grid, ver_grid = _global_map(system, axes, m)
+    mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    admissible = np.all((mesh >= lower - 1e-12) & (mesh <= upper + 1e-12), axis=-1)
+    stable = np.isfinite(re_grid) & (re_grid < 0)
+    labels, _ = scipy.ndimage.label(stable & admissible, structure=np.ones((3,) * m))
+    if objective == "robust":
+        size = tuple(int(2 * math.ceil(d / h - 1e-9) + 1) if d > 0 else 1 for d, h in zip(delta, spacing))
+        values = scipy.ndimage.maximum_filter(np.where(np.isfinite(re_grid), re_grid, np.inf), size=size,
+                                              mode="nearest")
+        candidates = admissible & (values < 0)
+        if not candidates.any():
+            values = scipy.ndimage.maximum_filter(np.where(np.isfinite(re_grid), re_grid, np.inf),
+                                                  size=tuple(max(1, s - 2) for s in size), mode="nearest")
+            candidates = admissible & (values < 0) & stable
+            notes.append("no grid box was stable with the outer grid hull; starts from the inner hull")
+    else:
+        values = re_grid
+        candidates = admissible & stable
+    if not (admissible & stable).any():
+        raise ScheduleError(
+            f"no stable point in the admissible set (tau_j >= inherent {inh.tolist()} s, inside the window) on the "
+            f"{'x'.join(str(a.size) for a in axes)} global grid: widen the window or refine it (grid=)")
+    if not candidates.any():
+        cheb = scipy.ndimage.distance_transform_cdt(stable, metric="chessboard")
+        widest = float(np.max(cheb[admissible]) * np.min(spacing)) if admissible.any() else 0.0
+        raise ScheduleError(
+            f"no admissible point has its +/- {np.asarray(delta).tolist()} s box inside a stable pocket on the global grid "
+            f"(the widest stable L-inf half-width there is about {widest * 1e3:.3g} ms): reduce the uncertainty, "
+            "widen the window, or refine the grid (grid=)")
+    start_list, n_pockets = _local_minima_starts(values, candidates, labels, starts, re_grid.shape)
+
+    # ---- 2. local
+    if objective == "decay":
+        model_at = _decay_model_fn(eng, lower, upper)
+    else:
+        model_at = _robust_model_fn(eng, delta)
+    refined = []
+    for pocket, ix, v in start_list:
+        tau0 = mesh[ix]
+        mdl, radius, hist, nev = _trust_region(model_at, tau0, lower, upper, 0.5 * float(np.min(spacing)),
+                                               tol, max_iter)
+        refined.append({"pocket": pocket, "start": tau0, "start_value": v, "model": mdl, "radius": radius,
+                        "steps": len(hist) - 1, "evaluations": nev})
+    refined.sort(key=lambda r: r["model"].value)
+
+    # ---- 3. verification of the best refined candidates
+    chosen = None
+    box_check = None
+    for cand in refined:
+        mdl = cand["model"]
+        if not mdl.value < 0:
+            continue
+        if objective == "robust":
+            bc = _box_dense_check(eng, system, mdl.tau, delta)
+            if bc["nu_max"] != 0 or not bc["re_max"] < 0:
+                notes.append(f"candidate {np.round(mdl.tau * 1e3, 4).tolist()} ms rejected: its box is not clear "
+                             f"on the dense check (NU max {bc['nu_max']}, Re max {bc['re_max']:.4g})")
+                continue
+            W_fine, worst_fine, *_ = _worst_case(eng, mdl.tau, delta, 5, 3)
+            if not W_fine < 0:
+                continue
+            box_check = bc
+            if W_fine > mdl.value:
+                mdl.value, mdl.worst = W_fine, worst_fine
+        chosen = cand
+        break
+    if chosen is None:
+        what = "box" if objective == "robust" else "point"
+        raise ScheduleError(f"no refined {what} is stable and certified; refine the global grid (grid=) or widen the window")
+    best = chosen["model"]
+    gmax = float(np.max(np.abs(best.grads))) if best.grads.size else 0.0
+    eps = 2.0 * gmax * max(chosen["radius"], tol) + 1e-9 * max(1.0, abs(best.value))
+    near, slope, duals = _active_set(best, lower, upper, eps)
+    distinct = _distinct_pieces(best, near, duals)
+    nonsmooth = bool(distinct.size > 1)
+    active_roots = best.roots[distinct]
+    active_offsets = best.offsets[distinct]
+    active_bounds = np.where(best.tau <= lower + 1e-10, -1, np.where(best.tau >= upper - 1e-10, 1, 0))
+    if nonsmooth:
+        what = "roots" if objective == "decay" else "pieces (root, box point)"
+        notes.append(
+            f"non-smooth optimum: {distinct.size} {what} share the worst real part "
+            f"{best.value:.6f} 1/s (spread {np.ptp(best.values[distinct]):.1e} 1/s; "
+            f"{np.round(best.tau * 1e3, 4).tolist()} ms): ("
+            + ", ".join(f"{z.real:.5f}{z.imag:+.4f}i" for z in active_roots)
+            + "); Re(s_dom) has no gradient there, so the local stage minimised the max of their "
+              f"linearisations (trust-region LP bundle steps); steepest descent rate left {slope:.3g} (1/s)/s")
+    if best.sampling:
+        notes.append("s_dom is a multiple root at the optimum: the local stage used gradient sampling there")
+    if slope > 1e-3 * max(1.0, gmax):
+        notes.append(f"the local stage stopped before stationarity (descent rate {slope:.3g} (1/s)/s); "
+                     f"raise max_iter or lower tol")
+    cont_tau, cont_value = best.tau.copy(), best.value
+    worst_tau = best.worst.copy()
+
+    # ---- snapping (continuous model) / re-selection (sampled model)
+    sampled_rate = sampled_worst = None
+    tau_final, value_final = cont_tau, cont_value
+    partial = dict(objective=objective, model=model, inherent=inh, window=win, uncertainty=delta,
+                   continuous_tau=cont_tau, continuous_value=cont_value, pockets=n_pockets, global_map=dmap)
+    if step is not None and model == "continuous":
+        tau_final, value_final, worst_tau, bc2 = _snap_continuous(
+            eng, system, objective, cont_tau, step, lower, upper, delta, partial)
+        if bc2 is not None:
+            box_check = bc2
+        notes.append(f"snapped to the {step * 1e3:g} ms grid from {np.round(cont_tau * 1e3, 4).tolist()} ms "
+                     f"(continuous optimum {cont_value:.6f} 1/s)")
+    elif model == "sampled":
+        tau_final, value_final, worst_tau, sampled_rate, sampled_worst, bc2, note = _sampled_selection(
+            eng, system, sampled_fn, objective, cont_tau, step, lower, upper, delta, axes, stable, partial)
+        if bc2 is not None:
+            box_check = bc2
+        notes.append(note)
+
+    # ---- final certification and margin
+    roots, ver = eng.roots(tau_final[None])
+    s_dom = complex(roots[0, 0])
+    if not ver[0]:
+        notes.append("the argument-principle certificate did not confirm the rightmost root at tau")
+    if not s_dom.real < 0:
+        raise ScheduleError(f"the chosen point {tau_final.tolist()} s is not stable on re-verification "
+                            f"(Re s_dom = {s_dom.real:.6g}); refine the global grid (grid=)")
+    cache = {}
+    margin, mpoint, mmethod = _margin(eng, system, tau_final, win, None, cache)
+    box_margin = None
+    if delta is not None and np.any(delta > 0):
+        if np.all(delta > 0) and np.allclose(delta, delta[0]):
+            box_margin = margin / delta[0]
+        elif np.all(delta > 0):
+            box_margin, _, _ = _margin(eng, system, tau_final, win, delta, cache)
+        if box_margin is not None and not box_margin > 1:
+            notes.append(f"the box touches a crossing curve ({mmethod}: box margin {box_margin:.3f} <= 1) although "
+                         "the dense grid check passed: a thin sliver of instability lies inside it")
+    if mmethod == "spectral-rays":
+        notes.append("margin from the spectral ray fallback (distance to the nearest Re(s_dom) >= 0 along "
+                     f"{4 * 8 if m == 2 else 'face'} rays plus a fan, bisected to 1e-7 s); the CTCR crossing "
+                     "curves (jaxctcr._crossing) were not available")
+    if eng.uncertified:
+        notes.append(f"{eng.uncertified} of {eng.points} local evaluations could not be certified by the "
+                     "argument principle (their values were used as computed)")
+    worst_re = None
+    if delta is not None:
+        worst_re = float(value_final)
+        if box_check is not None and box_check["re_max"] > worst_re:
+            worst_re = box_check["re_max"]
+            worst_tau = np.asarray(box_check["re_max_tau"])
+    cands = tuple({"pocket": r["pocket"], "start": r["start"].tolist(), "tau": r["model"].tau.tolist(),
+                   "value": float(r["model"].value), "steps": r["steps"]} for r in refined)
+    return ScheduleResult(
+        system=system, tau=tau_final, rightmost=s_dom, objective=objective, model=model, inherent=inh,
+        window=win, uncertainty=delta, worst_case_re=worst_re,
+        worst_case_tau=None if delta is None else np.asarray(worst_tau),
+        margin=float(margin), margin_method=mmethod, margin_point=mpoint, box_margin=box_margin,
+        box_check=box_check, nonsmooth=nonsmooth, active_roots=active_roots, active_offsets=active_offsets,
+        stationarity=float(slope), active_bounds=active_bounds, continuous_tau=cont_tau,
+        continuous_value=float(cont_value), step=step, sampled_rate=sampled_rate,
+        sampled_worst_rate=sampled_worst, pockets=n_pockets, candidates=cands, global_map=dmap,
+        evaluations=eng.points, notes=tuple(notes))
+
+
+def _partial_result(eng, system, tau, value, partial, notes):
+    roots, _ = eng.roots(np.asarray(tau)[None])
+    d = partial
+    return ScheduleResult(
+        system=system, tau=np.asarray(tau), rightmost=complex(roots[0, 0]), objective=d["objective"],
+        model=d["model"], inherent=d["inherent"], window=d["window"], uncertainty=d["uncertainty"],
+        worst_case_re=None if d["uncertainty"] is None else float(value), worst_case_tau=None,
+        margin=math.nan, margin_method="not computed", margin_point=None, box_margin=None, box_check=None,
+        nonsmooth=False, active_roots=np.zeros(0, complex), active_offsets=np.zeros((0, tau.size)),
+        stationarity=math.nan, active_bounds=np.zeros(tau.size, int), continuous_tau=d["continuous_tau"],
+        continuous_value=d["continuous_value"], step=None, sampled_rate=None, sampled_worst_rate=None,
+        pockets=d["pockets"], candidates=(), global_map=d["global_map"], evaluations=eng.points,
+        notes=tuple(notes))
+
+
+def _snap_continuous(eng, system, objective, tau_c, step, lower, upper, delta, partial):
+    """The best grid point k * step within two steps of the continuous optimum that stays stable
+    (for "robust": whose box stays clear). Raises SnapError when none does."""
+    cands = _neighbour_grid(tau_c, step, lower, upper)
+    if objective == "decay":
+        roots, ver = eng.roots(cands)
+        re = roots[:, 0].real
+        ok = (re < 0) & ver
+        if not ok.any():
+            k = int(np.argmin(re))
+            raise SnapError(
+                f"snapping to the {step:g} s grid cannot keep stability: no grid point within two steps of "
+                f"{np.round(tau_c, 7).tolist()} s is stable (best Re(s_dom) = {re[k]:.4g} 1/s at "
+                f"{cands[k].tolist()} s); the pocket is narrower than the step there: use a finer step",
+                _partial_result(eng, system, tau_c, partial["continuous_value"], partial,
+                                ["unsnapped: snapping failed"]))
+        k = int(np.argmin(np.where(ok, re, np.inf)))
+        return cands[k], float(re[k]), cands[k], None
+    # robust: rank by a coarse worst case (3^m box samples per candidate, one batch), then refine
+    U = _box_grid(delta, 3)
+    pts = np.maximum(cands[:, None, :] + U[None], 0.0).reshape(-1, tau_c.size)
+    coarse = eng.rightmost_re(pts).reshape(cands.shape[0], -1).max(axis=1)
+    order = np.argsort(coarse)
+    best = None
+    for k in order[:4]:
+        if not coarse[k] < 0:
+            break
+        W, worst, *_ = _worst_case(eng, cands[k], delta)
+        if not W < 0:
+            continue
+        bc = _box_dense_check(eng, system, cands[k], delta)
+        if bc["nu_max"] != 0 or not bc["re_max"] < 0:
+            continue
+        val = max(W, bc["re_max"])
+        if best is None or val < best[1]:
+            best = (cands[k], val, worst, bc)
+    if best is None:
+        raise SnapError(
+            f"snapping to the {step:g} s grid cannot keep the +/- {delta.tolist()} s box stable: no grid point within "
+            f"two steps of {np.round(tau_c, 7).tolist()} s has a clear box (best coarse worst case "
+            f"{coarse[order[0]]:.4g} 1/s); use a finer step or a smaller uncertainty",
+            _partial_result(eng, system, tau_c, partial["continuous_value"], partial, ["unsnapped: snapping failed"]))
+    return best
+
+
+def _sampled_selection(eng, system, sampled_fn, objective, tau_c, step, lower, upper, delta, axes, stable,
+                       partial):
+    """Re-make the choice on the sampled-data model: its rate ln(rho)/h on the step grid over the
+    neighbourhood of the continuous stable set, ranked; the best points that the continuous model
+    also certifies (stable; for "robust" a clear box) win."""
+    m = tau_c.size
+    d = np.zeros(m) if delta is None else delta
+    g_axes = [_grid_values(max(0.0, lower[j] - d[j]), upper[j] + d[j], step) for j in range(m)]
+    mesh = np.stack(np.meshgrid(*g_axes, indexing="ij"), axis=-1)
+    # the continuous stable set (global grid), dilated by one cell, decides where to evaluate
+    near = scipy.ndimage.binary_dilation(stable, structure=np.ones((3,) * m))
+    idx = [np.clip(np.searchsorted(a, g) - 1, 0, a.size - 1) for a, g in zip(axes, g_axes)]
+    idx2 = [np.clip(i + 1, 0, a.size - 1) for i, a in zip(idx, axes)]
+    sel = np.zeros(mesh.shape[:-1], bool)
+    for combo in itertools.product(*[(a, b) for a, b in zip(idx, idx2)]):
+        sel |= near[np.ix_(*combo)]
+    rate = np.full(mesh.shape[:-1], np.inf)
+    if sel.any():
+        rate[sel] = np.asarray(sampled_fn(mesh[sel], rig=system, progress=False).rate)
+    admissible = np.all((mesh >= lower - 1e-12) & (mesh <= upper + 1e-12), axis=-1)
+    if objective == "robust":
+        size = tuple(int(2 * math.floor(dj / step + 1e-9) + 1) for dj in d)
+        obj = scipy.ndimage.maximum_filter(rate, size=size, mode="nearest")
+    else:
+        obj = rate
+    order = np.argsort(np.where(admissible & (obj < 0), obj, np.inf), axis=None)
+    n_ok = int(np.sum(admissible & (obj < 0)))
+    if n_ok == 0:
+        raise ScheduleError("the sampled-data model has no stable admissible grid point "
+                            + ("with a stable box " if objective == "robust" else "")
+                            + f"near the continuous pockets (step {step:g} s): use model='continuous' or a wider window")
+    # where the continuous choice lands on the sampled grid (for the note)
+    snap_c = _neighbour_grid(tau_c, step, lower, upper, reach=1)
+    cont_rate = np.asarray(sampled_fn(snap_c, rig=system, progress=False).rate)
+    kc = int(np.argmin(cont_rate))
+    flat = mesh.reshape(-1, m)
+    objf, ratef = obj.reshape(-1), rate.reshape(-1)
+    if objective == "decay":
+        top = order[:min(32, n_ok)]
+        roots, ver = eng.roots(flat[top])
+        ok = (roots[:, 0].real < 0) & ver
+        if not ok.any():
+            raise ScheduleError("none of the best sampled-data grid points is stable in the continuous model")
+        k = top[int(np.argmax(ok))]
+        tau = flat[k]
+        value, worst, bc = float(roots[int(np.argmax(ok)), 0].real), tau, None
+        s_worst = None
+    else:
+        found = None
+        for k in order[:min(8, n_ok)]:
+            W, worst, *_ = _worst_case(eng, flat[k], delta)
+            if not W < 0:
+                continue
+            bc = _box_dense_check(eng, system, flat[k], delta)
+            if bc["nu_max"] == 0 and bc["re_max"] < 0:
+                found = (flat[k], max(W, bc["re_max"]), worst, bc, float(objf[k]))
+                break
+        if found is None:
+            raise ScheduleError("none of the best sampled-data grid boxes is clear in the continuous model")
+        tau, value, worst, bc, s_worst = found
+        k = int(np.flatnonzero(np.all(np.abs(flat - tau) < 1e-12, axis=1))[0])
+    note = (f"chosen on the sampled-data model ({step * 1e3:g} ms grid, {int(sel.sum())} points near the continuous "
+            f"pockets): rate {ratef[k]:.4f} 1/s at {np.round(tau * 1e3, 4).tolist()} ms; the continuous optimum "
+            f"{np.round(tau_c * 1e3, 4).tolist()} ms ({partial['continuous_value']:.4f}) snaps to "
+            f"{np.round(snap_c[kc] * 1e3, 4).tolist()} ms, where the digital loop decays at {cont_rate[kc]:.4f} 1/s")
+    return tau, value, worst, float(ratef[k]), s_worst, bc, note
