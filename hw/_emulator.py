@@ -48,6 +48,7 @@ from jaxctcr._protocol import (
     decode_frame,
     delay_samples,
     encode_frame,
+    is_finite_number,
     is_number,
     load_key,
 )
@@ -168,7 +169,7 @@ def _check_structure(body: dict) -> str:
         raise ProtocolError("malformed", f"op {op!r} lacks field(s) {sorted(missing)}")
     if extra:
         raise ProtocolError("malformed", f"op {op!r} has unknown field(s) {sorted(extra)[:5]}")
-    if not is_number(body["ts"]) or not math.isfinite(body["ts"]):
+    if not is_finite_number(body["ts"]):
         raise ProtocolError("malformed", "ts must be a finite number (host clock, Unix seconds)")
     if op == "hello":
         if not _is_hex(body["cn"], 32):
@@ -193,7 +194,7 @@ def _check_structure(body: dict) -> str:
             raise ProtocolError("malformed", "reason must be null or a string of at most 1000 characters")
     if op == "lease":
         p = body["period"]
-        if not is_number(p) or not math.isfinite(p):
+        if not is_finite_number(p):
             raise ProtocolError("malformed", "period must be a finite number of seconds")
     return op
 
@@ -564,14 +565,10 @@ class Rig:
                 op = _check_structure(body)
             except ProtocolError as exc:
                 return self._error(exc.code, f"{exc}; nothing applied", body)
-            skew = body["ts"] - time.time()
-            if abs(skew) > self.config.window:
-                return self._error(
-                    "replay",
-                    f"stale timestamp: the frame's ts is {skew:+.1f} s off the rig's clock (window "
-                    f"+/- {self.config.window:g} s); rejected as a replay. If this is a fresh request, "
-                    "synchronise the host clock with the rig (NTP)", body)
+            stale = self._stale_ts(body)
             if op == "hello":
+                if stale is not None:
+                    return stale
                 sess.nonce = secrets.token_hex(16)
                 sess.seq = 0
                 sess.last = None
@@ -590,6 +587,8 @@ class Rig:
                     "replay",
                     f"old sequence number {body['seq']} (this session is at {sess.seq}); rejected as a "
                     "replay. Send each new request with a larger seq", body)
+            if stale is not None:
+                return stale
             sess.seq = body["seq"]
             self._renew(sess)
             if op == "push":
@@ -600,6 +599,17 @@ class Rig:
                 reply = getattr(self, "_op_" + op)(sess, body)
             sess.last = (digest, reply)
             return reply
+
+    def _stale_ts(self, body):
+        """The replay refusal for a timestamp outside the window, or None."""
+        skew = float(body["ts"]) - time.time()
+        if abs(skew) <= self.config.window:
+            return None
+        return self._error(
+            "replay",
+            f"stale timestamp: the frame's ts is {skew:+.1f} s off the rig's clock (window "
+            f"+/- {self.config.window:g} s); rejected as a replay. If this is a fresh request, "
+            "synchronise the host clock with the rig (NTP)", body)
 
     def _renew(self, sess):
         with self._lease_lock:

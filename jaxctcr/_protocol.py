@@ -221,11 +221,21 @@ def is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def is_finite_number(v) -> bool:
+    """A JSON number (not a bool) that is finite as a float (huge integers are not)."""
+    if not is_number(v):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
+
 def delay_samples(tau, name: str, dt: float, min_samples: int, max_samples: int) -> int:
     """Samples of a delay in seconds; rejects (never clips) off-grid and out-of-range values."""
-    if not is_number(tau) or not math.isfinite(tau):
-        raise ProtocolError("bad_value", f"{name} must be a finite number of seconds; got {tau!r:.40}")
-    x = tau / dt
+    if not is_finite_number(tau):
+        raise ProtocolError("bad_value", f"{name} must be a finite number of seconds; got {str(tau)[:40]}")
+    x = float(tau) / dt
     n = round(x)
     inherent, top = min_samples * dt, max_samples * dt
     if abs(x - n) > 1e-6:

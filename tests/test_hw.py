@@ -562,11 +562,13 @@ def test_loop_stall_is_caught_by_the_watchdog(key_file):
     with live_rig(overrun_limit=0.2) as (r, url, _):
         assert alive(r)
         assert r.fault is None, r.fault
-        r.inject("stall", 1.0)
+        r.inject("stall", 1.5)
         t0 = time.monotonic()
         while r.fault is None and time.monotonic() - t0 < 5:
             time.sleep(0.005)
-        assert r.fault and ("watchdog" in r.fault or "overrun" in r.fault)
+        # caught by the watchdog thread while the loop is still hung, not after it comes back
+        assert r.fault and r.fault.startswith("watchdog"), r.fault
+        assert time.monotonic() - t0 < 1.2
         with pytest.raises(H.RigRefused) as ei:
             H.push_delays(url, STABLE, key_file)
         assert ei.value.code == "fault"
@@ -799,9 +801,14 @@ def test_overlong_and_odd_lines_get_an_error_and_the_link_survives(live):
     for body in bodies:
         b = raw.ask(sig(body))
         assert b["ok"] is False and b["error"] == "malformed", b
+    huge = (b'{"force":false,"map":"","nonce":"' + n + b'","op":"push","reason":null,"seq":10,"tau":[1'
+            + b'0' * 400 + b',0.03],"ts":' + str(time.time()).encode() + b',"v":1}')
+    b = raw.ask(sig(huge))
+    assert b["ok"] is False and b["error"] == "bad_value" and "finite number" in b["message"], b
     b = raw.ask(sig(b'[' * 1500 + b']' * 1500))
     assert b["ok"] is False and b["error"] in ("malformed", "version")
     assert r.applies == 0 and alive(r)
+    raw.seq = 10  # the refused seq-10 push used up its sequence number
     assert raw.ask(raw.frame(tau=[0.02, 0.03]))["ok"] and r.applies == 1
     raw.close()
 
@@ -816,7 +823,7 @@ def _would_apply(body, nonce, max_samples=500):
         return False
     if not (type(body["seq"]) is int and 1 <= body["seq"] < 2 ** 63):
         return False
-    if not (num(body["ts"]) and abs(body["ts"] - time.time()) <= 10):
+    if not (num(body["ts"]) and abs(body["ts"]) < 1e12 and abs(body["ts"] - time.time()) <= 10):
         return False
     m, f, rs = body["map"], body["force"], body["reason"]
     if not (m == "" or (isinstance(m, str) and len(m) == 64 and set(m) <= set("0123456789abcdef"))):
@@ -829,7 +836,7 @@ def _would_apply(body, nonce, max_samples=500):
     if not (isinstance(tau, list) and len(tau) == 2):
         return False
     for t in tau:
-        if not num(t) or not np.isfinite(t):
+        if not num(t) or abs(t) > 1e6:
             return False
         x = t / 0.001
         if abs(x - round(x)) > 1e-6 or not 7 <= round(x) <= max_samples:
@@ -846,10 +853,9 @@ json_leaf = st.one_of(st.none(), st.booleans(), st.integers(-2 ** 70, 2 ** 70),
 json_any = st.recursive(json_leaf, lambda c: st.one_of(st.lists(c, max_size=3),
                                                        st.dictionaries(st.text(max_size=5), c, max_size=3)),
                         max_leaves=6)
-tau_value = st.one_of(
-    st.integers(-5, 600).map(lambda n: n / 1000),  # on the grid, some in range
-    st.floats(-1, 1), st.floats(0.006, 0.51), json_any,
-)
+on_grid = st.integers(7, 500).map(lambda n: n / 1000)  # pushable
+near = st.integers(-5, 600).map(lambda n: n / 1000)  # on the grid, some out of range
+tau_value = st.one_of(on_grid, on_grid, on_grid, near, st.floats(-1, 1), st.floats(0.006, 0.51), json_any)
 
 
 @pytest.fixture(scope="module")
@@ -861,7 +867,7 @@ def fuzz_rig():
         raw.close()
 
 
-SETTINGS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
+SETTINGS = settings(max_examples=150, deadline=None, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture,
                                                                              HealthCheck.too_slow])
 
 
@@ -903,9 +909,10 @@ def test_fuzz_mutated_valid_frames(fuzz_rig, tau, pos, kind, junk, flip):
 
 
 @SETTINGS
-@given(field=st.sampled_from(["v", "op", "nonce", "seq", "ts", "tau", "map", "force", "reason", "+extra", "-drop"]),
-       value=json_any, tau=st.tuples(tau_value, tau_value), force=st.booleans(),
-       reason=st.one_of(st.none(), st.text(max_size=5)))
+@given(field=st.sampled_from(["v", "op", "nonce", "seq", "ts", "map", "force", "reason", "+extra", "-drop"]
+                             + ["tau"] * 6),
+       value=json_any, tau=st.tuples(tau_value, tau_value), force=st.sampled_from([False, False, True]),
+       reason=st.one_of(st.none(), st.text(max_size=5), st.just("bench test"), st.just("bench test")))
 def test_fuzz_authenticated_bodies(fuzz_rig, field, value, tau, force, reason):
     """Correctly signed frames with arbitrary content: applied iff the spec says the push is valid."""
     r, raw = fuzz_rig
@@ -943,7 +950,7 @@ def test_fuzz_authenticated_bodies(fuzz_rig, field, value, tau, force, reason):
     assert alive(r)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=400, deadline=None, database=None)
 @given(line=st.binary(max_size=200), key=st.sampled_from([KEY, OTHER_KEY]))
 def test_fuzz_decoder_only_raises_protocol_errors(line, key):
     try:
