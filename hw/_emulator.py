@@ -13,10 +13,11 @@ Layout (see ``hw/PROTOCOL.md`` for the wire protocol):
   validated pair to the loop through a one-slot mailbox;
 * the **audit log** thread appends every request, reply and event.
 
-The plant is the linear cart-pendulum of eq. (15), discretised with a zero-order hold (the rig is
-emulated; a real controller replaces :meth:`Rig._read_sensor` and the actuator write). Its state is
-clipped at the physical stops (track +/- 0.5 m, pendulum +/- 90 degrees) so that a forced unstable
-pair cannot overflow it; the motor voltage saturates at +/- 12 V.
+The plant (``hw._plant``) is the nonlinear cart-pendulum of the simulation (eqs. (1)-(2), (5),
+friction), or the linear eq. (15) with ``plant="linear"``; the rig is emulated, and a real controller
+replaces :meth:`Rig._read_sensor` and the actuator write. The state is clipped at the physical stops
+(track +/- 0.5 m, pendulum +/- 90 degrees) so that a forced unstable pair cannot overflow it; the
+motor voltage saturates at +/- 10 V.
 """
 
 from __future__ import annotations
@@ -31,9 +32,6 @@ import socket
 import threading
 import time
 from typing import NamedTuple
-
-import numpy as np
-import scipy.linalg
 
 from jaxctcr import INHERENT_DELAY, SAMPLE_PERIOD, cart_pendulum
 from jaxctcr._protocol import (
@@ -54,12 +52,11 @@ from jaxctcr._protocol import (
 )
 
 from ._audit import AuditLog
+from ._plant import V_MAX as _V_MAX
+from ._plant import make_plant
 
 _HEX = frozenset("0123456789abcdef")
 _TRACE = 1 << 13  # samples of (n1, n2) history kept for inspection
-_TRACK = 0.5  # m
-_ANGLE = math.pi / 2  # rad
-_V_MAX = 12.0  # V
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +75,7 @@ class RigConfig:
         max_connections, idle_timeout: TCP resource bounds.
         min_lease, max_lease: bounds on the heartbeat period of a supervised lease.
         x0: initial plant state (x, theta, x', theta').
+        plant: ``"nonlinear"`` (the simulation's equations) or ``"linear"`` (eq. (15), ZOH).
     """
 
     max_delay: float = 0.5
@@ -91,8 +89,11 @@ class RigConfig:
     min_lease: float = 0.01
     max_lease: float = 3600.0
     x0: tuple = (0.0, 0.02, 0.0, 0.0)
+    plant: str = "nonlinear"
 
     def __post_init__(self):
+        if self.plant not in ("nonlinear", "linear"):
+            raise ValueError(f"RigConfig.plant must be 'nonlinear' or 'linear'; got {self.plant!r}")
         for name in ("max_delay", "window", "overrun_limit", "sensor_timeout", "ack_timeout",
                      "idle_timeout", "min_lease", "max_lease"):
             v = getattr(self, name)
@@ -199,15 +200,6 @@ def _check_structure(body: dict) -> str:
     return op
 
 
-def _zoh(A, B, dt):
-    n = A.shape[0]
-    M = np.zeros((n + 1, n + 1))
-    M[:n, :n] = A
-    M[:n, n] = B
-    E = scipy.linalg.expm(M * dt)
-    return E[:n, :n], E[:n, n]
-
-
 class Rig:
     """The reference controller and emulator. Use as a context manager or call start()/stop().
 
@@ -242,9 +234,7 @@ class Rig:
         self.boot = secrets.token_hex(8)
 
         sysm = cart_pendulum()
-        Ad, Bd = _zoh(np.asarray(sysm.A), np.asarray(sysm.B), self.dt)
-        self._Ad = [[float(v) for v in row] for row in Ad]
-        self._Bd = [float(v) for v in Bd]
+        self._plant = make_plant(cfg.plant, sysm, self.dt)
         self._K1 = [float(v) for v in sysm.K1]
         self._K2 = [float(v) for v in sysm.K2]
         self._x = [float(v) for v in cfg.x0]
@@ -411,15 +401,7 @@ class Rig:
         return self._x
 
     def _plant_step(self, V: float) -> None:
-        x, A, B = self._x, self._Ad, self._Bd
-        y = [A[r][0] * x[0] + A[r][1] * x[1] + A[r][2] * x[2] + A[r][3] * x[3] + B[r] * V for r in range(4)]
-        if y[0] > _TRACK or y[0] < -_TRACK:
-            y[0] = math.copysign(_TRACK, y[0])
-            y[2] = 0.0
-        if y[1] > _ANGLE or y[1] < -_ANGLE:
-            y[1] = math.copysign(_ANGLE, y[1])
-            y[3] = 0.0
-        self._x = y
+        self._x = self._plant.step(self._x, V)
 
     def _set_fault(self, message: str, k: int) -> None:
         if self._fault is None:
@@ -488,6 +470,19 @@ class Rig:
             self._stall = float(seconds)
         else:
             raise ValueError(f"unknown fault {fault!r}; use 'sensor' or 'stall'")
+
+    @property
+    def state(self) -> tuple:
+        """The emulated plant state (x, theta, x', theta')."""
+        return tuple(self._x)
+
+    def advance(self, n: int) -> None:
+        """Run n samples at once, off the clock (only before :meth:`start`; for tests and studies)."""
+        if self._started:
+            raise RuntimeError("advance() runs the loop off the clock; the real-time loop is running")
+        for _ in range(int(n)):
+            self._tick(self._k)
+            self._k += 1
 
     def wait_sample(self, k: int, timeout: float = 5.0) -> bool:
         deadline = time.monotonic() + timeout

@@ -40,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"accepted host clock offset, s (default {RigConfig.window})")
     p.add_argument("--overrun-limit", type=float, default=RigConfig.overrun_limit,
                    help=f"loop lateness that latches a fault, s (default {RigConfig.overrun_limit})")
+    p.add_argument("--plant", choices=("nonlinear", "linear"), default=RigConfig.plant,
+                   help="emulated plant: the simulation's nonlinear model (default) or eq. (15)")
     p.add_argument("--duration", type=float, default=None, help="stop by itself after this many seconds")
     return p
 
@@ -51,7 +53,7 @@ def main(argv=None) -> int:
         return 2
     try:
         cfg = RigConfig(max_delay=args.max_delay, safe=None if args.safe_off else tuple(args.safe),
-                        window=args.window, overrun_limit=args.overrun_limit)
+                        window=args.window, overrun_limit=args.overrun_limit, plant=args.plant)
         rig = Rig(args.key_file, cfg, log=args.log)
     except (ValueError, TypeError, OSError) as exc:
         print(f"python -m hw.rig: error: {exc}", file=sys.stderr)

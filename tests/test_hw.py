@@ -574,6 +574,25 @@ def test_loop_stall_is_caught_by_the_watchdog(key_file):
         assert ei.value.code == "fault"
 
 
+@pytest.mark.parametrize("plant", ["nonlinear", "linear"])
+def test_emulated_loop_is_stable_where_the_map_says(plant):
+    """Off the clock: the emulator's closed loop holds the pendulum at T1 and T2, loses it at (0.1, 0.1)."""
+    peak = {}
+    for pair in ((7, 7), (54, 48), (100, 100)):
+        r = hw.Rig(KEY, hw.RigConfig(plant=plant, x0=(0.0, 0.02, 0.0, 0.0)), log=None)
+        r._force = hw.InForce(pair[0], pair[1], 0, "", "push")
+        r.advance(1000)
+        th0 = abs(r.state[1])
+        r.advance(2000)
+        peak[pair] = (th0, abs(r.state[1]), r.state)
+        r.stop()
+    for pair in ((7, 7), (54, 48)):
+        th0, th1, state = peak[pair]
+        assert th1 < 2e-3 and all(np.isfinite(state)), (pair, state)
+    th0, th1, state = peak[(100, 100)]
+    assert th1 > 0.05 and all(np.isfinite(state)), state  # diverged (to the stops), never overflowed
+
+
 # ------------------------------------------------------------------------------------------------
 # restart, audit log, CLI process
 # ------------------------------------------------------------------------------------------------
