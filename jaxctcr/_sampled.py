@@ -39,6 +39,7 @@ h / 2 in each delay, and the rates differ most where the rightmost root is fast.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -121,6 +122,10 @@ class _Loop:
 
     def __init__(self, rig: CartPendulum, h: float, bandwidth):
         Ad, Bd = zoh_discretise(rig.A, rig.B, h)
+        self.Ad_minus_I = Ad - np.eye(4)
+        self.Bd = Bd
+        self.K = (np.asarray(rig.K1), np.asarray(rig.K2))
+        self.h, self.bandwidth = h, bandwidth
         a = np.poly(Ad)
 
         def num(K):
@@ -141,6 +146,42 @@ class _Loop:
                 term = np.polyadd(np.polymul(num(Kp), dD), np.polymul(num(Kv), nD))
                 self.channel.append(_pad(term, 6))
         self.width = self.base.size                          # 5 (ideal) or 6 (filter)
+
+    def characteristic(self, w, d):
+        """det(zI - Ad + Bd G(z)) at z = 1 + w (the same zeros as p(z) away from z = 0), batched:
+        w (N,) complex, d (N, 2) samples. Written in w = z - 1 because the roots of interest sit
+        near z = 1, where the polynomial's coefficients cancel (about 1e-9 relative in z)."""
+        log_z = np.log1p(w)
+        G = 0
+        for j, K in enumerate(self.K):
+            shift = np.exp(-d[:, j] * log_z)[:, None]
+            if self.bandwidth is None:
+                G = G + shift * K[None, :]
+            else:
+                wc, h = self.bandwidth, self.h
+                Dz = wc * w / (wc * h + (1 + wc * h) * w)
+                Kp = K * np.array([1.0, 1.0, 0.0, 0.0])
+                Kv = np.array([K[2], K[3], 0.0, 0.0])
+                G = G + shift * (Kp[None, :] + Dz[:, None] * Kv[None, :])
+        M = w[:, None, None] * np.eye(4) - self.Ad_minus_I + self.Bd[None, :, None] * G[:, None, :]
+        return np.linalg.det(M)
+
+    def polish(self, z, d, iterations: int = 4):
+        """Newton on :meth:`characteristic` from the companion estimates z; keeps a step only
+        where it lowers the residual. Returns the refined w = z - 1."""
+        w = z.astype(np.complex128) - 1.0
+        f = self.characteristic(w, d)
+        for _ in range(iterations):
+            delta = 1e-7 * np.maximum(np.abs(w), 1e-9)
+            df = (self.characteristic(w + delta, d) - self.characteristic(w - delta, d)) / (2 * delta)
+            with np.errstate(all="ignore"):
+                step = f / df
+            w_new = w - np.where(np.isfinite(step), step, 0)
+            f_new = self.characteristic(w_new, d)
+            better = (np.abs(f_new) < np.abs(f)) & (np.abs(w_new - w) < 1e-6)
+            w = np.where(better, w_new, w)
+            f = np.where(better, f_new, f)
+        return w
 
     def polynomial(self, d1: int, d2: int) -> np.ndarray:
         D = max(d1, d2)
@@ -173,6 +214,7 @@ class SampledStability:
         delays: (..., 2) the same in samples, d_j = tau_j / h.
         rho: spectral radius max |z| of p(z); the loop is stable iff rho < 1.
         dominant: the root z of largest modulus (Im >= 0 of a conjugate pair).
+        log_rho: ln(rho), computed as Re log1p(z - 1) (accurate where rho is close to 1).
         rate: ln(rho) / h, 1/s: the equivalent continuous-time decay rate (compare Re(s_dom)).
         stable: rho < 1.
         sample_period: h, seconds; velocity_bandwidth: omega_c, rad/s, or None (ideal).
@@ -182,12 +224,13 @@ class SampledStability:
     delays: np.ndarray
     rho: np.ndarray
     dominant: np.ndarray
+    log_rho: np.ndarray
     sample_period: float
     velocity_bandwidth: float | None
 
     @property
     def rate(self) -> np.ndarray:
-        return np.log(self.rho) / self.sample_period
+        return self.log_rho / self.sample_period
 
     @property
     def stable(self) -> np.ndarray:
@@ -197,6 +240,45 @@ class SampledStability:
     def equivalent_root(self) -> np.ndarray:
         """ln(z_dominant) / h: the continuous-time root the dominant z stands for (1/s)."""
         return np.log(self.dominant.astype(np.complex128)) / self.sample_period
+
+
+@contextlib.contextmanager
+def _single_threaded_blas():
+    """OpenBLAS at one thread for the duration (restored after), best effort.
+
+    The companion eigenproblems are many and small (n <= ~200): a threaded LAPACK gains nothing
+    on them and, on a busy machine, its spinning threads made each call 5-7 times slower
+    (measured: 100 ms against 15 ms at n = 184 on 2 shared cores)."""
+    handles = []
+    try:
+        import ctypes
+
+        with open("/proc/self/maps") as fh:
+            paths = sorted({line.split()[-1] for line in fh if "openblas" in line.lower() and "/" in line})
+        for path in paths:
+            lib = ctypes.CDLL(path)
+            for prefix in ("scipy_openblas", "openblas"):
+                for suffix in ("64_", ""):
+                    get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                    set_ = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                    if get is not None and set_ is not None:
+                        handles.append((set_, int(get())))
+                        break
+                else:
+                    continue
+                break
+        for set_, _ in handles:
+            set_(1)
+    except Exception:           # no /proc, no OpenBLAS, another BLAS: leave it as it is
+        handles = []
+    try:
+        yield
+    finally:
+        for set_, n in handles:
+            try:
+                set_(n)
+            except Exception:
+                pass
 
 
 def _largest_roots(polys: np.ndarray) -> np.ndarray:
@@ -230,8 +312,9 @@ def sampled_spectral_radius(taus, *, rig=None, sample_period: float = SAMPLE_PER
         velocity_bandwidth: omega_c of the filtered differentiator, rad/s; None for ideal velocities.
         progress: show a progress bar (None: only for large grids).
 
-    Returns a :class:`SampledStability`. Accuracy: the companion eigenvalues agree with the
-    eigenvalues of the lifted 4 (D + 1)-dimensional state matrix to about 1e-6 in ``rate`` (1/s).
+    Returns a :class:`SampledStability`. The companion matrix of p(z) gives every root (to about
+    1e-9 in z, 1e-6 /s in ``rate``: the coefficients cancel near z = 1); the dominant one is then
+    polished by Newton on det(zI - Ad + Bd G(z)) written in w = z - 1, to about 1e-13 in z.
     """
     h = float(sample_period)
     d = delays_in_samples(taus, h)
@@ -239,20 +322,25 @@ def sampled_spectral_radius(taus, *, rig=None, sample_period: float = SAMPLE_PER
     loop = _Loop(_rig(rig), h, _check_bandwidth(velocity_bandwidth))
     flat = d.reshape(-1, 2)
     dom = np.zeros(flat.shape[0], dtype=np.complex128)
+    log_rho = np.zeros(flat.shape[0])
     Dmax = flat.max(axis=1) if flat.size else np.zeros(0, dtype=np.int64)
     show = (flat.shape[0] > _PROGRESS_POINTS) if progress is None else bool(progress)
     groups = np.unique(Dmax)
-    with tqdm(total=flat.shape[0], desc="sampled-data radius", unit="pt", disable=not show) as bar:
+    with tqdm(total=flat.shape[0], desc="sampled-data radius", unit="pt", disable=not show) as bar, \
+            _single_threaded_blas():
         for D in groups:
             idx = np.nonzero(Dmax == D)[0]
             for start in range(0, idx.size, _CHUNK):
                 chunk = idx[start:start + _CHUNK]
                 polys = np.stack([loop.polynomial(int(flat[i, 0]), int(flat[i, 1])) for i in chunk])
-                dom[chunk] = _largest_roots(polys)
+                z = _largest_roots(polys)
+                w = loop.polish(z, flat[chunk])
+                dom[chunk] = 1.0 + w
+                log_rho[chunk] = np.log1p(w).real
                 bar.update(chunk.size)
     shape = d.shape[:-1]
-    dom = dom.reshape(shape)
-    return SampledStability(taus=arr, delays=d, rho=np.abs(dom), dominant=dom, sample_period=h,
+    return SampledStability(taus=arr, delays=d, rho=np.exp(log_rho).reshape(shape),
+                            dominant=dom.reshape(shape), log_rho=log_rho.reshape(shape), sample_period=h,
                             velocity_bandwidth=_check_bandwidth(velocity_bandwidth))
 
 

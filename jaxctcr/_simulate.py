@@ -346,7 +346,7 @@ def _sample(cfg: _Config, prm: _Params, d, carry: _Carry, k):
         def sub(_, qq):
             return _rk4(cfg, prm, qq, lambda frac, qs: V)
 
-        qn = jax.lax.fori_loop(0, cfg.substeps, sub, q, unroll=True)
+        qn = jax.lax.fori_loop(0, cfg.substeps, sub, q)
     else:
         def sub(i, state):
             qq, bb, V0, V0raw = state
@@ -462,14 +462,16 @@ class SimulationResult:
             disturbances or, without any, the run started on the periodic steady state of eq. (24)
             (of the linear loop eq. (19)), so that the start-up is the disturbance. Decaying: the
             envelope is the running maximum from the right, fitted between
-            min(0.1, max(1e-3, sqrt(lo / peak))) of its peak and lo = max(1e-7 peak, 1.5 floor),
+            min(0.1, max(1e-3, sqrt(lo / peak))) of its peak and lo = max(1e-7 peak, 3 floor)
+            (from half the peak when that leaves less than a factor of 2),
             late enough for the faster roots to have died out. Growing (peak in the last 20 % of
             the run, tenfold): the running maximum from the left, from 0.2 s after the disturbance
             to the peak (or to where a run diverged past 1e6). Negative when it decays, so that it
             compares with Re(s_dominant) of eq. (20): eq. (19) reproduces it to about 2 % once
             the run is long enough to fall to 1e-7 (7 s at T2); with quantisation and friction
             the floor limits the fit to the first decade or so, and the rate is rough. NaN when
-            there is no deviation (no disturbance, a start on the steady state).
+            there is no deviation, or when its peak stays under 6 floors (too close to the noise
+            to fit: the default motor impulse in the nonlinear model with quantised encoders).
         saturation: fraction of samples with |V| at the voltage limit.
         exceed_time_s: first time the bound was left (NaN if never).
     """
@@ -674,16 +676,14 @@ def _decay_and_settling(t, dev, t0, settle_floor, stop_index=None):
         return _fit_slope(tt[w], env[w]), math.nan
     floor = max(settle_floor, _noise_floor(yy))
     env = np.maximum.accumulate(yy[::-1])[::-1]
-    lo = max(peak * 1e-7, 1.5 * floor)
+    lo = max(peak * 1e-7, 3.0 * floor)
     # The lower half (in log) of the available range, from 0.1 to 1e-3 of the peak at most: late
     # enough for the faster roots to have died out, long enough to average the oscillation.
     start = min(0.1, max(1e-3, math.sqrt(lo / peak))) * peak
     w = (idx >= ip) & (env <= start) & (env >= lo) & (env > 0)
-    if w.sum() < 4:                     # a short way down to the floor: fit what there is
+    if start < 2 * lo or w.sum() < 4:   # a short way down to the floor: fit what there is
         w = (idx >= ip) & (env <= 0.5 * peak) & (env >= lo) & (env > 0)
-    if w.sum() < 4:
-        w = (idx >= ip) & (env > 0)
-    rate = _fit_slope(tt[w], env[w])
+    rate = _fit_slope(tt[w], env[w]) if (lo < 0.5 * peak and w.sum() >= 4) else math.nan
     band = max(0.02 * peak, floor)
     above = np.nonzero(yy > band)[0]
     if above.size == 0:

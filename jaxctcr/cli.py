@@ -224,6 +224,64 @@ def _run_curves(args):
 
 # --- simulate (time domain) ---------------------------------------------------------------------
 
+def _add_simulate(sub):
+    p = sub.add_parser(
+        "simulate", help="the rig in the time domain: eq. (24) tracking under delayed digital feedback",
+        description="Simulate the cart-pendulum rig (nonlinear eqs. (1)-(2), friction, 1 kHz digital "
+        "controller with quantised encoders), or with --linear the linear delayed model eq. (19). "
+        "--tau are the TOTAL delays in seconds (7 ms inherent included), whole milliseconds.")
+    p.add_argument("system", choices=["cart-pendulum"], help="the rig (only 'cart-pendulum')")
+    p.add_argument("--tau", nargs=2, type=float, required=True, metavar=("T1", "T2"),
+                   help="total delays tau1 (x, x') and tau2 (theta, theta'), seconds")
+    p.add_argument("--duration", type=float, default=20.0, metavar="D", help="seconds (default 20)")
+    p.add_argument("--disturbance", action="append", default=[], metavar="KIND@T[:SIZE]",
+                   help="impulse: motor@T[:SIZE] (torque on the motor, SIZE N s at the rack, default 0.1) "
+                   "or pendulum@T[:SIZE] (force at the tip, N s, default 0.008); repeatable")
+    p.add_argument("--linear", action="store_true", help="the linear delayed model eq. (19)")
+    p.add_argument("--out", metavar="FILE.h5", help="write t, x, theta, x_d, V and the summary (HDF5)")
+    p.add_argument("--plot", metavar="FILE.png", help="save the figures (paper's Figs. 4-7)")
+    p.add_argument("--json", action="store_true",
+                   help="print {tau, stable, rms_tracking_error_m, max_abs_theta_rad, settling_time_s, decay_rate}")
+    p.set_defaults(func=_run_simulate)
+
+
+def _run_simulate(args):
+    import os
+    from ._simulate import parse_disturbance, simulate
+
+    dists = [parse_disturbance(s) for s in args.disturbance]
+    for path, flag in ((args.out, "--out"), (args.plot, "--plot")):
+        if path:
+            folder = os.path.dirname(os.path.abspath(path))
+            if not os.path.isdir(folder):
+                raise CLIError(f"{flag}: folder {folder} does not exist; create it first")
+    res = simulate(args.tau, args.duration, disturbances=dists, linear=args.linear)
+    if args.out:
+        res.to_hdf5(args.out)
+    if args.plot:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        handles = res.plot()
+        handles["fig"].savefig(args.plot, dpi=120)
+        plt.close(handles["fig"])
+    info = res.summary()
+    if args.json:
+        _print_json(info)
+    else:
+        fmt = lambda v, spec: "n/a" if v is None else format(v, spec)
+        print(f"tau = {info['tau']} s ({res.settings['model']} model, {res.settings['controller']} controller, "
+              f"{args.duration:g} s)")
+        print(f"   stable (bounded)      {info['stable']}")
+        print(f"   rms tracking error    {fmt(info['rms_tracking_error_m'], '.6g')} m (t >= 2 s)")
+        print(f"   max |theta|           {fmt(info['max_abs_theta_rad'], '.6g')} rad")
+        print(f"   settling time         {fmt(info['settling_time_s'], '.4g')} s")
+        print(f"   decay rate            {fmt(info['decay_rate'], '.4g')} 1/s")
+        if args.out:
+            print(f"wrote {args.out}")
+    return 0
+
+
 # --- schedule -----------------------------------------------------------------------------------
 
 def _parse_schedule_window(items, m):
