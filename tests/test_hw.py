@@ -200,6 +200,25 @@ def test_silent_peer_times_out(key_file):
             c.close()
 
 
+def test_connection_limit_is_a_clear_refusal(key_file):
+    with live_rig(max_connections=1) as (r, url, port):
+        first = Raw(port)
+        first.hello()
+        with pytest.raises(H.RigRefused, match="already serves 1 connections") as ei:
+            H.read_delays(url, key_file, retries=0)
+        assert ei.value.code == "busy"
+        first.close()
+        t0 = time.monotonic()  # the slot comes back once the first host has gone
+        while time.monotonic() - t0 < 5:
+            try:
+                assert H.read_delays(url, key_file, retries=0)["tau"] == [0.007, 0.007]
+                break
+            except H.RigRefused:
+                time.sleep(0.05)
+        else:
+            raise AssertionError("the connection slot was not released")
+
+
 # ------------------------------------------------------------------------------------------------
 # authentication and replays
 # ------------------------------------------------------------------------------------------------
