@@ -272,8 +272,7 @@ def _project_point(arrs, x0, wscale, iterations: int = 8):
     def body(_, x):
         F = _F(arrs, x)
         J, D = _scaled_jac(arrs, x, wscale)
-        M = J @ J.T
-        dy = -J.T @ jnp.linalg.solve(M, F)
+        dy = -J.T @ _solve2(J @ J.T, F)
         dx = D * dy
         ok = jnp.all(jnp.isfinite(dx))
         lim = 0.5
@@ -282,11 +281,14 @@ def _project_point(arrs, x0, wscale, iterations: int = 8):
         return jnp.where(ok, x + dx, x)
 
     x = jax.lax.fori_loop(0, iterations, body, x0)
-    v, scale = _ce(arrs, x[0], x[1:])
-    scale = jnp.maximum(scale, 1e-300)
-    J, _ = _scaled_jac(arrs, x, wscale)
-    sv = jnp.linalg.svd(J, compute_uv=False)
-    return x, jnp.abs(v) / scale, sv[-1] / scale
+    res, sing = _residual_point(arrs, x, wscale)
+    return x, res, sing
+
+
+def _solve2(M, F):
+    """M^{-1} F for a 2x2 M (explicit; inf/nan where M is singular, caught by the callers)."""
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    return jnp.stack([M[1, 1] * F[0] - M[0, 1] * F[1], M[0, 0] * F[1] - M[1, 0] * F[0]]) / det
 
 
 def _project_on_face(arrs, x0, wscale, face, bound, iterations: int = 10):
@@ -370,30 +372,42 @@ _affine_margin_batch = jax.jit(jax.vmap(_affine_margin, in_axes=(None, None, 0))
 _affine_kernel2_batch = jax.jit(jax.vmap(_affine_kernel2, in_axes=(None, None, 0)))
 
 
+#: Static batch sizes of the vmapped kernels (few shapes, so few compilations); larger batches are
+#: processed in chunks of the largest.
+BUCKETS = (256, 2048, 16384)
+
+
 def _bucket(n: int) -> int:
-    """Static batch sizes: powers of 4 from 256 (few shapes, so few compilations; <= 4x padding)."""
-    b = 256
-    while b < n:
-        b *= 4
-    return b
+    for b in BUCKETS:
+        if n <= b:
+            return b
+    return BUCKETS[-1]
 
 
 def _padded(fn, n, consts, batched):
-    """Call a jitted vmapped ``fn(*consts, *batched)`` with the batch padded to a power of two (few
-    distinct shapes, few compilations); returns numpy outputs cut back to n rows."""
+    """Call a jitted vmapped ``fn(*consts, *batched)`` on batches padded to a static size (chunks of
+    the largest bucket beyond it); returns numpy outputs cut back to n rows."""
     if n == 0:
         return None
-    N = _bucket(n)
-    padded = []
-    for b in batched:
-        b = np.asarray(b)
-        if N > n:
-            b = np.concatenate([b, np.repeat(b[-1:], N - n, axis=0)], axis=0)
-        padded.append(jnp.asarray(b))
-    out = fn(*consts, *padded)
-    if isinstance(out, tuple):
-        return tuple(np.asarray(o)[:n] for o in out)
-    return np.asarray(out)[:n]
+    big = BUCKETS[-1]
+    outs = []
+    for c0 in range(0, n, big):
+        c1 = min(n, c0 + big)
+        k = c1 - c0
+        N = _bucket(k)
+        padded = []
+        for b in batched:
+            b = np.asarray(b)[c0:c1]
+            if N > k:
+                b = np.concatenate([b, np.repeat(b[-1:], N - k, axis=0)], axis=0)
+            padded.append(jnp.asarray(b))
+        out = fn(*consts, *padded)
+        outs.append(tuple(np.asarray(o)[:k] for o in out) if isinstance(out, tuple) else np.asarray(out)[:k])
+    if len(outs) == 1:
+        return outs[0]
+    if isinstance(outs[0], tuple):
+        return tuple(np.concatenate([o[i] for o in outs]) for i in range(len(outs[0])))
+    return np.concatenate(outs)
 
 
 def _project(red_arrs, X, wscale):
@@ -578,7 +592,7 @@ def _trace(arrs, x0, tdir, wscale, hmax, maxp: int):
         def body(_, y):
             F = _F(arrs, y)
             J, _ = _scaled_jac(arrs, y, wscale)
-            dy = -J.T @ jnp.linalg.solve(J @ J.T, F)
+            dy = -J.T @ _solve2(J @ J.T, F)
             return jnp.where(jnp.all(jnp.isfinite(dy)), y + D * dy, y)
 
         y = jax.lax.fori_loop(0, 6, body, y)

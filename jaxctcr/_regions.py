@@ -91,9 +91,11 @@ class StabilityMap:
 # NU at zero delay and along one-delay paths
 # --------------------------------------------------------------------------------------------
 
-def _nu_zero_delay(system) -> int:
+def _nu_zero_delay(system, zero_root: bool = False) -> int:
     ev = np.linalg.eigvals(zero_delay_matrix(system))
     on_axis = np.abs(ev.real) <= 1e-10 * np.maximum(1.0, np.abs(ev))
+    if zero_root:       # the persistent root s = 0 is not unstable and never crosses
+        on_axis &= np.abs(ev) > 1e-8 * max(1.0, float(np.abs(ev).max()))
     if np.any(on_axis):
         raise StabilityMapError(
             f"the delay-free system has a root on the imaginary axis ({ev[on_axis][0]:.6g}); NU at zero "
@@ -236,7 +238,12 @@ def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None,
     zero_root = bool(abs(qp.coeffs[:, -1].sum()) <= 1e-12 * max(np.abs(qp.coeffs[:, -1]).sum(), 1e-300))
 
     # NU at zero delay, then along the fixed delays (one-delay paths), to the slice origin
-    nu0 = _nu_zero_delay(system)
+    nu0 = _nu_zero_delay(system, zero_root)
+    if zero_root:
+        import warnings
+        warnings.warn("s = 0 is a characteristic root for every delay (CE(0) = sum_k p_k(0) = 0): the system is "
+                      "nowhere asymptotically stable (stable is False everywhere); NU counts Re s > 0 only and "
+                      "real roots passing through s = 0 are not tracked", RuntimeWarning, stacklevel=2)
     at = np.zeros(m)
     nu_origin = nu0
     for J, v in sorted(fix.items()):
@@ -284,7 +291,7 @@ def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None,
     if np.any(nu < 0):
         raise StabilityMapError(f"negative NU ({nu.min()}) from the crossing count: a curve was missed or "
                                 "a tendency is wrong; rerun with a larger n_omega / ndiv")
-    if validate:
+    if validate and not zero_root:
         out.validation = validate_map(out, validate, seed=seed)
     return out
 
