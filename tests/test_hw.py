@@ -20,6 +20,8 @@ import time
 import h5py
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
 
 import hw
 import jaxctcr
@@ -882,9 +884,6 @@ def _would_apply(body, nonce, max_samples=500):
     return True
 
 
-hyp = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, assume, given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
 
 json_leaf = st.one_of(st.none(), st.booleans(), st.integers(-2 ** 70, 2 ** 70),
                       st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=20))
