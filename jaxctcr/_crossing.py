@@ -947,23 +947,15 @@ def _loops_general(red: Reduced, omega_max, n_omega: int = 768, n_theta: int = 2
 
 def _loops_general_uncached(red: Reduced, omega_max, n_omega: int, n_theta: int, hmax: float, maxp: int):
     """General path: trace every kernel curve by continuation from the seeds of the (omega, theta_1)
-    sweep; a seed within reach of a traced curve is covered."""
-    from scipy.spatial import cKDTree
-
+    sweep; a seed on (within 1e-3, scaled, of) a traced curve is covered."""
     arrs = red.arrays()
     wscale = omega_max / TWO_PI
     seeds, _, _ = _seeds_general(red, omega_max, n_omega, n_theta, wscale)
     loops = []
     if seeds.shape[0] == 0:
         return loops, wscale
-    box = np.array([1e3 * omega_max / wscale + 10.0, TWO_PI, TWO_PI])
-
-    def keyed(X):
-        K = np.column_stack([X[:, 0] / wscale, np.mod(X[:, 1], TWO_PI), np.mod(X[:, 2], TWO_PI)])
-        return np.minimum(K, np.nextafter(box, 0))
-
     covered = np.zeros(seeds.shape[0], bool)
-    cov_r = 3.0 * hmax
+    cov_r = 1e-3          # seeds lie on their curve; traced chords deviate from it by ~1e-6
     for _ in range(256):
         todo = np.flatnonzero(~covered)
         if todo.size == 0:
@@ -984,14 +976,46 @@ def _loops_general_uncached(red: Reduced, omega_max, n_omega: int, n_theta: int,
             bad = np.zeros(X.shape[0], bool)
             bad[[0, -1]] = True
             loop = _Loop(X, False, np.zeros(2, np.int64), bad)
+        if loops and _polyline_distance(loops, loop.X[loop.X.shape[0] // 2][None], wscale)[0] < cov_r:
+            covered[todo[0]] = True       # a second trace of a known curve (not expected): dropped
+            continue
         loops.append(loop)
-        tree = cKDTree(keyed(loop.X), boxsize=box)
-        dist, _ = tree.query(keyed(seeds[todo]))
+        dist = _polyline_distance([loop], seeds[todo], wscale)
         covered[todo[dist < cov_r]] = True
         covered[todo[0]] = True
     else:
         warnings.warn("kernel tracing stopped after 256 curves; some seeds were left", RuntimeWarning)
     return loops, wscale
+
+
+def _polyline_distance(loops, P, wscale):
+    """Distance (scaled omega/wscale, phases mod 2 pi) from points P to the nearest segment of the
+    lifted polylines of ``loops``."""
+    from scipy.spatial import cKDTree
+
+    V = np.concatenate([L.X for L in loops])
+    nxt = np.concatenate([np.concatenate([L.X[1:], L.X[-1:]]) for L in loops])
+    prv = np.concatenate([np.concatenate([L.X[:1], L.X[:-1]]) for L in loops])
+    sc = np.array([wscale, 1.0, 1.0])
+    wmax = max(float(V[:, 0].max()), float(np.max(P[:, 0]))) / wscale
+    box = np.array([4.0 * wmax + 10.0, TWO_PI, TWO_PI])
+
+    def keyed(X):
+        K = X / sc
+        K[:, 1:] = np.mod(K[:, 1:], TWO_PI)
+        return np.minimum(K, np.nextafter(box, 0))
+
+    _, idx = cKDTree(keyed(V), boxsize=box).query(keyed(P))
+    best = np.full(P.shape[0], np.inf)
+    for Q in (nxt[idx], prv[idx]):
+        a = V[idx] / sc
+        b = Q / sc
+        d = P / sc - a
+        d[:, 1:] = np.mod(d[:, 1:] + np.pi, TWO_PI) - np.pi
+        e = b - a
+        t = np.clip(np.sum(d * e, axis=1) / np.maximum(np.sum(e * e, axis=1), 1e-300), 0, 1)
+        best = np.minimum(best, np.linalg.norm(d - t[:, None] * e, axis=1))
+    return best
 
 
 # --------------------------------------------------------------------------------------------
