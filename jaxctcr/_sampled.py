@@ -32,9 +32,13 @@ Where the sampled and the continuous maps differ (measured with this module and
 Re(s_dom) = -2.758 and -2.978 of the continuous model; but at (30, 7) ms the continuous map says
 -3.08 while the digital loop decays at only -0.81 /s. There a fast root (about 175 rad/s) sits
 near the tau2 ~ 8 ms stability boundary, and the hold adds about half a sample of delay
-(phase omega h / 2 = 5 degrees at 175 rad/s), which pushes it most of the way across. The maps
-differ wherever a crossing of high frequency omega_c is close: the shift of the boundary is about
-h / 2 in each delay, and the rates differ most where the rightmost root is fast.
+(phase omega h / 2 = 5 degrees at 175 rad/s), which pushes it most of the way across. Checked
+(:func:`compare_with_continuous`): the continuous map half a sample later, at tau + h/2, gives
+-2.75961, -2.97874 and -0.866 at these points against the digital -2.75960, -2.97873 and -0.812.
+The maps differ wherever a crossing of high frequency omega_c is close: the boundary shifts by
+about h/2 in each delay, and the rates differ most where the rightmost root is fast. Even at zero
+delay the digital loop is not the continuous one: -2.7363 against -2.7346 (the continuous loop at
+(0.5, 0.5) ms: -2.7363).
 """
 
 from __future__ import annotations
@@ -51,9 +55,11 @@ from ._system import check_taus
 
 __all__ = [
     "SampledStability",
+    "SampledComparison",
     "sampled_characteristic_polynomial",
     "sampled_spectral_radius",
     "sampled_map",
+    "compare_with_continuous",
     "zoh_discretise",
     "delays_in_samples",
 ]
@@ -362,3 +368,42 @@ def sampled_map(tau1_max: float = 0.180, tau2_max: float = 0.170, *, step: float
     grid = np.stack(np.meshgrid(t1, t2, indexing="ij"), axis=-1)
     return sampled_spectral_radius(grid, rig=rig, sample_period=h, velocity_bandwidth=velocity_bandwidth,
                                    progress=progress)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SampledComparison:
+    """The digital loop against the continuous map eq. (20) at the same delay points (1/s).
+
+    Attributes (shape of the points):
+        sampled_rate: ln(rho) / h of the digital loop.
+        continuous_rate: Re(s_dominant) of eq. (20) at tau.
+        half_sample_rate: Re(s_dominant) at tau + h / 2 (the hold's average extra delay).
+        disagree: the two maps differ on stability (sampled_rate < 0) != (continuous_rate < 0).
+    """
+
+    taus: np.ndarray
+    sampled_rate: np.ndarray
+    continuous_rate: np.ndarray
+    half_sample_rate: np.ndarray
+
+    @property
+    def disagree(self) -> np.ndarray:
+        return (self.sampled_rate < 0) != (self.continuous_rate < 0)
+
+
+def compare_with_continuous(sampled: SampledStability, *, rig=None) -> SampledComparison:
+    """The continuous rightmost roots (:func:`jaxctcr.rightmost_roots`) at the points of ``sampled``.
+
+    The continuous map half a sample later (tau + h/2) reproduces the digital rates to 1e-5 /s at
+    T1 and T2 and to 0.06 /s at (30, 7) ms, where the two maps differ by 2.3 /s: the zero-order hold
+    delays by about h/2 on average, which matters where the rightmost root is fast.
+    """
+    from ._roots import rightmost_roots
+
+    if not isinstance(sampled, SampledStability):
+        raise TypeError(f"expected a SampledStability (sampled_spectral_radius(...)); got {type(sampled).__name__}")
+    r = _rig(rig)
+    cont = rightmost_roots(r, sampled.taus, count=1).roots[..., 0].real
+    half = rightmost_roots(r, sampled.taus + sampled.sample_period / 2, count=1).roots[..., 0].real
+    return SampledComparison(taus=sampled.taus, sampled_rate=sampled.rate, continuous_rate=cont,
+                             half_sample_rate=half)

@@ -42,15 +42,16 @@ Defaults, with the reasons:
 
 * ``voltage_limit`` = 10 V: the full-scale output of the +-10 V analogue output that drives the
   power amplifier of a rig of this class. The paper states the actuator never saturates in its
-  experiments; the eq. (24) trajectory needs about 0.5 V and the default disturbances stay below
-  the limit in the stable pairs, so it only acts once a loop is unstable (``saturation`` reports
-  the fraction of samples at the limit).
+  experiments; the eq. (24) trajectory itself needs about 0.5 V (the encoders' quantisation adds
+  about 2 V rms through the velocity filter, below) and the default disturbances peak at 7-9 V,
+  so at T1 and T2 it acts only for a sample or two at a disturbance, and it shapes the response
+  once a loop is unstable (``saturation`` reports the fraction of samples at the limit).
 * ``velocity_bandwidth`` = 200 rad/s (32 Hz): "much larger than the system bandwidth" (7 times
   the fastest closed-loop root at T1, -27 rad/s, and 70 times the dominant pair), and the highest
   round value at which the quantisation noise leaves the actuator in its linear range, as the paper
   reports: one theta count makes a velocity step of omega_c dtheta / (1 + omega_c h), times
   K_4 = 32 V s/rad. Measured at T1 and T2 over 10 s: 200 rad/s never reaches the 10 V limit
-  (V 99th percentile 7.6 V); 300 rad/s saturates 2-3 % of the samples, 500 rad/s 3-6 %,
+  (V 99th percentile 7.6 V); 300 rad/s saturates 1.7-2.8 % of the samples, 500 rad/s 3-6 %,
   1000 rad/s 7-10 %. The filter is not innocent: with :func:`jaxctcr.sampled_spectral_radius` the
   digital loop's rate is -3.10 at T1 and -3.35 at T2 with it (ideal velocities: -2.760 and
   -2.979; 500 rad/s: -2.89, -3.12), T2 still the faster, and (30, 7) ms turns unstable.
@@ -111,7 +112,7 @@ SUBSTEPS = 10
 #: unstable, as the rig's operator would.
 BOUNDS = {"tracking_error_m": 0.05, "theta_rad": 0.10}
 #: Default disturbance sizes, N s: a clearly visible, linear-range response at T2, below the
-#: voltage limit: the motor impulse moves the cart about 5 mm off its track (peak V about 6 V), the
+#: voltage limit: the motor impulse moves the cart about 5 mm off its track (peak V about 8 V), the
 #: pendulum impulse tips the pendulum about 2 degrees (peak V about 7 V).
 DISTURBANCE_SIZES = {"motor": 0.1, "pendulum": 0.008}
 #: Karnopp stiction band on the cart velocity, m/s (above the velocity change of one step).
@@ -248,7 +249,6 @@ class _Carry(NamedTuple):
     sse: jax.Array
     cnt: jax.Array
     max_th: jax.Array
-    max_err: jax.Array
     exceed_k: jax.Array
     n_sat: jax.Array
 
@@ -392,7 +392,6 @@ def _sample(cfg: _Config, prm: _Params, d, carry: _Carry, k):
         sse=carry.sse + jnp.where(in_rms, err * err, 0.0),
         cnt=carry.cnt + in_rms.astype(carry.cnt.dtype),
         max_th=jnp.maximum(carry.max_th, jnp.where(valid, jnp.abs(q[0, 1]), 0.0)),
-        max_err=jnp.maximum(carry.max_err, jnp.where(valid, jnp.abs(err), 0.0)),
         exceed_k=jnp.where((carry.exceed_k < 0) & out, k, carry.exceed_k),
         n_sat=carry.n_sat + (valid & (jnp.abs(V_raw[0]) > prm.vlim)).astype(carry.n_sat.dtype),
     )
@@ -969,6 +968,6 @@ def _initial_carry(cfg, rig, flat_taus, flat_d, x0, amp, omega, h, dt, K, ss_sta
     return _Carry(
         q=jnp.asarray(q), buf=jnp.asarray(buf), p_prev=jnp.asarray(p_prev), v_est=jnp.asarray(v_est),
         frozen=jnp.zeros((N, R), dtype=bool), freeze_k=jnp.full((N, R), -1, dtype=jnp.int64), sse=jnp.asarray(z), cnt=jnp.zeros(N, dtype=jnp.int64),
-        max_th=jnp.asarray(z), max_err=jnp.asarray(z), exceed_k=jnp.full(N, -1, dtype=jnp.int64),
+        max_th=jnp.asarray(z), exceed_k=jnp.full(N, -1, dtype=jnp.int64),
         n_sat=jnp.zeros(N, dtype=jnp.int64),
     )

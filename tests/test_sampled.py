@@ -138,3 +138,22 @@ def test_bad_input_names_the_fix():
         sampled_map(step=0.0015)
     with pytest.raises(TypeError, match="CartPendulum"):
         sampled_spectral_radius([0.007, 0.007], rig=object())
+
+
+def test_compare_with_continuous():
+    from jaxctcr._sampled import compare_with_continuous
+
+    pts = np.array([[0.007, 0.007], [0.030, 0.007], [0.030, 0.009]])
+    cmp = compare_with_continuous(sampled_spectral_radius(pts))
+    np.testing.assert_allclose(cmp.continuous_rate[:2], [-2.758, -3.080], atol=1.5e-3)
+    np.testing.assert_allclose(cmp.half_sample_rate, cmp.sampled_rate, atol=0.06)
+    # (30, 9) ms: continuous unstable (the fast root crossed near tau2 = 8 ms); digital too
+    assert cmp.continuous_rate[2] > 0 and cmp.sampled_rate[2] > 0
+    assert not np.any(cmp.disagree)
+    # Where the maps disagree: along the tau2 ~ 7-8 ms boundary of the fast root, e.g. (35, 7) ms is
+    # stable in the continuous map (-1.83) and unstable in the digital loop (+0.17); half a sample
+    # later the continuous map agrees (+0.13).
+    cmp = compare_with_continuous(sampled_spectral_radius([[0.035, 0.007], [0.054, 0.008]]))
+    assert np.all(cmp.disagree)
+    assert np.all(cmp.continuous_rate < -0.3) and np.all(cmp.sampled_rate > 0.1)
+    assert np.all(cmp.half_sample_rate > 0.1)
