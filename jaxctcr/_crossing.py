@@ -432,8 +432,6 @@ def _project_face(red_arrs, X, wscale, face, bound):
 # 1-D zero finding on a dense grid: sign changes (bisection) and near-tangencies (golden section)
 # --------------------------------------------------------------------------------------------
 
-
-
 def _zeros_1d(kind, params, grid, vals, touch_tol=1e-12):
     """Zeros of a continuous function sampled on ``grid`` (values ``vals``).
 
@@ -558,8 +556,8 @@ def _z_last_roots(arrs, S, w, theta_head):
 
 
 def _seed_grid_fn(arrs, S, w, th1):
-    z = _z_last_roots(arrs, S, w, (th1,))
-    return z
+    """z_2-roots at one (omega, theta_1) of the seed grid."""
+    return _z_last_roots(arrs, S, w, (th1,))
 
 
 _seed_grid = jax.jit(jax.vmap(jax.vmap(_seed_grid_fn, in_axes=(None, None, None, 0)), in_axes=(None, None, 0, None)))
@@ -1030,7 +1028,7 @@ def _shift_range(X, lo, hi):
     return klo, khi
 
 
-def _densify(arrs, X, lo, hi, wscale, ndiv: int, bad, rounds: int = 30, closed_ok: bool = True):
+def _densify(arrs, X, lo, hi, wscale, ndiv: int, bad, rounds: int = 30):
     """Insert Newton-projected midpoints until every segment that can appear in the window is
     shorter than 1/ndiv of the window (in tau, for the largest relevant offspring shift) and short in
     kernel coordinates."""
@@ -1119,10 +1117,10 @@ def _offspring_polylines(loop: _Loop, lo, hi):
     return out
 
 
-def _clip(arrs, Y, bad, lo, hi, wscale):
-    """Pieces of a polyline (omega, Phi) inside the window lo <= Phi/omega <= hi, each with its ends on
-    the window edge Newton-refined (tau_face = edge exactly). Returns [(X, bad), ...] and the pending
-    edge refinements (collected so that all are refined in one batch)."""
+def _clip(Y, lo, hi):
+    """Runs of a polyline (omega, Phi) inside the window lo <= Phi/omega <= hi: (start, end, the
+    outside neighbour before or None, the outside neighbour after or None). The edge points are
+    refined by the caller, all in one batch."""
     tau = Y[:, 1:] / Y[:, :1]
     tol = 1e-12 * (hi - lo)
     inside = np.all((tau >= lo - tol) & (tau <= hi + tol), axis=1)
@@ -1171,7 +1169,7 @@ def _pieces_2d(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
             X, bad = _densify(arrs, X, lo, hi, wscale, ndiv, bad)
         dense = _Loop(X, loop.closed, loop.winding, bad)
         for Y, b in _offspring_polylines(dense, lo, hi):
-            for s, e, pre, post in _clip(arrs, Y, b, lo, hi, wscale):
+            for s, e, pre, post in _clip(Y, lo, hi):
                 raw.append((Y, b, li, s, e, pre, post))
     # edge points, refined in one batch
     reqs = []

@@ -24,16 +24,15 @@ a disagreement raises :class:`StabilityMapError`.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Mapping
 
 import numpy as np
 
 from ._charfun import qp_arrays, with_x64
 from ._crossing import (
-    TWO_PI, CrossingCurves, RESIDUAL_TOL, WindowError, _finalize, _pieces_2d, _points_1d, _project_face,
-    _loops_affine, _loops_general, _loop_intervals, _slice_crossing_set, check_fix, crossing_curves,
-    omega_bound, reduce_system, N_OMEGA,
+    N_OMEGA, RESIDUAL_TOL, TWO_PI, CrossingCurves, WindowError, _finalize, _loop_intervals, _loops_affine,
+    _loops_general, _pieces_2d, _points_1d, _project_face, _slice_crossing_set, check_fix, omega_bound,
+    reduce_system,
 )
 from ._system import to_quasi_polynomial, zero_delay_matrix
 
@@ -123,7 +122,7 @@ def _one_delay_crossings(system, j: int, at: np.ndarray, upto: float, n_omega: i
 # Intersections of the curves with grid lines
 # --------------------------------------------------------------------------------------------
 
-def _line_crossings(red, pieces, wscale, face: int, values, along_lo: float):
+def _line_crossings(red, pieces, wscale, face: int, values):
     """Crossings of the lines tau_face = v (v in ``values``, sorted) by the curve pieces.
 
     Returns (line index, position along the other free delay, curve point (omega, phi), ok) for
@@ -264,7 +263,7 @@ def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None,
 
     # path 1: tau2 = 0, tau1 from 0 up (the line tau_{free 2} = 0, moving +tau_{free 1})
     u1 = np.unique(g1)
-    line, pos, X, ok, a, b = _line_crossings(red, pieces, wscale, face=1, values=np.array([0.0]), along_lo=0.0)
+    line, pos, X, ok, a, b = _line_crossings(red, pieces, wscale, face=1, values=np.array([0.0]))
     sel = pos > 0
     d1, bad1 = _signed(red, X[sel], a[sel], b[sel], ok[sel], direction=0) if sel.any() else (np.zeros(0, int), 0)
     # NU along the row at each tau1 grid value: crossings with 0 < tau1_c <= tau1_i
@@ -273,7 +272,7 @@ def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None,
     row = cum[np.searchsorted(pos[sel][order], u1, side="right")]
 
     # path 2: columns tau1 = u1[i], tau2 from 0 up
-    line2, pos2, X2, ok2, a2, b2 = _line_crossings(red, pieces, wscale, face=0, values=u1, along_lo=0.0)
+    line2, pos2, X2, ok2, a2, b2 = _line_crossings(red, pieces, wscale, face=0, values=u1)
     sel2 = pos2 > 0
     d2, bad2 = _signed(red, X2[sel2], a2[sel2], b2[sel2], ok2[sel2], direction=1) if sel2.any() else (np.zeros(0, int), 0)
     u2 = np.unique(g2)

@@ -1,7 +1,6 @@
 """CTCR crossing set, kernel and offspring curves (issue 3), each against an independent reference."""
 
 import json
-import math
 import subprocess
 import sys
 
@@ -261,6 +260,23 @@ def test_three_delay_slice_and_full_crossing_set():
     assert set(js) == {"omega", "tau1", "tau2", "tau3", "rt1", "rt2", "rt3", "kernel", "degenerate"}
     with pytest.raises(WindowError, match="fix"):
         crossing_curves(q3, [(0, 1), (0, 1), (0, 1)])
+
+
+def test_crossing_set_reaching_omega_zero():
+    """s + 1 + 1.5 e^{-tau1 s} + e^{-tau2 s}: the triangle (|i w + 1|, 1.5, 1) closes for every
+    omega <= sqrt(2.5^2 - 1): the set reaches omega -> 0+ (curves escape to tau -> infinity there,
+    no fold), and s = 0 itself is never a root (CE(0) = 3.5)."""
+    qp = jaxctcr.QuasiPolynomial([[0, 0], [1, 0], [0, 1]], [[1, 1], [1.5], [1.0]])
+    res = crossing_curves(qp, [(0, 8), (0, 8)])
+    np.testing.assert_allclose(res.crossing_frequencies, [[0.0, np.sqrt(5.25)]], rtol=1e-12, atol=0)
+    assert not res.zero_root and res.curves
+    gen = crossing_curves(qp, [(0, 8), (0, 8)], method="general")
+    assert gen.slice_frequencies[0, 0] < 1e-6
+    np.testing.assert_allclose(gen.slice_frequencies[0, 1], np.sqrt(5.25), rtol=1e-10)
+    assert len(gen.curves) == len(res.curves)
+    om, tau, *_ = res.points()
+    np.testing.assert_allclose(np.abs(1j * om + 1 + 1.5 * np.exp(-1j * om * tau[:, 0]) + np.exp(-1j * om * tau[:, 1])),
+                               0, atol=1e-12)
 
 
 def test_zero_root_for_every_delay_is_reported():
