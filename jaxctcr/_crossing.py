@@ -859,13 +859,21 @@ def _loops_affine(red: Reduced, intervals, n_cheb: int = 1024):
             loops.append(_Loop(X, False, np.zeros(2, np.int64), np.ones(1, bool)))
             continue
         open_low = a <= 0.0
-        t = np.arange(n_cheb + 1) / n_cheb
         if open_low:
             # the interval reaches omega -> 0+: no fold there, curves escape to tau -> infinity
             a = b * 1e-6
-        w = 0.5 * (a + b) - 0.5 * (b - a) * np.cos(np.pi * t)
-        w[0], w[-1] = a, b
-        _, th = (np.asarray(v) for v in _padded(lambda p, g, x: _affine_kernel2_batch(p, g, x), w.size, (arrs, G), (w,)))
+        n = n_cheb
+        for _ in range(4):
+            # Chebyshev spacing: dense near the folds, where theta ~ sqrt(omega - omega_end)
+            t = np.arange(n + 1) / n
+            w = 0.5 * (a + b) - 0.5 * (b - a) * np.cos(np.pi * t)
+            w[0], w[-1] = a, b
+            _, th = (np.asarray(v) for v in _padded(lambda p, g, x: _affine_kernel2_batch(p, g, x), w.size,
+                                                     (arrs, G), (w,)))
+            step = np.abs(np.mod(np.diff(th, axis=0) + np.pi, TWO_PI) - np.pi).max()
+            if step < 0.5:          # phases resolved: the unwrapping below is unambiguous
+                break
+            n *= 4
         plus = np.column_stack([w, th[:, 0, :]])
         minus = np.column_stack([w, th[:, 1, :]])[::-1]
         if open_low:

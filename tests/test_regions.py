@@ -122,6 +122,18 @@ def test_map_file_gains_regions_and_curves(tmp_path, capsys, rig):
         assert c["kernel"].dtype == np.uint8 and c["degenerate"].dtype == np.uint8 and c["kernel"].shape == (P,)
         np.testing.assert_allclose(g.attrs["crossing_frequencies"], [[3.951383978718627, 181.62080659298334]], rtol=1e-9)
     back = read_stability(out)
-    np.testing.assert_array_equal(back.nu, stability_map(rig, back.tau1, back.tau2).nu)
+    fresh = stability_map(rig, back.tau1, back.tau2)
+    np.testing.assert_array_equal(back.nu, fresh.nu)
     assert len(back.curves.curves) == len(keys)
     assert back.plot()["pockets"] is not None
+    # a stand-alone file (write_stability on an empty group writes its own grids)
+    from jaxctcr._io import write_stability
+    with h5py.File(tmp_path / "s.h5", "w") as fh:
+        write_stability(fh.create_group("regions"), fresh)
+    with h5py.File(tmp_path / "s.h5", "r") as fh:
+        again = read_stability(fh["regions"])
+    np.testing.assert_array_equal(again.nu, fresh.nu)
+    for a, b in zip(again.curves.curves, fresh.curves.curves):
+        np.testing.assert_array_equal(a.tau, b.tau)
+        np.testing.assert_array_equal(a.rt, b.rt)
+        np.testing.assert_array_equal(a.kernel, b.kernel)
