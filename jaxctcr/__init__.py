@@ -52,3 +52,25 @@ from ._io import (
     describe_file as describe_file,
 )
 from ._sweep import run_tiled_map as run_tiled_map, PartialFileError as PartialFileError
+from ._simulate import (
+    simulate as simulate,
+    SimulationResult as SimulationResult,
+    Disturbance as Disturbance,
+    parse_disturbance as parse_disturbance,
+    load_simulation as load_simulation,
+    DISTURBANCE_SIZES as DISTURBANCE_SIZES,
+    VELOCITY_BANDWIDTH as VELOCITY_BANDWIDTH,
+    VOLTAGE_LIMIT as VOLTAGE_LIMIT,
+    THETA_RESOLUTION as THETA_RESOLUTION,
+    X_RESOLUTION as X_RESOLUTION,
+    BOUNDS as BOUNDS,
+)
+from ._sampled import (
+    sampled_spectral_radius as sampled_spectral_radius,
+    sampled_map as sampled_map,
+    SampledStability as SampledStability,
+    compare_with_continuous as compare_with_continuous,
+    SampledComparison as SampledComparison,
+    sampled_characteristic_polynomial as sampled_characteristic_polynomial,
+    zoh_discretise as zoh_discretise,
+)
