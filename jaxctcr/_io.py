@@ -220,12 +220,16 @@ def describe_file(path) -> dict:
             info["datasets"] = sorted(fh.keys())
             if "curves" in fh:
                 info["curves"] = len(fh["curves"])
+        elif kind == "simulation" and "summary" in fh:
+            info["tau"] = fh["taus"][()].tolist() if "taus" in fh else None
+            if "t" in fh:
+                t = fh["t"][()]
+                info["duration"] = float(t[-1] - t[0]) if t.size else 0.0
+            info["summary"] = {k: np.asarray(v[()]).tolist() for k, v in fh["summary"].items()}
+            info["datasets"] = sorted(fh.keys())
         else:
             info["datasets"] = sorted(fh.keys())
         info["settings"] = attrs.get("settings", {k[7:]: v for k, v in attrs.items() if k.startswith("method_")})
-        for key in ("summary", "tau", "duration"):
-            if key in attrs:
-                info[key] = attrs[key]
         return info
 
 

@@ -66,7 +66,6 @@ import dataclasses
 import functools
 import math
 import os
-import tempfile
 from typing import NamedTuple, Sequence
 
 import jax
@@ -571,34 +570,27 @@ class SimulationResult:
         Written to a temporary file in the same folder and renamed into place, so that a reader
         never sees a half-written file. Returns the path.
         """
-        import h5py
+        from ._io import atomic_h5, _version
 
         path = os.fspath(path)
-        folder = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".h5", dir=folder)
-        os.close(fd)
-        try:
-            with h5py.File(tmp, "w") as f:
-                f.attrs["format"] = "jaxctcr.simulation/1"
-                f.attrs["settings"] = _json_dumps(self.settings)
-                f["taus"] = self.taus
-                f["t"] = self.t
-                f["x_d"] = self.x_d
-                f["x"] = self.x
-                f["theta"] = self.theta
-                f["x_dot"] = self.x_dot
-                f["theta_dot"] = self.theta_dot
-                f["V"] = self.V
-                f["deviation"] = self.deviation
-                g = f.create_group("summary")
-                for name in ("stable", "rms_tracking_error_m", "max_abs_theta_rad", "settling_time_s",
-                             "decay_rate", "saturation", "exceed_time_s"):
-                    g[name] = np.asarray(getattr(self, name))
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_h5(path) as f:
+            f.attrs["format"] = "jaxctcr.simulation/1"
+            f.attrs["kind"] = "simulation"
+            f.attrs["jaxctcr_version"] = _version()
+            f.attrs["settings"] = _json_dumps(self.settings)
+            f["taus"] = self.taus
+            f["t"] = self.t
+            f["x_d"] = self.x_d
+            f["x"] = self.x
+            f["theta"] = self.theta
+            f["x_dot"] = self.x_dot
+            f["theta_dot"] = self.theta_dot
+            f["V"] = self.V
+            f["deviation"] = self.deviation
+            g = f.create_group("summary")
+            for name in ("stable", "rms_tracking_error_m", "max_abs_theta_rad", "settling_time_s",
+                         "decay_rate", "saturation", "exceed_time_s"):
+                g[name] = np.asarray(getattr(self, name))
         return path
 
 

@@ -98,3 +98,16 @@ def test_info_on_map_and_checkpoint_and_foreign(tmp_path, capsys):
     junk.write_text("hello")
     assert cli.main(["info", str(junk)]) == 2
     assert "not a readable HDF5" in capsys.readouterr().err
+
+
+def test_info_on_a_simulation_file(tmp_path, capsys):
+    out = tmp_path / "sim.h5"
+    assert cli.main(["simulate", "cart-pendulum", "--tau", "0.054", "0.048", "--duration", "2",
+                     "--linear", "--out", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert cli.main(["info", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["kind"] == "simulation"
+    assert info["tau"] == [0.054, 0.048]
+    assert info["summary"]["max_abs_theta_rad"] == pytest.approx(summary["max_abs_theta_rad"])
+    assert info["duration"] == pytest.approx(2.0, abs=2e-3)
