@@ -18,8 +18,9 @@ for one of two objectives:
 Stages:
 
 1. **global**: certified rightmost roots (:func:`jaxctcr.dominant_map`) on a grid anchored on the
-   inherent point; the stable admissible grid points split into pockets (connected components) and
-   every pocket contributes its best local minima as starts;
+   inherent point, cross-checked by the CTCR NU map (:func:`jaxctcr.stability_map`, where present);
+   the stable admissible grid points split into pockets (connected components) and every pocket
+   contributes its best local minima as starts;
 2. **local**: a trust-region sequence of linear programs on the max of the linearised real parts of
    the k rightmost roots (for ``"robust"``, of the roots at the worst points of the box). The
    gradient of each root is the implicit derivative of CE(s; tau) = 0,
@@ -30,8 +31,10 @@ Stages:
    A multiple root (infinite sensitivity) falls back to gradient sampling at nearby points.
    The result says which roots are active (``nonsmooth``, ``active_roots``);
 3. **verification**: the chosen point is recomputed with its argument-principle certificate; its
-   L-infinity distance to the nearest crossing curve (``margin``, seconds) is measured; the box is
-   checked on a dense grid by the argument principle (NU = 0 at every point); ``step`` snaps to the
+   L-infinity distance to the nearest crossing curve (``margin``, seconds; exact on the CTCR
+   curves of :func:`jaxctcr.crossing_curves`, else by spectral ray marching) is measured; the box is
+   checked on a dense grid by the argument principle and the CTCR NU map (NU = 0 at every point);
+   ``step`` snaps to the
    sample grid (k * step) and re-verifies; ``model="sampled"`` re-makes the choice on the
    sampled-data model of the digital loop (:mod:`jaxctcr._sampled`) among points that the
    continuous model also certifies.
@@ -53,7 +56,7 @@ import numpy as np
 import scipy.ndimage
 import scipy.optimize
 
-from ._charfun import qp_arrays, root_sensitivity, with_x64
+from ._charfun import qp_arrays, root_sensitivity, with_x64, x64
 from ._roots import count_right_roots, rightmost_roots
 from ._system import check_taus, to_quasi_polynomial
 
@@ -64,7 +67,7 @@ ROOTS_PER_POINT = 4
 #: Grid points per axis of the box check (NU and Re s_dom on an n^m grid over the box).
 BOX_CHECK_POINTS = 11
 #: Static batch sizes (one compilation each) for the spectral engine.
-_BUCKETS = (8, 16, 32, 64, 128, 256, 512, 1024)
+_BUCKETS = (8, 16, 128, 1024)
 
 
 class ScheduleError(ValueError):
@@ -114,7 +117,8 @@ class _Engine:
 
     def __init__(self, system, count: int = ROOTS_PER_POINT):
         self.system = system
-        self.qp = qp_arrays(system)
+        with x64():
+            self.qp = qp_arrays(system)
         self.m = to_quasi_polynomial(system).n_delays
         self.count = count
         self.points = 0
@@ -669,6 +673,8 @@ def _margin(eng: _Engine, system, tau, win, scale=None, curves_cache=None):
     m = tau.size
     sc = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
     cc_fn = _crossing_curves_fn()
+    reason = ("the CTCR crossing curves (jaxctcr._crossing) are not available" if cc_fn is None
+              else "crossing curves are used for two free delays only")
     if cc_fn is not None and m == 2:
         try:
             if curves_cache is not None and "curves" in curves_cache:
@@ -682,15 +688,23 @@ def _margin(eng: _Engine, system, tau, win, scale=None, curves_cache=None):
                 if curves_cache is not None:
                     curves_cache["curves"] = curves
             d, where = _curve_margin(curves, tau, sc)
-            return d, where, "crossing-curves"
+            cwin = curves.window
+            # a nearest curve beyond the searched window could be closer: then the rays decide
+            below = np.where(cwin[:, 0] > 0, (tau - cwin[:, 0]) / sc, np.inf)
+            inside = float(min(np.min(below), np.min((cwin[:, 1] - tau) / sc)))
+            if np.isfinite(d) and d <= inside:
+                return d, where, "crossing-curves", ""
+            reason = (f"no crossing curve lies within {inside * 1e3:.3g} ms of tau inside the window searched "
+                      "for curves, so the rays (not bounded by that window) measure it")
         except Exception as exc:  # the CTCR module is young; say so and fall back
             warnings.warn(f"crossing_curves failed ({exc}); margin from the spectral ray fallback",
                           RuntimeWarning, stacklevel=3)
+            reason = f"crossing_curves failed ({exc})"
     reach = float(max(0.05, np.max(win[:, 1] - win[:, 0]))) / float(np.max(sc))
     step = 5e-4 / float(np.max(sc)) if scale is None else 0.125
     d, where = _spectral_margin(eng, tau, scale=sc, step=step, reach=reach,
                                 tol=1e-7 / float(np.max(sc)))
-    return d, where, "spectral-rays"
+    return d, where, "spectral-rays", reason
 
 
 # --------------------------------------------------------------------------------------------
@@ -843,18 +857,48 @@ def _check_sampled(system, step):
 # schedule
 # --------------------------------------------------------------------------------------------
 
+def _stability_map_fn():
+    try:
+        from ._regions import stability_map
+    except ImportError:
+        return None
+    return stability_map
+
+
+def _ctcr_nu(system, axes):
+    """NU by CTCR (D-subdivision, :func:`jaxctcr.stability_map`) on the grid axes, or None."""
+    fn = _stability_map_fn()
+    if fn is None or len(axes) != 2:
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.asarray(fn(system, axes[0], axes[1]).nu)
+    except Exception:   # the CTCR map is an extra check: a failure leaves the spectral evidence
+        return None
+
+
 def _box_dense_check(eng: _Engine, system, tau, delta, n=BOX_CHECK_POINTS):
-    U = _box_grid(delta, n)
-    pts = np.maximum(tau + U, 0.0)
+    """NU (argument principle, and CTCR's exact NU map where present) and Re(s_dom) on an n^m grid
+    over the box tau +/- delta (clipped at 0 s)."""
+    axes = [np.unique(np.maximum(t + (np.linspace(-d, d, n) if d > 0 else np.zeros(1)), 0.0))
+            for t, d in zip(tau, delta)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, tau.size)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         nu = np.asarray(count_right_roots(system, pts, 0.0))
     re = eng.rightmost_re(pts)
     k = int(np.argmax(re))
-    return {"grid": [int(n) if d > 0 else 1 for d in delta], "points": int(pts.shape[0]),
-            "nu_max": int(nu.max()), "uncertified": int((nu < 0).sum()), "re_max": float(re[k]),
-            "re_max_tau": pts[k].tolist(),
-            "method": "argument-principle NU and certified Re(s_dom) on a grid over the box"}
+    out = {"grid": [int(a.size) for a in axes], "points": int(pts.shape[0]),
+           "nu_max": int(nu.max()), "uncertified": int((nu < 0).sum()), "re_max": float(re[k]),
+           "re_max_tau": pts[k].tolist(),
+           "method": "argument-principle NU and certified Re(s_dom) on a grid over the box"}
+    nu_c = _ctcr_nu(system, axes)
+    if nu_c is not None:
+        out["nu_ctcr_max"] = int(nu_c.max())
+        out["nu_max"] = max(out["nu_max"], out["nu_ctcr_max"])
+        out["method"] += "; CTCR NU map (stability_map) on the same grid"
+    return out
 
 
 @with_x64
@@ -902,6 +946,13 @@ def schedule(system, inherent, window, objective: str = "decay", uncertainty=Non
     mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
     admissible = np.all((mesh >= lower - 1e-12) & (mesh <= upper + 1e-12), axis=-1)
     stable = np.isfinite(re_grid) & (re_grid < 0)
+    nu_grid = _ctcr_nu(system, axes)
+    if nu_grid is not None:
+        disagree = int(np.sum(stable != (nu_grid == 0)))
+        if disagree:
+            notes.append(f"the spectral map and the CTCR NU map disagree on stability at {disagree} of "
+                         f"{stable.size} global grid points; only points stable in both are used")
+        stable &= nu_grid == 0
     labels, _ = scipy.ndimage.label(stable & admissible, structure=np.ones((3,) * m))
     if objective == "robust":
         size = tuple(int(2 * math.ceil(d / h - 1e-9) + 1) if d > 0 else 1 for d, h in zip(delta, spacing))
@@ -987,7 +1038,15 @@ def schedule(system, inherent, window, objective: str = "decay", uncertainty=Non
               f"linearisations (trust-region LP bundle steps); steepest descent rate left {slope:.3g} (1/s)/s")
     if best.sampling:
         notes.append("s_dom is a multiple root at the optimum: the local stage used gradient sampling there")
-    if slope > 1e-3 * max(1.0, gmax):
+    others = np.concatenate([best.roots, np.conj(best.roots)])
+    gap = np.abs(others - best.roots[0]) if best.roots.size else np.zeros(0)
+    gap = gap[gap > 0]
+    near_multiple = bool(best.roots.size and gap.size and gap.min() < 0.05 * abs(best.roots[0]))
+    if near_multiple:
+        notes.append(f"s_dom = {best.roots[0]:.5g} is nearly a multiple root at the optimum (nearest other root "
+                     f"{gap.min():.3g} 1/s away): Re(s_dom) is not Lipschitz there (a root pair splits), so "
+                     "its sensitivities are large and the optimum is located to about sqrt(eps) relative")
+    if slope > 1e-3 * max(1.0, gmax) and not near_multiple:
         notes.append(f"the local stage stopped before stationarity (descent rate {slope:.3g} (1/s)/s); "
                      f"raise max_iter or lower tol")
     cont_tau, cont_value = best.tau.copy(), best.value
@@ -1021,20 +1080,19 @@ def schedule(system, inherent, window, objective: str = "decay", uncertainty=Non
         raise ScheduleError(f"the chosen point {tau_final.tolist()} s is not stable on re-verification "
                             f"(Re s_dom = {s_dom.real:.6g}); refine the global grid (grid=)")
     cache = {}
-    margin, mpoint, mmethod = _margin(eng, system, tau_final, win, None, cache)
+    margin, mpoint, mmethod, mreason = _margin(eng, system, tau_final, win, None, cache)
     box_margin = None
     if delta is not None and np.any(delta > 0):
         if np.all(delta > 0) and np.allclose(delta, delta[0]):
             box_margin = margin / delta[0]
         elif np.all(delta > 0):
-            box_margin, _, _ = _margin(eng, system, tau_final, win, delta, cache)
+            box_margin = _margin(eng, system, tau_final, win, delta, cache)[0]
         if box_margin is not None and not box_margin > 1:
             notes.append(f"the box touches a crossing curve ({mmethod}: box margin {box_margin:.3f} <= 1) although "
                          "the dense grid check passed: a thin sliver of instability lies inside it")
     if mmethod == "spectral-rays":
         notes.append("margin from the spectral ray fallback (distance to the nearest Re(s_dom) >= 0 along "
-                     f"{4 * 8 if m == 2 else 'face'} rays plus a fan, bisected to 1e-7 s); the CTCR crossing "
-                     "curves (jaxctcr._crossing) were not available")
+                     f"{4 * 8 if m == 2 else 'face'} rays plus a fan, bisected to 1e-7 s): {mreason}")
     if eng.uncertified:
         notes.append(f"{eng.uncertified} of {eng.points} local evaluations could not be certified by the "
                      "argument principle (their values were used as computed)")
