@@ -74,3 +74,24 @@ from ._sampled import (
     sampled_characteristic_polynomial as sampled_characteristic_polynomial,
     zoh_discretise as zoh_discretise,
 )
+from ._crossing import (
+    crossing_curves as crossing_curves,
+    crossing_set as crossing_set,
+    omega_bound as omega_bound,
+    CrossingCurves as CrossingCurves,
+    Curve as Curve,
+    WindowError as WindowError,
+)
+from ._tendency import (
+    root_tendency as root_tendency,
+    check_proposition2 as check_proposition2,
+    RootTendency as RootTendency,
+    Proposition2Check as Proposition2Check,
+)
+from ._regions import (
+    stability_map as stability_map,
+    StabilityMap as StabilityMap,
+    StabilityMapError as StabilityMapError,
+    validate_map as validate_map,
+)
+from ._io import write_stability as write_stability, read_stability as read_stability
