@@ -32,13 +32,16 @@ def plot_schedule(result, ax=None, quantity: str = "gamma", show_inherent: bool 
         box = Rectangle(((result.tau[0] - d1) * MS, (result.tau[1] - d2) * MS), 2 * d1 * MS, 2 * d2 * MS,
                         fill=False, lw=1.2, ec="tab:orange", label="uncertainty box")
         ax.add_patch(box)
-    inherent = mark_points(ax, [result.inherent], ["inherent"], marker="s", color="tab:red", ms=5) \
-        if show_inherent else []
+    inherent = mark_points(ax, [result.inherent], None, marker="s", color="tab:red", ms=5,
+                           label="inherent") if show_inherent else []
     candidates = []
     if show_candidates:
         pts = [c["tau"] for c in result.candidates]
-        candidates = mark_points(ax, pts, None, marker="x", color="w", ms=6)
-    chosen = mark_points(ax, [result.tau], ["schedule"], marker="*", color="tab:orange", ms=12,
-                         markeredgecolor="k")
+        candidates = mark_points(ax, pts, None, marker="x", color="w", ms=6, label="refined candidates")
+        for h in candidates[1:]:
+            h.set_label("_nolegend_")
+    chosen = mark_points(ax, [result.tau], None, marker="*", color="tab:orange", ms=12,
+                         markeredgecolor="k", label="schedule")
+    legend = ax.legend(loc="upper left", fontsize=8, framealpha=0.8)
     return {**handles, "admissible": admissible, "chosen": chosen, "box": box, "inherent": inherent,
-            "candidates": candidates}
+            "candidates": candidates, "legend": legend}
