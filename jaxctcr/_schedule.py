@@ -400,8 +400,7 @@ def _decay_model_fn(eng: _Engine, lower, upper, seed=0):
         vals, grads, rts = r.real[ok], S[ok], r[ok]
         sampling = not ok[0]
         if sampling:
-            sv, sg, sr = _sampling_pieces(eng, tau, 1e-6 * max(1.0, float(np.max(upper - lower)) * 1e3),
-                                          lower, upper, rng)
+            sv, sg, sr = _sampling_pieces(eng, tau, 1e-6, lower, upper, rng)   # within 1 us
             vals, grads, rts = np.concatenate([vals, sv]), np.concatenate([grads, sg]), np.concatenate([rts, sr])
         return _Model(tau=tau, value=float(r[0].real), values=vals, grads=grads, roots=rts,
                       offsets=np.zeros_like(grads), verified=bool(ver[0]), worst=tau, sampling=sampling)
