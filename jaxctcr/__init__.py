@@ -95,3 +95,12 @@ from ._regions import (
     validate_map as validate_map,
 )
 from ._io import write_stability as write_stability, read_stability as read_stability
+from ._schedule import (
+    schedule as schedule,
+    ScheduleResult as ScheduleResult,
+    ScheduleError as ScheduleError,
+    SnapError as SnapError,
+    SampledModelUnavailable as SampledModelUnavailable,
+    decay_gradient as decay_gradient,
+    DecayGradient as DecayGradient,
+)

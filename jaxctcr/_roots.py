@@ -101,6 +101,24 @@ def _count_right_batch(qp: QPArrays, p0_roots, taus, sigmas, samples: int):
     return jax.vmap(lambda t, sg: _count_right_single(qp, p0_roots, t, sg, samples))(taus, sigmas)
 
 
+def _bucket(k: int, cap: int) -> int:
+    """Static batch size for k points: the next power of two (>= 8, <= max(cap, k)). Padding the
+    batches to a few sizes keeps jit from compiling once per subset size."""
+    b = 8
+    while b < k:
+        b *= 2
+    return max(min(b, max(cap, 8)), k)
+
+
+def _padded(arr, size):
+    """Pad along axis 0 to `size` rows by repeating the first row."""
+    arr = np.asarray(arr)
+    if arr.shape[0] == size:
+        return arr
+    pad = np.repeat(arr[:1], size - arr.shape[0], axis=0)
+    return np.concatenate([arr, pad], axis=0)
+
+
 def _p0_roots(qp_np) -> jnp.ndarray:
     c = np.trim_zeros(qp_np.coeffs[0], "f")
     return jnp.asarray(np.roots(c).astype(np.complex128))
@@ -141,8 +159,10 @@ def _certified_counts(qp, roots0, flat, sig, samples: int = 2048, refinements: i
     for _ in range(refinements + 1):
         if todo.size == 0:
             break
-        z, ok = _count_right_batch(qp, roots0, jnp.asarray(flat[todo]), jnp.asarray(sig[todo]), m)
-        z, ok = np.asarray(z), np.asarray(ok)
+        b = _bucket(todo.size, 4096)
+        z, ok = _count_right_batch(qp, roots0, jnp.asarray(_padded(flat[todo], b)),
+                                   jnp.asarray(_padded(sig[todo], b)), m)
+        z, ok = np.asarray(z)[:todo.size], np.asarray(ok)[:todo.size]
         out[todo[ok]] = np.round(z[ok]).astype(np.int64)
         todo = todo[~ok]
         m *= 4
@@ -321,9 +341,9 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
             failed = []
             for start in range(0, todo.size, chunk):
                 idx = todo[start:start + chunk]
-                pts = jnp.asarray(flat[idx])
+                pts = jnp.asarray(_padded(flat[idx], _bucket(idx.size, chunk)))
                 ev = rightmost_eigenvalues(A0, A, E, pts, N, n_cand)
-                s, resid, dmeas = (np.asarray(v) for v in _polish_batch(qp, ev, pts))
+                s, resid, dmeas = (np.asarray(v)[:idx.size] for v in _polish_batch(qp, ev, pts))
                 roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)
                 lines, expected = _certificate_lines(roots, mult, count)
                 if verify:
