@@ -50,7 +50,7 @@ DEFAULT_KEEP = 4
 #: Minimum number of coarse (eig) nodes per axis.
 DEFAULT_COARSE = 33
 #: Newton iterations: (refinement rounds with stride > 2, the last round).
-DEFAULT_ITERATIONS = (10, 7)
+DEFAULT_ITERATIONS = (8, 6)
 #: Extra Newton iterations on the kept roots of every point.
 POLISH_ITERATIONS = 2
 #: Points per kernel call (static shape; padded).
@@ -374,7 +374,8 @@ def _nu_numpy(roots):
 # Batched, jitted entry points (vmapped once), optionally sharded over a mesh
 # --------------------------------------------------------------------------------------------
 
-def _refine_batch(coeffs, exponents, starts, taus, *, iterations, keep):
+def _refine_batch(coeffs, exponents, iterations, starts, taus, *, keep):
+    # iterations is a traced scalar: one compilation serves every refinement round
     return jax.vmap(lambda st, t: _refine_point(coeffs, exponents, st, t, iterations, keep))(starts, taus)
 
 
@@ -439,8 +440,8 @@ class _Runner:
         """Chunk size for P points: the configured chunk, or a smaller size from a short
         geometric ladder (few compilations, little padding)."""
         C = self.chunk
-        while C // 4 >= max(P, 256) and (C // 4) % self.n_dev == 0:
-            C //= 4
+        while C // 8 >= max(P, 512) and (C // 8) % self.n_dev == 0:
+            C //= 8
         return C
 
     def _put(self, a):
@@ -698,8 +699,8 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
                 (pi_, pj_), (li, lj), (hi_, hj) = [(a.ravel(), b.ravel()) for a, b in grids]
                 starts = np.concatenate([roots[li, lj], roots[hi_, hj]], axis=1)
                 iters = it_fine if s == 2 else it_coarse
-                out = runner.run("refine", (qp.coeffs, qp.exponents), (starts, pts[pi_, pj_]),
-                                 static=(("iterations", iters), ("keep", keep)), bar=bar)
+                out = runner.run("refine", (qp.coeffs, qp.exponents, np.int32(iters)),
+                                 (starts, pts[pi_, pj_]), static=(("keep", keep),), bar=bar)
                 roots[pi_, pj_] = out
                 lost = ~np.isfinite(out[:, 0])
                 if lost.any():

@@ -99,22 +99,63 @@ class DominantMap:
 
 
 def dominant_map(system, tau1, tau2, *, fix=None, order: int | None = None, chunk: int = 1024,
-                 progress: bool | None = None) -> DominantMap:
+                 progress: bool | None = None, mode: str = "robust", mesh=None) -> DominantMap:
     """Rightmost-root / dominant time-constant map on the grid tau1 x tau2 (seconds).
 
-    Each point is certified by :func:`rightmost_roots` (Newton-polished collocation eigenvalues,
-    argument-principle count). A progress bar (rate, ETA) shows on long grids.
+    mode:
+        "robust" (default): every point by :func:`rightmost_roots` (Newton-polished collocation
+            eigenvalues, argument-principle count), ~1 ms a point.
+        "fast": collocation eig on a coarse sub-grid only, Newton continuation from the
+            neighbours' roots everywhere else (:func:`jaxctcr._fastgrid.fast_rightmost_grid`),
+            a few microseconds a point; not certified (``verified`` is False off the coarse nodes).
+        "certified": "fast" plus a rigorous argument-principle count at every point that no root
+            lies right of the one found (and that NU is exact); points it does not confirm are
+            recomputed on the robust path (``settings["recomputed_points"]``).
+    mesh: a :class:`jax.sharding.Mesh` ("fast"/"certified"): the per-point kernels are split
+        over its devices (shard_map); the result is the same as without.
+    order: first collocation order N of the robust path; in "fast"/"certified" the order of the
+        coarse eig. A progress bar (rate, ETA) shows on long grids.
     """
+    if mode not in ("robust", "fast", "certified"):
+        raise ValueError(f"mode must be 'robust', 'fast' or 'certified'; got {mode!r}")
     dde = as_linear_dde(system)
     pts, axes = delay_grid(dde.n_delays, tau1, tau2, fix)
-    res = rightmost_roots(system, pts, count=1, order=order, chunk=chunk, progress=progress)
-    settings = {
-        "method": "chebyshev-collocation+newton+argument-principle",
-        "order_ladder": [int(N) for N in ORDER_LADDER if order is None or N >= order],
-        "orders_used": sorted({int(v) for v in np.unique(res.order)}),
-        "uncertified_points": int((~res.verified).sum()),
-    }
+    if mode == "robust":
+        if mesh is not None:
+            raise ValueError("mesh= needs mode='fast' or 'certified' (the robust path runs per point "
+                             "on the default device)")
+        res = rightmost_roots(system, pts, count=1, order=order, chunk=chunk, progress=progress)
+        settings = {
+            "mode": "robust",
+            "method": "chebyshev-collocation+newton+argument-principle",
+            "order_ladder": [int(N) for N in ORDER_LADDER if order is None or N >= order],
+            "orders_used": sorted({int(v) for v in np.unique(res.order)}),
+            "uncertified_points": int((~res.verified).sum()),
+            "recomputed_points": 0,
+        }
+        rightmost, nu, verified, orders = res.roots[..., 0], res.nu, res.verified, res.order
+    else:
+        from ._fastgrid import COARSE_ORDER, fast_rightmost_grid
+        fg = fast_rightmost_grid(system, pts, mode=mode, mesh=mesh, progress=progress,
+                                 coarse_order=COARSE_ORDER if order is None else int(order),
+                                 robust_chunk=chunk)
+        info = fg.info
+        settings = {
+            "mode": mode,
+            "method": ("chebyshev-collocation on a coarse grid+hierarchical newton continuation"
+                       + ("+adaptive argument-principle certificate" if mode == "certified" else "")),
+            "coarse_nodes": info["coarse_nodes"],
+            "coarse_order": info["coarse_order"],
+            "tracked_roots": info["tracked_roots"],
+            "newton_iterations": info["newton_iterations"],
+            "order_ladder": [int(N) for N in ORDER_LADDER],
+            "orders_used": sorted({int(v) for v in np.unique(fg.order)}),
+            "uncertified_points": int((~fg.verified).sum()),
+            "recomputed_points": int(info["recomputed_points"]),
+            "devices": info["devices"],
+        }
+        rightmost, nu, verified, orders = fg.rightmost, fg.nu, fg.verified, fg.order
     return DominantMap(system=system, tau1=np.asarray(tau1, dtype=np.float64).reshape(-1),
                        tau2=np.asarray(tau2, dtype=np.float64).reshape(-1),
-                       rightmost=res.roots[..., 0], nu_spectral=res.nu, verified=res.verified,
-                       order=res.order, axes=axes, fixed=dict(fix or {}), settings=settings)
+                       rightmost=rightmost, nu_spectral=nu, verified=verified,
+                       order=orders, axes=axes, fixed=dict(fix or {}), settings=settings)

@@ -94,10 +94,14 @@ def _add_map(sub):
     p.add_argument("--out", required=True, metavar="FILE.h5", help="HDF5 result file")
     p.add_argument("--plot", metavar="FILE.png", help="also save a figure")
     p.add_argument("--order", type=int, default=None, help="first collocation order N")
+    p.add_argument("--mode", choices=("robust", "fast", "certified"), default="robust",
+                   help="robust: every point by collocation eig (default); fast: eig on a coarse "
+                   "grid, Newton continuation elsewhere (uncertified); certified: fast plus a "
+                   "rigorous argument-principle count at every point, failures recomputed robustly")
     p.add_argument("--resume", action="store_true",
                    help="continue a killed run from the finished tiles in FILE.h5.partial")
-    p.add_argument("--tile-rows", type=int, default=16,
-                   help="tau1 rows per checkpointed tile (default 16)")
+    p.add_argument("--tile-rows", type=int, default=None,
+                   help="tau1 rows per checkpointed tile (default 16; 512 with --mode fast/certified)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=_run_map)
 
@@ -130,7 +134,8 @@ def _run_map(args):
     out_dir = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(out_dir):
         raise CLIError(f"--out: folder {out_dir} does not exist; create it first")
-    map_kwargs = {"order": args.order}
+    map_kwargs = {"order": args.order, "mode": args.mode}
+    tile_rows = args.tile_rows if args.tile_rows is not None else (16 if args.mode == "robust" else 512)
     extra_state = {"overlay": None, "summary": {}}
 
     def extras(fh, dmap):
@@ -142,7 +147,7 @@ def _run_map(args):
         if not sys.stderr.isatty():
             print(f"tile {done}/{total} done", file=sys.stderr, flush=True)
 
-    dmap = run_tiled_map(system, tau1, tau2, args.out, fix=fix, tile_rows=args.tile_rows,
+    dmap = run_tiled_map(system, tau1, tau2, args.out, fix=fix, tile_rows=tile_rows,
                          resume=args.resume, extras=extras, on_tile=on_tile, **map_kwargs)
     overlay, summary = extra_state["overlay"], extra_state["summary"]
     if args.plot:
@@ -160,12 +165,15 @@ def _run_map(args):
     info = {"out": args.out, "points": int(dmap.rightmost.size),
             "stable_fraction": float(np.mean(dmap.stable)),
             "best": {"tau": [float(v) for v in best_tau], "rightmost": _root_json(best_root)},
-            "uncertified_points": dmap.settings["uncertified_points"], **summary}
+            "uncertified_points": dmap.settings["uncertified_points"],
+            "mode": dmap.settings.get("mode", args.mode),
+            "recomputed_points": int(dmap.settings.get("recomputed_points", 0)), **summary}
     if args.json:
         _print_json(info)
     else:
         print(f"wrote {args.out}: {info['points']} points, stable fraction {info['stable_fraction']:.3f}, "
-              f"best Re(s_dom) = {best_root.real:.6f} at tau = {info['best']['tau']} s")
+              f"best Re(s_dom) = {best_root.real:.6f} at tau = {info['best']['tau']} s; mode {info['mode']}, "
+              f"{info['recomputed_points']} points recomputed on the robust path")
     return 0
 
 
