@@ -229,6 +229,40 @@ def reduce_system(system, fix: Mapping[int, float] | None = None, free: Sequence
                    fix=dict(fix), m=m)
 
 
+def absent_delays(system) -> tuple:
+    """0-based indices of the delays that do not appear in the characteristic quasi-polynomial
+    (e.g. a feedback channel with a zero gain). CE does not depend on them: the crossing set and
+    NU follow from the system with those delays held at any value."""
+    E = to_quasi_polynomial(system).exponents
+    return tuple(j for j in range(E.shape[1]) if not E[:, j].any())
+
+
+def _extrude(curves, j_abs: int, lo: float, hi: float) -> list:
+    """Crossing points of a one-delay problem as lines tau_{j_abs} in [lo, hi] (the delay that CE
+    does not depend on): RT_{j_abs} = 0, ``kernel`` where every tau_j < 2 pi / omega."""
+    out = []
+    for c in curves:
+        for i in range(len(c)):
+            w = float(c.omega[i])
+            ts = [lo, hi]
+            period = TWO_PI / w
+            if lo < period < hi:
+                ts = [lo, period, hi]
+            P = len(ts)
+            tau = np.repeat(c.tau[i:i + 1], P, axis=0)
+            tau[:, j_abs] = ts
+            rt = np.repeat(c.rt[i:i + 1], P, axis=0)
+            rt[:, j_abs] = 0
+            sens = np.repeat(c.sensitivity[i:i + 1], P, axis=0)
+            sens[:, j_abs] = 0.0
+            out.append(Curve(omega=np.full(P, w), tau=tau, rt=rt,
+                             kernel=np.all(tau < period, axis=1),
+                             degenerate=np.repeat(c.degenerate[i:i + 1], P),
+                             residual=np.repeat(c.residual[i:i + 1], P), sensitivity=sens,
+                             loop=c.loop, phi=None))
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # Single-point JAX kernels (vmapped once at the boundary)
 # --------------------------------------------------------------------------------------------
@@ -1425,8 +1459,13 @@ def crossing_set(system, *, n_omega: int = N_OMEGA, method: str = "auto"):
     system with three or more delays, whose set is sampled on a torus grid (resolution about
     omega_max / 512).
     """
-    red = reduce_system(system)
+    absent = absent_delays(system)
+    m = to_quasi_polynomial(system).n_delays
     wmax = omega_bound(system)
+    if len(absent) == m:
+        return np.zeros((0, 2)), wmax, True
+    # a delay CE does not depend on is held at 0: it changes no crossing frequency
+    red = reduce_system(system, {j + 1: 0.0 for j in absent})
     iv, exact = _slice_crossing_set(red, wmax, n_omega, method)
     if iv is not None:
         return iv, wmax, exact
@@ -1434,6 +1473,28 @@ def crossing_set(system, *, n_omega: int = N_OMEGA, method: str = "auto"):
         loops, wscale = _loops_general(red, wmax)
         return _loop_intervals(red, loops, wscale), wmax, True
     return _sampled_full_set(red, wmax), wmax, False
+
+
+def _curves_with_absent(system, win, free, fix, gone, full, exact, wmax, n_omega, ndiv, method):
+    """Two free delays, CE independent of one (or both): the crossings are those of the one-delay
+    problem in the other delay, extruded as straight lines across the absent delay's window."""
+    if len(gone) == 2:
+        curves, slice_set, used = [], np.zeros((0, 2)), "closed-form"
+    else:
+        a = gone[0]
+        ja, jp = free[a], free[1 - a]
+        sub = crossing_curves(system, [tuple(win[jp])], fix={**fix, ja + 1: float(win[ja, 0])},
+                              n_omega=n_omega, ndiv=ndiv, method=method)
+        curves = _extrude(sub.curves, ja, float(win[ja, 0]), float(win[ja, 1]))
+        slice_set, used = sub.slice_frequencies, sub.method
+    red = reduce_system(system, fix)
+    return CrossingCurves(system=system, window=win, fix=fix, free=free, omega_max=wmax,
+                          crossing_frequencies=np.asarray(full).reshape(-1, 2),
+                          slice_frequencies=np.asarray(slice_set).reshape(-1, 2),
+                          crossing_set_exact=bool(exact), curves=curves, kernel_loops=[], method=used,
+                          zero_root=_zero_root(red),
+                          settings={"n_omega": int(n_omega), "ndiv": int(ndiv),
+                                    "absent_delays": [free[i] + 1 for i in gone]})
 
 
 @with_x64
@@ -1470,6 +1531,9 @@ def crossing_curves(system, window, *, fix: Mapping[int, float] | None = None, n
                          "(a0 + a1 e^{-tau1 s} + a2 e^{-tau2 s}); use 'auto' or 'general'")
     full, _, exact = crossing_set(system, n_omega=n_omega, method="general" if method == "general" and m == 2 else "auto")
     lo, hi = win[list(free), 0], win[list(free), 1]
+    gone = [i for i, j in enumerate(free) if j in absent_delays(system)]
+    if red.mf == 2 and gone:
+        return _curves_with_absent(system, win, free, fix, gone, full, exact, wmax, n_omega, ndiv, method)
     wscale = wmax / TWO_PI
     loops = []
     if red.mf == 1:

@@ -250,6 +250,12 @@ def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None,
             nu_origin += _one_delay_crossings(system, J - 1, at, v, n_omega)
         at[J - 1] = v
 
+    from ._crossing import absent_delays
+    gone = [i for i, j in enumerate(free) if j in absent_delays(system)]
+    if gone:
+        return _stability_map_absent(system, g1, g2, free, fix, gone, nu0, nu_origin, zero_root,
+                                     n_omega, ndiv, method, validate, seed)
+
     # curves in a window that contains the grid and the paths along tau = 0 strictly inside
     hi = np.array([g1.max(), g2.max()])
     pad = 0.01 * np.maximum(hi, 1e-3) + 1e-6
@@ -290,6 +296,48 @@ def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None,
     if np.any(nu < 0):
         raise StabilityMapError(f"negative NU ({nu.min()}) from the crossing count: a curve was missed or "
                                 "a tendency is wrong; rerun with a larger n_omega / ndiv")
+    if validate and not zero_root:
+        out.validation = validate_map(out, validate, seed=seed)
+    return out
+
+
+def _stability_map_absent(system, g1, g2, free, fix, gone, nu0, nu_origin, zero_root, n_omega, ndiv,
+                          method, validate, seed):
+    """CE independent of one free delay (or both): NU varies along the other only, by the signed
+    crossings 2 RT of the one-delay problem (the absent delay held at 0)."""
+    from ._crossing import crossing_curves
+
+    grids = (g1, g2)
+    lo = np.array([g1.min(), g2.min()])
+    hi = np.array([g1.max(), g2.max()])
+    hi = np.where(hi > lo, hi, lo + 1e-9)
+    win = [(float(a), float(b)) for a, b in zip(lo, hi)]
+    curves_win = crossing_curves(system, win, fix=fix, n_omega=n_omega, ndiv=ndiv, method=method)
+    nu = np.full((g1.size, g2.size), nu_origin, dtype=np.int64)
+    crossings = 0
+    if len(gone) == 1:
+        p = 1 - gone[0]
+        jp = free[p]
+        at = np.zeros(len(free) + len(fix))
+        for J, v in fix.items():
+            at[J - 1] = v
+        # signed crossings along tau_jp from 0 to the largest grid value
+        sub = crossing_curves(system, [(0.0, float(max(hi[p], 1e-9)) * 1.001 + 1e-9)],
+                              fix={**fix, free[gone[0]] + 1: 0.0}, n_omega=n_omega, ndiv=ndiv, method=method)
+        pos = np.concatenate([c.tau[:, jp] for c in sub.curves]) if sub.curves else np.zeros(0)
+        sgn = np.concatenate([2 * c.rt[:, jp].astype(int) for c in sub.curves]) if sub.curves else np.zeros(0, int)
+        sel = pos > 0
+        pos, sgn = pos[sel], sgn[sel]
+        order = np.argsort(pos)
+        cum = np.concatenate([[0], np.cumsum(sgn[order])])
+        line = nu_origin + cum[np.searchsorted(pos[order], grids[p], side="right")]
+        nu = np.broadcast_to(line[:, None] if p == 0 else line[None, :], nu.shape).astype(np.int64)
+        crossings = int(pos.size)
+    out = StabilityMap(system=system, tau1=g1, tau2=g2, axes=tuple(j + 1 for j in free), fix=fix, nu=nu,
+                       nu0=nu0, nu_origin=int(nu_origin), curves=curves_win, zero_root=zero_root,
+                       crossings=crossings, unresolved=0)
+    if np.any(nu < 0):
+        raise StabilityMapError(f"negative NU ({nu.min()}) from the crossing count: a crossing was missed")
     if validate and not zero_root:
         out.validation = validate_map(out, validate, seed=seed)
     return out

@@ -137,3 +137,26 @@ def test_map_file_gains_regions_and_curves(tmp_path, capsys, rig):
         np.testing.assert_array_equal(a.tau, b.tau)
         np.testing.assert_array_equal(a.rt, b.rt)
         np.testing.assert_array_equal(a.kernel, b.kernel)
+
+
+def test_a_delay_the_characteristic_equation_does_not_depend_on():
+    # x' = -a x(t - tau1) + 0 x(t - tau2): CE = s + a e^{-tau1 s} does not depend on tau2; the
+    # crossings are the lines tau1 = (pi/2 + 2 pi k)/a (closed form), RT1 = +1, RT2 = 0.
+    import jaxctcr
+    a = 100.0
+    g = np.linspace(0.0, 0.1, 21)
+    for absent in (2, 1):
+        delayed = [[[-a]], [[0.0]]] if absent == 2 else [[[0.0]], [[-a]]]
+        sys_ = jaxctcr.DelaySystem([[0.0]], delayed)
+        present = 3 - absent
+        curves = jaxctcr.crossing_curves(sys_, ((0.0, 0.1), (0.0, 0.1)))
+        np.testing.assert_allclose(curves.crossing_frequencies, [[a, a]], rtol=1e-9)
+        lines = sorted(c.tau[0, present - 1] for c in curves.curves)
+        np.testing.assert_allclose(lines, (np.pi / 2 + 2 * np.pi * np.arange(2)) / a, rtol=1e-9)
+        for c in curves.curves:
+            assert np.all(c.rt[:, present - 1] == 1) and np.all(c.rt[:, absent - 1] == 0)
+            assert c.tau[:, absent - 1].min() == 0.0 and c.tau[:, absent - 1].max() == 0.1
+        smap = jaxctcr.stability_map(sys_, g, g, validate=16)
+        assert smap.validation["agree"]
+        pts = np.stack(np.meshgrid(g, g, indexing="ij"), -1)
+        np.testing.assert_array_equal(smap.nu, jaxctcr.rightmost_roots(sys_, pts).nu)
