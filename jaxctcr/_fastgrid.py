@@ -53,6 +53,12 @@ DEFAULT_COARSE = 33
 DEFAULT_ITERATIONS = (8, 6)
 #: Extra Newton iterations on the kept roots of every point.
 POLISH_ITERATIONS = 2
+#: Real predicted starts get this relative imaginary part (so Newton can leave the real axis).
+IMAG_NUDGE = 1e-3
+#: Neighbours "agree" when their predicted roots pair up within this (relative to max(1, |s|)).
+PAIR_TOL = 0.02
+#: Newton iterations from the averaged prediction of two agreeing neighbours.
+PAIR_ITERATIONS = 4
 #: Points per kernel call (static shape; padded).
 DEFAULT_CHUNK = 16384
 #: Two roots closer than this (relative to max(1, |s|)) are the same root.
@@ -186,18 +192,124 @@ def _top_distinct(z, valid, keep: int):
     return jnp.stack(out)
 
 
-def _refine_point(coeffs, exponents, starts, tau, iterations: int, keep: int):
-    """One grid point: Newton from every start (S,), the `keep` rightmost distinct roots,
-    polished once more (full precision even where convergence was slow)."""
-    h = exponents @ tau
+def _pad4(z):
+    """Pad the last axis with NaN to a multiple of 4: XLA's CPU loops vectorise along the minor
+    axis, and a ragged one (e.g. 10 starts) ran 3x slower per start than 8 or 12."""
+    extra = -z.shape[-1] % 4
+    if not extra:
+        return z
+    return jnp.concatenate([z, jnp.full(z.shape[:-1] + (extra,), jnp.nan + 0j, z.dtype)], axis=-1)
+
+
+def _select_roots(coeffs, h, starts, iterations, keep: int):
+    """Newton from every start (S,), then the `keep` rightmost distinct converged roots, polished
+    once more (full precision even where convergence was slow); NaN-padded."""
+    starts = _pad4(starts)
     ok0 = jnp.isfinite(starts)
     s, resid = jax.vmap(lambda s0: _newton(coeffs, h, s0, iterations))(jnp.where(ok0, starts, 0.0))
     valid = ok0 & jnp.isfinite(s) & (resid < RESIDUAL_TOL)
-    top = _top_distinct(s, valid, keep)
+    top = _pad4(_top_distinct(s, valid, keep))
     ok = jnp.isfinite(top)
     sp, rp = jax.vmap(lambda s0: _newton(coeffs, h, s0, POLISH_ITERATIONS))(jnp.where(ok, top, 0.0))
     good = ok & jnp.isfinite(sp) & (rp < RESIDUAL_TOL)
-    return jnp.where(good, sp, jnp.where(ok, top, jnp.nan + 0j))
+    return jnp.where(good, sp, jnp.where(ok, top, jnp.nan + 0j))[:keep]
+
+
+def _predict(coeffs, exponents, z, tau_from, tau_to):
+    """Euler predictor of a root z of CE(.; tau_from) at tau_to: z + ds/dtau . (tau_to - tau_from),
+    ds/dtau . dtau = -(dCE/dtau . dtau) / (dCE/ds),  dCE/dtau . dtau = -s sum_k p_k e^{-s h_k} dh_k
+    (eq. (22) with its sign). Real roots are nudged off the real axis, so that Newton (which
+    stays on the axis from a real start) can follow a pair of real roots that merge."""
+    h = exponents @ tau_from
+    dh = exponents @ (tau_to - tau_from)
+    x, y = jnp.real(z), jnp.imag(z)
+    K, n1 = coeffs.shape
+    dr_ = di_ = gr = gi = None
+    for k in range(K):
+        pr = jnp.zeros_like(x)
+        pi = jnp.zeros_like(x)
+        qr = jnp.zeros_like(x)
+        qi = jnp.zeros_like(x)
+        for i in range(n1):
+            qr, qi = qr * x - qi * y + pr, qr * y + qi * x + pi
+            pr, pi = pr * x - pi * y + coeffs[k, i], pr * y + pi * x
+        if k > 0:
+            mag = jnp.exp(-x * h[k])
+            sn, cs = _sincos(y * h[k])
+            er, ei = mag * cs, -mag * sn
+            pr, pi = pr * er - pi * ei, pr * ei + pi * er          # p_k e_k
+            ur, ui = qr * er - qi * ei, qr * ei + qi * er          # p_k' e_k
+            qr, qi = ur - h[k] * pr, ui - h[k] * pi                # (p_k' - h_k p_k) e_k
+        tr, ti = pr * dh[k], pi * dh[k]
+        if k == 0:
+            dr_, di_, gr, gi = tr, ti, qr, qi
+        else:
+            dr_, di_, gr, gi = dr_ + tr, di_ + ti, gr + qr, gi + qi
+    # D = dCE/dtau . dtau = -z * sum_k p_k e_k dh_k ; step = -D / g = z * S / g
+    nr, ni = x * dr_ - y * di_, x * di_ + y * dr_
+    den = gr * gr + gi * gi
+    sr = (nr * gr + ni * gi) / den
+    si = (ni * gr - nr * gi) / den
+    mod = jnp.sqrt(sr * sr + si * si)
+    lim = 0.5 * jnp.maximum(1.0, jnp.sqrt(x * x + y * y))
+    fac = jnp.where(mod > lim, lim / jnp.where(mod > 0, mod, 1.0), 1.0)
+    ok = jnp.isfinite(sr) & jnp.isfinite(si)
+    xn = x + jnp.where(ok, sr * fac, 0.0)
+    yn = y + jnp.where(ok, si * fac, 0.0)
+    scale = jnp.maximum(1.0, jnp.sqrt(xn * xn + yn * yn))
+    yn = jnp.where(jnp.abs(yn) <= 1e-9 * scale, IMAG_NUDGE * scale, yn)
+    return jax.lax.complex(xn, yn)
+
+
+def _refine_point(coeffs, exponents, starts_lo, starts_hi, tau_lo, tau_hi, tau, iterations, keep: int):
+    """One grid point between two known neighbours: their roots, carried to tau by the Euler
+    predictor, then Newton and the `keep` rightmost distinct roots."""
+    ok = jnp.isfinite(starts_lo)
+    p_lo = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_lo, tau))(jnp.where(ok, starts_lo, 0.0))
+    p_lo = jnp.where(ok, p_lo, jnp.nan + 0j)
+    ok = jnp.isfinite(starts_hi)
+    p_hi = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_hi, tau))(jnp.where(ok, starts_hi, 0.0))
+    p_hi = jnp.where(ok, p_hi, jnp.nan + 0j)
+    # a complex rightmost pair x +- iy may split into two real roots near x +- y: Newton from
+    # x + iy finds one of them; start both from x +- y (real)
+    split = []
+    for p in (p_lo, p_hi):
+        x, y = jnp.real(p[0]), jnp.abs(jnp.imag(p[0]))
+        real_top = y <= 2.0 * IMAG_NUDGE * jnp.maximum(1.0, jnp.abs(p[0]))
+        split += [jnp.where(real_top, jnp.nan, x + y) + 0j, jnp.where(real_top, jnp.nan, x - y) + 0j]
+    starts = jnp.concatenate([p_lo, p_hi, jnp.stack(split)])
+    return _select_roots(coeffs, exponents @ tau, starts, iterations, keep)
+
+
+def _refine_pair_point(coeffs, exponents, starts_lo, starts_hi, tau_lo, tau_hi, tau, iterations, keep: int):
+    """The cheap refinement of a point whose two neighbours agree: every tracked root of one
+    neighbour, carried to tau by the predictor, has a mutual nearest partner among the other's
+    (within PAIR_TOL), the two predictions are averaged into one start per root, and Newton from
+    it stays close (within PAIR_TOL) and converges to distinct roots. Returns (roots, ok); where
+    ok is False the point goes to :func:`_refine_point` (all starts of both sides)."""
+    okl = jnp.isfinite(starts_lo)
+    okh = jnp.isfinite(starts_hi)
+    p_lo = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_lo, tau))(jnp.where(okl, starts_lo, 0.0))
+    p_hi = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_hi, tau))(jnp.where(okh, starts_hi, 0.0))
+    d = jnp.abs(p_lo[:, None] - p_hi[None, :])
+    d = jnp.where(okl[:, None] & okh[None, :], d, jnp.inf)
+    j_of_i = jnp.argmin(d, axis=1)
+    i_of_j = jnp.argmin(d, axis=0)
+    mutual = i_of_j[j_of_i] == jnp.arange(starts_lo.shape[0])
+    scale = jnp.maximum(1.0, jnp.abs(p_lo))
+    close = jnp.take_along_axis(d, j_of_i[:, None], axis=1)[:, 0] <= PAIR_TOL * scale
+    matched = ~okl | (mutual & close)
+    start = jnp.where(okl, 0.5 * (p_lo + p_hi[j_of_i]), jnp.nan + 0j)
+    start = jnp.where(jnp.abs(jnp.imag(start)) <= 1e-9 * scale, jnp.real(start) + 0j, start)
+    h = exponents @ tau
+    s, resid = jax.vmap(lambda s0: _newton(coeffs, h, s0, iterations))(jnp.where(okl, start, 0.0))
+    conv = ~okl | ((resid < RESIDUAL_TOL) & (jnp.abs(s - (jnp.real(start) + 1j * jnp.abs(jnp.imag(start))))
+                                            <= PAIR_TOL * scale))
+    top = _top_distinct(s, okl & jnp.isfinite(s), keep)
+    n_distinct = jnp.sum(jnp.isfinite(top))
+    ok = (jnp.all(matched) & jnp.all(conv) & (jnp.sum(okl) == jnp.sum(okh))
+          & (n_distinct == jnp.minimum(jnp.sum(okl), keep)) & (jnp.sum(okl) > 0))
+    return top, ok
 
 
 # --- certificate: argument principle with rigorous adaptive steps ----------------------------
@@ -374,9 +486,15 @@ def _nu_numpy(roots):
 # Batched, jitted entry points (vmapped once), optionally sharded over a mesh
 # --------------------------------------------------------------------------------------------
 
-def _refine_batch(coeffs, exponents, iterations, starts, taus, *, keep):
+def _refine_batch(coeffs, exponents, iterations, starts_lo, starts_hi, taus_lo, taus_hi, taus, *, keep):
     # iterations is a traced scalar: one compilation serves every refinement round
-    return jax.vmap(lambda st, t: _refine_point(coeffs, exponents, st, t, iterations, keep))(starts, taus)
+    return jax.vmap(lambda a, b, ta, tb, t: _refine_point(coeffs, exponents, a, b, ta, tb, t, iterations, keep))(
+        starts_lo, starts_hi, taus_lo, taus_hi, taus)
+
+
+def _refine_pair_batch(coeffs, exponents, iterations, starts_lo, starts_hi, taus_lo, taus_hi, taus, *, keep):
+    return jax.vmap(lambda a, b, ta, tb, t: _refine_pair_point(coeffs, exponents, a, b, ta, tb, t, iterations, keep))(
+        starts_lo, starts_hi, taus_lo, taus_hi, taus)
 
 
 def _line_batch(roots, *, cut_at_zero):
@@ -397,7 +515,7 @@ def _walk_count_batch(coeffs, exponents, p0_roots, taus, sigma, omega_max, z):
         taus, sigma, omega_max, z)
 
 
-_BATCH_FUNCTIONS = {"refine": _refine_batch, "line": _line_batch, "walk_start": _walk_start_batch,
+_BATCH_FUNCTIONS = {"refine": _refine_batch, "refine_pair": _refine_pair_batch, "line": _line_batch, "walk_start": _walk_start_batch,
                     "walk": _walk_batch, "walk_count": _walk_count_batch}
 
 
@@ -573,7 +691,7 @@ def _neighbours(known: np.ndarray, new: np.ndarray):
 
 @functools.partial(jax.jit, static_argnames=("iterations", "keep"))
 def _polish_candidates(coeffs, exponents, cands, taus, iterations: int, keep: int):
-    return jax.vmap(lambda c, t: _refine_point(coeffs, exponents, c, t, iterations, keep))(cands, taus)
+    return jax.vmap(lambda c, t: _select_roots(coeffs, exponents @ t, c, iterations, keep))(cands, taus)
 
 
 def _coarse_roots(dde, qp, pts, keep: int, order: int, chunk: int = 256):
@@ -682,6 +800,7 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
 
         # 2. hierarchical refinement, axis by axis
         t0 = time.perf_counter()
+        n_hard = 0
         while s1 > 1 or s2 > 1:
             for axis in (0, 1):
                 s = s1 if axis == 0 else s2
@@ -697,10 +816,15 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
                 else:
                     grids = [np.meshgrid(other, a, indexing="ij") for a in (new, lo, hi)]
                 (pi_, pj_), (li, lj), (hi_, hj) = [(a.ravel(), b.ravel()) for a, b in grids]
-                starts = np.concatenate([roots[li, lj], roots[hi_, hj]], axis=1)
                 iters = it_fine if s == 2 else it_coarse
-                out = runner.run("refine", (qp.coeffs, qp.exponents, np.int32(iters)),
-                                 (starts, pts[pi_, pj_]), static=(("keep", keep),), bar=bar)
+                args = (roots[li, lj], roots[hi_, hj], pts[li, lj], pts[hi_, hj], pts[pi_, pj_])
+                out, easy = runner.run("refine_pair", (qp.coeffs, qp.exponents, np.int32(PAIR_ITERATIONS)),
+                                       args, static=(("keep", keep),), bar=bar)
+                hard = np.nonzero(~easy)[0]
+                n_hard += hard.size
+                if hard.size:
+                    out[hard] = runner.run("refine", (qp.coeffs, qp.exponents, np.int32(iters)),
+                                           tuple(a[hard] for a in args), static=(("keep", keep),))
                 roots[pi_, pj_] = out
                 lost = ~np.isfinite(out[:, 0])
                 if lost.any():
@@ -772,6 +896,7 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
         "newton_iterations": [int(it_coarse), int(it_fine)],
         "recomputed_points": int(recomputed.sum()),
         "lost_in_continuation": int(lost_total),
+        "full_refinements": int(n_hard),
         "certificate_max_steps": int(walk_steps),
         "certificate_second_walks": int(n_retry),
         "devices": int(runner.n_dev),
