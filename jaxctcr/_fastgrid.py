@@ -605,8 +605,9 @@ class _Runner:
         return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *outs)
 
 
+@with_x64
 def certify_counts(system, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
-                   steps: int = AP_STEPS, max_passes: int = AP_MAX_PASSES, _qp=None):
+                   steps: int = AP_STEPS, max_passes: int = AP_MAX_PASSES, bar=None, _qp=None):
     """Rigorous number of roots with Re s > sigma at each point (P, m) (-1 where the walk failed
     or did not finish in `max_passes` x `steps` adaptive steps). Returns (counts, steps used)."""
     qp_np = as_linear_dde(system).qp if _qp is None else _qp
@@ -620,6 +621,8 @@ def certify_counts(system, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK
     counts = np.full(P, -1, dtype=np.int64)
     ok_in = np.isfinite(sigma)
     idx = np.nonzero(ok_in)[0]
+    if bar is not None and idx.size < P:
+        bar.update(int(P - idx.size))
     if idx.size == 0:
         return counts, 0
     t_, s_ = taus[idx], sigma[idx]
@@ -632,9 +635,14 @@ def certify_counts(system, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK
                                 static=(("steps", int(steps)),))
         z[active], f[active], g[active] = zn, fn, gn
         w = zn.real
-        active = active[np.isfinite(w) & (w < om[active])]
+        still = np.isfinite(w) & (w < om[active])
+        if bar is not None:
+            bar.update(int(active.size - still.sum()))
+        active = active[still]
         if active.size == 0:
             break
+    if bar is not None and active.size:
+        bar.update(int(active.size))
     counts[idx] = runner.run("walk_count", (qp.coeffs, qp.exponents, p0r), (t_, s_, om, z))
     return counts, passes * int(steps)
 
@@ -850,7 +858,8 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
             t0 = time.perf_counter()
             todo = np.nonzero(~recomputed.reshape(-1))[0]
             sig0, exp0 = runner.run("line", (), (flat_roots[todo],), static=(("cut_at_zero", True),))
-            z0, walk_steps = certify_counts(system, flat_pts[todo], sig0, mesh=mesh, chunk=chunk, _qp=qp_np)
+            z0, walk_steps = certify_counts(system, flat_pts[todo], sig0, mesh=mesh, chunk=chunk, bar=bar,
+                                            _qp=qp_np)
             good = (z0 >= 0) & (z0 == exp0)
             line_t = np.where(good, sig0, np.nan)
             nu_t = _nu_numpy(flat_roots[todo])
@@ -873,7 +882,7 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
             verified.reshape(-1)[todo] = good
             timings["certificate_s"] = time.perf_counter() - t0
             if bar is not None:
-                bar.update(total)
+                bar.update(total - todo.size)
             # 4. recompute what the certificate did not confirm
             t0 = time.perf_counter()
             bad = todo[~good]

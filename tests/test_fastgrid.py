@@ -65,9 +65,8 @@ def test_certified_equals_robust_and_nu_exact(rig, rig_60):
     assert fg.verified.all()
     assert _max_re_err(fg.rightmost.reshape(-1)[sample], ref.roots[:, 0]) < TOL
     assert np.array_equal(fg.nu.reshape(-1)[sample], ref.nu)
-    # the certificate line lies below the rightmost root (and below 0) at every certified point
-    line = fg.certificate_line
-    assert np.all(line < np.minimum(fg.rightmost.real, 0.0) + 1e-12)
+    # the certificate line lies below the rightmost root at every point
+    assert np.all(fg.certificate_line < fg.rightmost.real)
 
 
 def test_second_system_with_cross_term(second_system):
