@@ -15,7 +15,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.linalg
 
 TRACK = 0.5  # m
 ANGLE = math.pi / 2  # rad
@@ -42,15 +41,11 @@ class LinearPlant:
     name = "linear"
 
     def __init__(self, A, B, dt: float):
-        A = np.asarray(A, dtype=np.float64)
-        B = np.asarray(B, dtype=np.float64).reshape(-1)
-        n = A.shape[0]
-        M = np.zeros((n + 1, n + 1))
-        M[:n, :n] = A
-        M[:n, n] = B
-        E = scipy.linalg.expm(M * dt)
-        self._A = [[float(v) for v in row] for row in E[:n, :n]]
-        self._B = [float(v) for v in E[:n, n]]
+        from jaxctcr._sampled import zoh_discretise
+
+        Ad, Bd = zoh_discretise(A, B, dt)
+        self._A = [[float(v) for v in row] for row in Ad]
+        self._B = [float(v) for v in Bd]
 
     def step(self, x, V: float):
         A, B = self._A, self._B

@@ -51,7 +51,7 @@ import scipy.linalg
 from tqdm.auto import tqdm
 
 from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
-from ._system import check_taus
+from ._system import check_taus, whole_steps
 
 __all__ = [
     "SampledStability",
@@ -86,17 +86,7 @@ def delays_in_samples(taus, h: float, name: str = "taus") -> np.ndarray:
     """Delays (..., 2) in seconds as whole numbers of samples; refuses off-grid delays."""
     if not (np.isfinite(h) and h > 0):
         raise ValueError(f"sample_period must be a positive number of seconds; got {h!r}")
-    arr = check_taus(taus, 2, name)
-    d = np.rint(arr / h)
-    bad = np.abs(arr / h - d) > 1e-6 * np.maximum(1.0, d)
-    if np.any(bad):
-        t = float(arr[bad].flat[0])
-        lo, hi = np.floor(t / h) * h, np.ceil(t / h) * h
-        raise ValueError(
-            f"{name} contains {t:.6g} s, which is not a whole number of samples (h = {h * 1e3:g} ms): "
-            f"the digital controller delays by whole samples; round it to {lo:.6g} or {hi:.6g} s"
-        )
-    return d.astype(np.int64)
+    return whole_steps(check_taus(taus, 2, name), h, "samples", name)
 
 
 def _rig(rig) -> CartPendulum:

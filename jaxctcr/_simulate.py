@@ -75,7 +75,7 @@ from tqdm.auto import tqdm
 
 from ._charfun import x64
 from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
-from ._system import check_taus
+from ._system import check_taus, whole_steps
 
 __all__ = [
     "Disturbance",
@@ -706,16 +706,7 @@ def _steady_state(rig: CartPendulum, taus, amp, omega):
 
 
 def _delay_steps(taus, step, what):
-    d = np.rint(taus / step)
-    bad = np.abs(taus / step - d) > 1e-6 * np.maximum(1.0, d)
-    if np.any(bad):
-        t = float(taus[bad].flat[0])
-        lo, hi = np.floor(t / step) * step, np.ceil(t / step) * step
-        raise ValueError(
-            f"tau = {t:.6g} s is not a whole number of {what} ({step * 1e3:g} ms); delays are held in "
-            f"whole-{what[:-1]} ring buffers: round it to {lo:.6g} or {hi:.6g} s"
-        )
-    return d.astype(np.int64)
+    return whole_steps(taus, step, what, "tau")
 
 
 def simulate(taus, duration: float = 20.0, *, disturbances: Sequence = (), linear: bool = False,

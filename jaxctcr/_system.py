@@ -388,6 +388,22 @@ def check_taus(taus: Any, m: int, name: str = "taus") -> np.ndarray:
     return arr
 
 
+def whole_steps(taus, step: float, what: str = "samples", name: str = "taus") -> np.ndarray:
+    """Delays (seconds, already checked) as whole numbers of ``step``; refuses off-grid delays with
+    the two neighbouring grid values in the message."""
+    taus = np.asarray(taus, dtype=np.float64)
+    d = np.rint(taus / step)
+    bad = np.abs(taus / step - d) > 1e-6 * np.maximum(1.0, d)
+    if np.any(bad):
+        t = float(taus[bad].flat[0])
+        lo, hi = np.floor(t / step) * step, np.ceil(t / step) * step
+        raise ValueError(
+            f"{name} contains {t:.6g} s, which is not a whole number of {what} ({step * 1e3:g} ms): "
+            f"delays are held in whole-{what.rstrip('s')} ring buffers; round it to {lo:.6g} or {hi:.6g} s"
+        )
+    return d.astype(np.int64)
+
+
 def parse_grid(text: str, name: str = "grid") -> np.ndarray:
     """START:STOP:NUM, both ends included (numpy.linspace), in seconds."""
     parts = str(text).split(":")

@@ -296,16 +296,7 @@ def _parse_schedule_window(items, m):
     """--window LO:HI per delay (seconds) -> [(lo, hi), ...]; LO may equal HI (a fixed delay)."""
     if len(items) != m:
         raise CLIError(f"--window needs one LO:HI per delay ({m} for this system); got {len(items)}: {items}")
-    out = []
-    for item in items:
-        parts = str(item).split(":")
-        try:
-            if len(parts) != 2:
-                raise ValueError
-            out.append((float(parts[0]), float(parts[1])))
-        except ValueError:
-            raise CLIError(f"--window expects LO:HI in seconds for each delay, e.g. 0.007:0.18; got {item!r}") from None
-    return out
+    return _parse_window(items)
 
 
 def _add_schedule(sub):
