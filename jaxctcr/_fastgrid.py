@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._charfun import QPArrays, qp_arrays, require_f64, with_x64
-from ._roots import RESIDUAL_TOL, _dominance_radius, _p0_roots, rightmost_roots
+from ._roots import ORDER_LADDER, RESIDUAL_TOL, _dominance_radius, _p0_roots, rightmost_roots
 from ._system import as_linear_dde, check_taus
 
 #: Roots tracked per point (one member of each conjugate pair).
@@ -71,6 +71,13 @@ AP_MAX_PASSES = 64
 AP_SAFETY = 0.9
 FENCE = False
 FENCE_WALK = False
+#: The coarse grid is refined until one coarse step turns e^{-s h} by at most this (radians) at
+#: the largest |Im| of the rightmost root found on it (the rig window needs ~1.1 at 5.6 ms).
+COARSE_PHASE = 1.25
+#: A coarse node gets the smallest ladder order N >= omega * h_max / COARSE_RESOLUTION (omega: the
+#: largest |Im| of the rightmost root on the coarse grid; the rig window: 191 * 0.18 s / 2.5 < 16).
+COARSE_RESOLUTION = 2.5
+COARSE_MAX_ORDER = 48
 #: Collocation order of the coarse eig (68 x 68 for the rig: below LAPACK's cost jump at ~72).
 COARSE_ORDER = 16
 
@@ -697,6 +704,28 @@ def _neighbours(known: np.ndarray, new: np.ndarray):
     return known[pos - 1], known[pos]
 
 
+def _phase_step(along, exponents) -> float:
+    """Largest change of any term delay h_k = k . tau between neighbouring coarse nodes (along:
+    (nodes, m) delay points of one axis)."""
+    if along.shape[0] < 2:
+        return 0.0
+    d = np.abs(np.diff(along, axis=0)) @ np.abs(np.asarray(exponents, dtype=np.float64)).T
+    return float(d.max(initial=0.0))
+
+
+def _eig_device():
+    """Where LAPACK eig runs: the CPU, also when the default backend is an accelerator (jaxlib's
+    CUDA eig loops over the matrices one at a time)."""
+    import contextlib
+
+    if jax.default_backend() == "cpu":
+        return contextlib.nullcontext()
+    try:
+        return jax.default_device(jax.devices("cpu")[0])
+    except RuntimeError:
+        return contextlib.nullcontext()
+
+
 @functools.partial(jax.jit, static_argnames=("iterations", "keep"))
 def _polish_candidates(coeffs, exponents, cands, taus, iterations: int, keep: int):
     return jax.vmap(lambda c, t: _select_roots(coeffs, exponents @ t, c, iterations, keep))(cands, taus)
@@ -778,7 +807,8 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
     nu_robust = np.full((n1, n2), -1, dtype=np.int64)
 
     def robust_fill(ii, jj):
-        res = rightmost_roots(system, pts[ii, jj], count=keep, chunk=robust_chunk, progress=False)
+        with _eig_device():
+            res = rightmost_roots(system, pts[ii, jj], count=keep, chunk=robust_chunk, progress=False)
         roots[ii, jj] = res.roots
         order[ii, jj] = res.order
         verified[ii, jj] = res.verified
@@ -794,16 +824,60 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
         for s in (s1, s2):
             if s < 1 or s & (s - 1):
                 raise ValueError(f"coarse strides must be powers of two; got {(s1, s2)}")
-        k1, k2 = _known(n1, s1), _known(n2, s2)
+        done = np.zeros((n1, n2), dtype=bool)
+        lost_total = 0
+        while True:
+            k1, k2 = _known(n1, s1), _known(n2, s2)
+            ci, cj = (a.ravel() for a in np.meshgrid(k1, k2, indexing="ij"))
+            fresh = ~done[ci, cj]
+            ci, cj = ci[fresh], cj[fresh]
+            with _eig_device():
+                roots[ci, cj] = _coarse_roots(dde, qp, pts[ci, cj], keep, int(coarse_order))
+            order[ci, cj] = int(coarse_order)
+            done[ci, cj] = True
+            lost = ~np.isfinite(roots[ci, cj, 0])
+            lost_total += int(lost.sum())
+            if lost.any():
+                robust_fill(ci[lost], cj[lost])
+            if bar is not None:
+                bar.update(ci.size)
+            if coarse_stride is not None:
+                break
+            # the coarse spacing must resolve the rotation of e^{-s h_k}: halve the stride of an
+            # axis while a coarse step turns it by more than COARSE_PHASE at the rightmost root
+            kk1, kk2 = np.meshgrid(k1, k2, indexing="ij")
+            omega = float(np.nanmax(np.abs(roots[kk1, kk2, 0].imag), initial=0.0))
+            ph1 = _phase_step(pts[k1, 0, :], qp_np.exponents) * omega
+            ph2 = _phase_step(pts[0, k2, :], qp_np.exponents) * omega
+            grow = False
+            if ph1 > COARSE_PHASE and s1 > 1:
+                s1, grow = s1 // 2, True
+            if ph2 > COARSE_PHASE and s2 > 1:
+                s2, grow = s2 // 2, True
+            if not grow:
+                break
         n_coarse = (len(k1), len(k2))
-        ci, cj = (a.ravel() for a in np.meshgrid(k1, k2, indexing="ij"))
-        roots[ci, cj] = _coarse_roots(dde, qp, pts[ci, cj], keep, int(coarse_order))
-        lost = ~np.isfinite(roots[ci, cj, 0])
-        lost_total = int(lost.sum())
-        if lost.any():
-            robust_fill(ci[lost], cj[lost])
-        if bar is not None:
-            bar.update(ci.size)
+        # the collocation must resolve e^{-s theta} over [-h_max, 0] at the rightmost roots'
+        # frequencies: nodes whose largest term delay needs it are recomputed at a higher order
+        orders_used = [int(coarse_order)]
+        if coarse_stride is None:
+            kk1, kk2 = (a.ravel() for a in np.meshgrid(k1, k2, indexing="ij"))
+            omega = float(np.nanmax(np.abs(roots[kk1, kk2, 0].imag), initial=0.0))
+            hmax = (pts[kk1, kk2] @ np.asarray(qp_np.exponents, dtype=np.float64).T).max(axis=1)
+            need = omega * hmax / COARSE_RESOLUTION
+            ladder = [N for N in ORDER_LADDER if N > coarse_order and N <= COARSE_MAX_ORDER]
+            for lo_N, N in zip([int(coarse_order)] + ladder[:-1], ladder):
+                sel = need > lo_N
+                if not sel.any():
+                    break
+                with _eig_device():
+                    roots[kk1[sel], kk2[sel]] = _coarse_roots(dde, qp, pts[kk1[sel], kk2[sel]], keep, N)
+                order[kk1[sel], kk2[sel]] = N
+                orders_used.append(N)
+                lost = ~np.isfinite(roots[kk1[sel], kk2[sel], 0])
+                lost_total += int(lost.sum())
+                if lost.any():
+                    robust_fill(kk1[sel][lost], kk2[sel][lost])
         timings["coarse_s"] = time.perf_counter() - t0
 
         # 2. hierarchical refinement, axis by axis
@@ -901,6 +975,7 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
         "mode": mode,
         "coarse_nodes": [int(n_coarse[0]), int(n_coarse[1])],
         "coarse_order": int(coarse_order),
+        "coarse_orders_used": orders_used,
         "tracked_roots": int(keep),
         "newton_iterations": [int(it_coarse), int(it_fine)],
         "recomputed_points": int(recomputed.sum()),
