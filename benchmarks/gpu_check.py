@@ -82,7 +82,7 @@ for mesh, label in meshes:
             best = min(best, time.perf_counter() - t0)
         P = args.n * args.n
         print(f"{mode:9s} {label:15s} {args.n}x{args.n}: first call {first:.2f} s, best {best:.3f} s, "
-              f"{P / best / 1e6:.2f} Mpt/s; stages {fg.info['timings_s']}; recomputed {fg.info['recomputed_points']}")
+              f"{P / best / 1e3:.1f} kpt/s; stages {fg.info['timings_s']}; recomputed {fg.info['recomputed_points']}")
         out[f"{mode}_{label}"] = dict(first=first, wall=best, points=P, stages=fg.info["timings_s"],
                                       recomputed=fg.info["recomputed_points"])
 
