@@ -69,8 +69,6 @@ AP_MAX_PASSES = 64
 #: Certificate: |CE| may change by at most AP_SAFETY |CE| on one step (its phase by less than
 #: asin(AP_SAFETY) = 64 degrees).
 AP_SAFETY = 0.9
-FENCE = False
-FENCE_WALK = False
 #: The coarse grid is refined until one coarse step turns e^{-s h} by at most this (radians) at
 #: the largest |Im| of the rightmost root found on it (the rig window needs ~1.1 at 5.6 ms).
 COARSE_PHASE = 1.25
@@ -115,13 +113,6 @@ def _sincos(x):
     return s, c
 
 
-def _fence(tree, flag):
-    """Materialise `tree` (XLA's CPU fusion would otherwise recompute the transcendental
-    functions in every consumer loop): a conditional on a runtime-true flag is a fusion
-    boundary that no pass removes (optimization_barrier is expanded away before fusion)."""
-    return jax.lax.cond(flag, lambda t: t, lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
-
-
 def _ce_ds(coeffs, h, x, y):
     """CE, dCE/ds and sum_k |p_k e^{-s h_k}| at s = x + iy for one delay point.
 
@@ -133,8 +124,6 @@ def _ce_ds(coeffs, h, x, y):
         mag = jnp.exp(-x * h[k])
         sn, cs = _sincos(y * h[k])
         trig.append((mag * cs, -mag * sn))
-    if FENCE:
-        trig = _fence(trig, coeffs[0, 0] != 0)
     fr = fi = gr = gi = scale = None
     for k in range(K):
         pr = jnp.zeros_like(x)
@@ -404,7 +393,6 @@ def _walk_point(coeffs, exponents, absp, tau, sigma, omega_max, state, steps: in
     h = exponents @ tau
     weights = jnp.exp(-sigma * h)
     c = AP_SAFETY
-    flag = coeffs[0, 0] != 0
 
     def body(_, st):
         z, f, g = st
@@ -419,8 +407,6 @@ def _walk_point(coeffs, exponents, absp, tau, sigma, omega_max, state, steps: in
         t = jnp.minimum(2.0 * c * a / (b + jnp.sqrt(b * b + 2.0 * c * a * M1)), t1)
         running = w < omega_max
         w_new = jnp.minimum(w + t, omega_max)
-        if FENCE_WALK:
-            w_new, t = _fence((w_new, t), flag)
         nfr, nfi, ngr, ngi, nscale = _ce_ds(coeffs, h, sigma, w_new)
         # the phase moves by < asin(c) < pi/2 per step, so the principal argument jumps by 2 pi
         # exactly when CE crosses the negative real axis: count the crossings, no atan2
