@@ -341,34 +341,9 @@ def _ce_second_bound(absp, weights, h, r):
 
 
 def _walk_radius(coeffs, exponents, tau, sigma, iterations: int = 14):
-    """A radius R >= 1 with |c_n| R^n > sum_{i<n} a_i R^i, a_i = |c_{0,i}| + sum_{k>0} |c_{k,i}|
-    e^{-sigma h_k}: for |s| >= R on Re s = sigma the delay-free term dominates every other term
-    (the bound of :func:`jaxctcr._roots._dominance_radius`, bisected in log R to ~0.3 % with
-    Horner in 1/R instead of 60 steps of powers: it ran once per walk and cost as much as the
-    walk itself). Any R with the property is valid; the bisection returns its upper end."""
-    h = exponents @ tau
-    weights = jnp.exp(-sigma * h)
-    a = jnp.sum(jnp.abs(coeffs[:, 1:]) * weights[:, None], axis=0)      # degrees n-1 .. 0
-    cn = jnp.abs(coeffs[0, 0])
-
-    def g(R):
-        u = 1.0 / R
-        acc = jnp.zeros_like(R)
-        for i in range(a.shape[0] - 1, -1, -1):          # sum_i a_i u^(i+1), i = 0 .. n-1
-            acc = (acc + a[i]) * u
-        return cn - acc
-
-    hi = 2.0 * jnp.maximum(1.0, jnp.sum(a) / cn)          # g(hi) > 0 (sum a R^{i-n} <= sum a / R)
-    lo = jnp.ones_like(hi)
-
-    def body(_, lohi):
-        lo, hi = lohi
-        mid = jnp.sqrt(lo * hi)
-        pos = g(mid) > 0
-        return jnp.where(pos, lo, mid), jnp.where(pos, mid, hi)
-
-    lo, hi = jax.lax.fori_loop(0, iterations, body, (lo, hi))
-    return jnp.where(g(jnp.ones_like(hi)) > 0, 1.0, hi)
+    """:func:`jaxctcr._roots._dominance_radius` with 14 bisection steps (~0.3 % in R): any radius
+    with the dominance property is valid, and the walk runs once per point."""
+    return _dominance_radius(QPArrays(coeffs, exponents), tau, sigma, iterations)
 
 
 def _walk_start(coeffs, exponents, p0_roots, tau, sigma):

@@ -40,23 +40,26 @@ MULTIPLE_TOL = 1e-6
 # Argument principle along Re s = sigma
 # --------------------------------------------------------------------------------------------
 
-def _dominance_radius(qp: QPArrays, tau, sigma):
-    """Smallest R >= 1 (up to 1e-12 relative) with |c_n| R^n > sum_{i<n} a_i R^i, where
+def _dominance_radius(qp: QPArrays, tau, sigma, iterations: int = 60):
+    """A radius R >= 1 with |c_n| R^n > sum_{i<n} a_i R^i, where
     a_i = |c_{0,i}| + sum_{k>0} |c_{k,i}| e^{-sigma h_k}: for |s| >= R on Re s = sigma the
-    delay-free term dominates every other term of CE."""
+    delay-free term dominates every other term of CE. Bisection in log R (the upper end is
+    returned, so any number of iterations gives a valid radius; 60 give the smallest to ~1e-12)
+    with Horner in u = 1/R."""
     h = qp.exponents @ tau
     weights = jnp.exp(-sigma * h)                        # (K,), the k = 0 weight is 1
-    a = jnp.abs(qp.coeffs[:, 1:]) * weights[:, None]     # degrees n-1 .. 0
-    a = jnp.sum(a, axis=0)
+    a = jnp.sum(jnp.abs(qp.coeffs[:, 1:]) * weights[:, None], axis=0)     # degrees n-1 .. 0
     cn = jnp.abs(qp.coeffs[0, 0])
-    n = qp.coeffs.shape[1] - 1
-    powers = jnp.arange(1, n + 1, dtype=jnp.float64)    # R^{i - n} = R^{-power}
 
-    def g(R):
-        return cn - jnp.sum(a * R ** (-powers))
+    def g(R):                                            # |c_n| - sum_i a_i R^{i-n}
+        u = 1.0 / R
+        acc = jnp.zeros_like(R)
+        for i in range(a.shape[0] - 1, -1, -1):
+            acc = (acc + a[i]) * u
+        return cn - acc
 
-    hi = 2.0 * jnp.maximum(1.0, jnp.sum(a) / cn)
-    lo = jnp.asarray(1.0)
+    hi = 2.0 * jnp.maximum(1.0, jnp.sum(a) / cn)          # g(hi) > 0 (sum a R^{i-n} <= sum a / R)
+    lo = jnp.ones_like(hi)
 
     def body(_, lohi):
         lo, hi = lohi
@@ -64,8 +67,8 @@ def _dominance_radius(qp: QPArrays, tau, sigma):
         pos = g(mid) > 0
         return jnp.where(pos, lo, mid), jnp.where(pos, mid, hi)
 
-    lo, hi = jax.lax.fori_loop(0, 60, body, (lo, hi))
-    return jnp.where(g(1.0) > 0, 1.0, hi)
+    lo, hi = jax.lax.fori_loop(0, iterations, body, (lo, hi))
+    return jnp.where(g(jnp.ones_like(hi)) > 0, 1.0, hi)
 
 
 def _count_right_single(qp: QPArrays, p0_roots, tau, sigma, samples: int):
@@ -267,9 +270,10 @@ def _certificate_lines(roots, mult, count):
         else:
             # the widest of the next few gaps: a line far from every root keeps the phase smooth
             hi = min(r.size, n_above + 3)
-            gaps = r[n_above - 1:hi - 1] - r[n_above:hi]
-            i = n_above + int(np.argmax(gaps))
-            lines[p] = 0.5 * (r[i - 1] + r[i])
+            upper = np.minimum(r[n_above - 1:hi - 1], t)      # never above min(Re s_k, 0)
+            gaps = upper - r[n_above:hi]
+            i = int(np.argmax(gaps))
+            lines[p] = 0.5 * (upper[i] + r[n_above + i])
         rr = roots[p, : r.size]
         sel = rr.real > lines[p]
         is_real = np.abs(rr.imag) <= 1e-9 * np.maximum(1.0, np.abs(rr))

@@ -197,3 +197,19 @@ def test_double_root_is_flagged():
     assert r.multiple[0] and not r.multiple[1]
     assert abs(r.roots[0] + 1.0) < 1e-7          # Newton keeps about half the digits here
     assert r.verified and r.nu == 0
+
+
+def test_certificate_line_never_above_zero_or_the_kth_root():
+    # the line may sit in any gap below min(Re s_k, 0) (even one that straddles Re s = 0 must be cut
+    # at 0, so that NU is covered by the count), away from every root, with a consistent count
+    from jaxctcr._roots import _certificate_lines
+    mult = np.ones((1, 4), dtype=np.int64)
+    for roots, bound in ((np.array([[5.0 + 0j, -0.1 + 0j, -3.0 + 1j, np.nan]]), 0.0),
+                         (np.array([[5.0 + 0j, -3.0 + 1j, np.nan, np.nan]]), 0.0),
+                         (np.array([[-1.0 + 2j, -1.5 + 0j, -4.0 + 0j, np.nan]]), -1.0)):
+        lines, expected = _certificate_lines(roots, mult, 1)
+        assert lines[0] <= bound
+        finite = roots[0][np.isfinite(roots[0])]
+        assert np.min(np.abs(finite.real - lines[0])) > 0.01
+        right = finite[finite.real > lines[0]]
+        assert expected[0] == sum(1 if z.imag == 0 else 2 for z in right)
