@@ -104,3 +104,8 @@ from ._schedule import (
     decay_gradient as decay_gradient,
     DecayGradient as DecayGradient,
 )
+from ._fastgrid import (
+    fast_rightmost_grid as fast_rightmost_grid,
+    FastGrid as FastGrid,
+    certify_counts as certify_counts,
+)
