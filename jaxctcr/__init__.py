@@ -6,6 +6,9 @@ system -> crossings -> regions -> rightmost roots -> scheduling -> storage/plots
 
 __version__ = "0.1.0"
 
+# The hardware link is the submodule ``jaxctcr.hw`` (push_delays, read_delays); it is not imported
+# here so that the numerics never pull in sockets or serial ports.
+
 from ._system import (
     DelaySystem as DelaySystem,
     QuasiPolynomial as QuasiPolynomial,
@@ -20,6 +23,7 @@ from ._system import (
     parse_grid as parse_grid,
     zero_delay_matrix as zero_delay_matrix,
 )
+
 from ._rig import (
     RigParams as RigParams,
     CartPendulum as CartPendulum,
@@ -33,25 +37,60 @@ from ._rig import (
     PAPER_WINDOW as PAPER_WINDOW,
     PRINTED_K as PRINTED_K,
 )
+
 from ._charfun import x64 as x64
+
+from ._crossing import (
+    crossing_curves as crossing_curves,
+    crossing_set as crossing_set,
+    omega_bound as omega_bound,
+    CrossingCurves as CrossingCurves,
+    Curve as Curve,
+    WindowError as WindowError,
+)
+
+from ._tendency import (
+    root_tendency as root_tendency,
+    check_proposition2 as check_proposition2,
+    RootTendency as RootTendency,
+    Proposition2Check as Proposition2Check,
+)
+
+from ._regions import (
+    stability_map as stability_map,
+    StabilityMap as StabilityMap,
+    StabilityMapError as StabilityMapError,
+    validate_map as validate_map,
+)
+
 from ._roots import (
     RightmostRoots as RightmostRoots,
     rightmost_roots as rightmost_roots,
     count_right_roots as count_right_roots,
 )
+
+from ._fastgrid import (
+    fast_rightmost_grid as fast_rightmost_grid,
+    FastGrid as FastGrid,
+    certify_counts as certify_counts,
+)
+
 from ._maps import (
     DominantMap as DominantMap,
     dominant_map as dominant_map,
     delay_grid as delay_grid,
 )
-from ._io import (
-    ResultFileError as ResultFileError,
-    write_map as write_map,
-    read_map as read_map,
-    read_system as read_system,
-    describe_file as describe_file,
+
+from ._schedule import (
+    schedule as schedule,
+    ScheduleResult as ScheduleResult,
+    ScheduleError as ScheduleError,
+    SnapError as SnapError,
+    SampledModelUnavailable as SampledModelUnavailable,
+    decay_gradient as decay_gradient,
+    DecayGradient as DecayGradient,
 )
-from ._sweep import run_tiled_map as run_tiled_map, PartialFileError as PartialFileError
+
 from ._simulate import (
     simulate as simulate,
     SimulationResult as SimulationResult,
@@ -65,6 +104,7 @@ from ._simulate import (
     X_RESOLUTION as X_RESOLUTION,
     BOUNDS as BOUNDS,
 )
+
 from ._sampled import (
     sampled_spectral_radius as sampled_spectral_radius,
     sampled_map as sampled_map,
@@ -74,38 +114,15 @@ from ._sampled import (
     sampled_characteristic_polynomial as sampled_characteristic_polynomial,
     zoh_discretise as zoh_discretise,
 )
-from ._crossing import (
-    crossing_curves as crossing_curves,
-    crossing_set as crossing_set,
-    omega_bound as omega_bound,
-    CrossingCurves as CrossingCurves,
-    Curve as Curve,
-    WindowError as WindowError,
+
+from ._io import (
+    ResultFileError as ResultFileError,
+    write_map as write_map,
+    read_map as read_map,
+    read_system as read_system,
+    describe_file as describe_file,
 )
-from ._tendency import (
-    root_tendency as root_tendency,
-    check_proposition2 as check_proposition2,
-    RootTendency as RootTendency,
-    Proposition2Check as Proposition2Check,
-)
-from ._regions import (
-    stability_map as stability_map,
-    StabilityMap as StabilityMap,
-    StabilityMapError as StabilityMapError,
-    validate_map as validate_map,
-)
+
 from ._io import write_stability as write_stability, read_stability as read_stability
-from ._schedule import (
-    schedule as schedule,
-    ScheduleResult as ScheduleResult,
-    ScheduleError as ScheduleError,
-    SnapError as SnapError,
-    SampledModelUnavailable as SampledModelUnavailable,
-    decay_gradient as decay_gradient,
-    DecayGradient as DecayGradient,
-)
-from ._fastgrid import (
-    fast_rightmost_grid as fast_rightmost_grid,
-    FastGrid as FastGrid,
-    certify_counts as certify_counts,
-)
+
+from ._sweep import run_tiled_map as run_tiled_map, PartialFileError as PartialFileError
