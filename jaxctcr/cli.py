@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 
 import numpy as np
@@ -455,6 +456,11 @@ def build_parser() -> argparse.ArgumentParser:
     for name, obj in list(globals().items()):
         if name.startswith("_add_") and callable(obj):
             obj(sub)
+    # a value such as "-1:0.1" or "-0.01" is a (bad) delay, not an option: let it through to the
+    # checks that explain what is wrong with it
+    negative = re.compile(r"^-\.?\d")
+    for p in (parser, *sub.choices.values()):
+        p._negative_number_matcher = negative
     return parser
 
 

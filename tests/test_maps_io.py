@@ -119,3 +119,15 @@ def test_cli_map_writes_h5_and_png(tmp_path, capsys):
 def test_entry_point_runs():
     r = subprocess.run([sys.executable, "-m", "jaxctcr.cli", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "roots" in r.stdout and "map" in r.stdout
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["curves", "cart-pendulum", "--window", "-1:0.1", "0:0.1", "--json"], "negative delay"),
+    (["map", "cart-pendulum", "--tau1", "-0.1:0.1:3", "--tau2", "0:0.1:3", "--out", "x.h5"], ">= 0 seconds"),
+    (["map", "cart-pendulum", "--tau1", "0:0.1:3", "--tau2", "0:nan:3", "--out", "x.h5"], "finite"),
+])
+def test_cli_negative_and_nan_delays_get_the_real_message(argv, msg, capsys, tmp_path, monkeypatch):
+    # "-1:0.1" must reach the delay checks rather than be taken for an unknown option
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(argv) == 2
+    assert msg in capsys.readouterr().err
