@@ -113,6 +113,19 @@ def _sincos(x):
     return s, c
 
 
+def _horner_real(row, x, y):
+    """p(s) and p'(s) at s = x + iy in real arithmetic (Horner); row: coefficients, highest first.
+    Returns (pr, pi, dr, di)."""
+    pr = jnp.zeros_like(x)
+    pi = jnp.zeros_like(x)
+    dr = jnp.zeros_like(x)
+    di = jnp.zeros_like(x)
+    for c in row:
+        dr, di = dr * x - di * y + pr, dr * y + di * x + pi
+        pr, pi = pr * x - pi * y + c, pr * y + pi * x
+    return pr, pi, dr, di
+
+
 def _ce_ds(coeffs, h, x, y):
     """CE, dCE/ds and sum_k |p_k e^{-s h_k}| at s = x + iy for one delay point.
 
@@ -126,13 +139,7 @@ def _ce_ds(coeffs, h, x, y):
         trig.append((mag * cs, -mag * sn))
     fr = fi = gr = gi = scale = None
     for k in range(K):
-        pr = jnp.zeros_like(x)
-        pi = jnp.zeros_like(x)
-        dr = jnp.zeros_like(x)
-        di = jnp.zeros_like(x)
-        for i in range(n1):
-            dr, di = dr * x - di * y + pr, dr * y + di * x + pi
-            pr, pi = pr * x - pi * y + coeffs[k, i], pr * y + pi * x
+        pr, pi, dr, di = _horner_real([coeffs[k, i] for i in range(n1)], x, y)
         if k == 0:
             tr, ti, qr, qi = pr, pi, dr, di
         else:
@@ -222,13 +229,7 @@ def _predict(coeffs, exponents, z, tau_from, tau_to):
     K, n1 = coeffs.shape
     dr_ = di_ = gr = gi = None
     for k in range(K):
-        pr = jnp.zeros_like(x)
-        pi = jnp.zeros_like(x)
-        qr = jnp.zeros_like(x)
-        qi = jnp.zeros_like(x)
-        for i in range(n1):
-            qr, qi = qr * x - qi * y + pr, qr * y + qi * x + pi
-            pr, pi = pr * x - pi * y + coeffs[k, i], pr * y + pi * x
+        pr, pi, qr, qi = _horner_real([coeffs[k, i] for i in range(n1)], x, y)
         if k > 0:
             mag = jnp.exp(-x * h[k])
             sn, cs = _sincos(y * h[k])
