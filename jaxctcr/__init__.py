@@ -11,8 +11,9 @@ cache (:mod:`jaxctcr._cache`) is switched on as soon as JAX is imported, before 
 
 __version__ = "0.1.0"
 
-from . import _cache
+from . import _blas, _cache
 
+_blas.limit_blas_threads()      # before numpy/scipy/JAX load BLAS: see jaxctcr._blas
 _cache.enable_when_jax_loads()
 
 # The hardware link is the submodule ``jaxctcr.hw`` (push_delays, read_delays); it is not exported

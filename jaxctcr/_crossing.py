@@ -52,7 +52,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._charfun import with_x64
-from ._system import DelaySystem, QuasiPolynomial, to_quasi_polynomial
+from ._pencil import (MatrixReduced, PencilArrays, absent_matrix_delays, pencil_ce, reduce_matrix,
+                      state_space_omega_bound, unit_margin)
+from ._system import DelaySystem, QuasiPolynomial, as_linear_dde, max_expansion_states, to_quasi_polynomial
 
 TWO_PI = 2.0 * math.pi
 #: Relative residual |CE| / sum_k |p_k(i omega) e^{-i omega h_k}| every reported point satisfies.
@@ -65,6 +67,32 @@ N_OMEGA_1D = 1 << 13
 
 class WindowError(ValueError):
     """A delay window that is empty, negative, not finite, or of the wrong size."""
+
+
+#: State-space systems with at least this many states run CTCR on the matrices (:mod:`jaxctcr._pencil`);
+#: past the expansion limit always.
+CTCR_MATRIX_MIN_STATES = 11
+
+
+def uses_matrix_ctcr(system, method: str = "auto") -> bool:
+    """Whether CTCR runs on the matrices: ``method="matrix"``, or a state-space system whose
+    determinant expansion is refused (n > JAXCTCR_MAX_EXPANSION_STATES) or costly
+    (n >= CTCR_MATRIX_MIN_STATES). ``method="general"``/``"closed-form"`` force the expansion."""
+    if not isinstance(system, DelaySystem):
+        if method == "matrix":
+            raise ValueError("method='matrix' needs a state-space system (DelaySystem); a quasi-polynomial "
+                             "has no matrices: use 'auto' or 'general'")
+        return False
+    if method == "matrix":
+        return True
+    if method != "auto":
+        return False
+    n = system.n_states
+    return n > max_expansion_states() or n >= CTCR_MATRIX_MIN_STATES
+
+
+def n_delays_of(system) -> int:
+    return system.n_delays if isinstance(system, DelaySystem) else to_quasi_polynomial(system).n_delays
 
 
 # --------------------------------------------------------------------------------------------
@@ -139,7 +167,10 @@ def omega_bound(system) -> float:
     (Descartes) one positive root R, and q > 0 beyond it. For a state-space system an imaginary root
     i omega is an eigenvalue of A0 + sum_j A_j z_j with |z_j| = 1, so also
     |omega| <= ||A0||_2 + sum_j ||A_j||_2. The smaller bound is returned (with a 1e-9 relative margin).
+    A system on the matrix CTCR path gets the state-space bound alone (no expansion).
     """
+    if uses_matrix_ctcr(system):
+        return float(state_space_omega_bound(as_linear_dde(system)) * (1 + 1e-9) + 1e-12)
     qp = to_quasi_polynomial(system)
     C = np.abs(qp.coeffs)
     n = qp.degree
@@ -204,6 +235,27 @@ class Reduced:
         return (jnp.asarray(self.coeffs, dtype=jnp.float64), jnp.asarray(self.exps, dtype=jnp.float64),
                 jnp.asarray(self.hfix, dtype=jnp.float64))
 
+    def key(self) -> tuple:
+        return (self.coeffs.tobytes(), self.exps.tobytes(), self.hfix.tobytes(), self.exps.shape)
+
+    def tendency_arrays(self):
+        from ._charfun import qp_arrays
+
+        return qp_arrays(self.qp)
+
+    def zero_root(self) -> bool:
+        p0 = self.coeffs[:, -1]
+        return bool(abs(p0.sum()) <= 1e-12 * max(np.abs(p0).sum(), 1e-300))
+
+    def seed_roots(self, w, th) -> np.ndarray:
+        """z_2-roots of the z-polynomial on the (omega, theta_1) seed grid: (nw, nth, D)."""
+        arrs = self.arrays()
+        S = _scatter(self)
+        Z = []
+        for c0 in range(0, w.size, 256):
+            Z.append(np.asarray(_seed_grid(arrs, S, jnp.asarray(w[c0:c0 + 256]), jnp.asarray(th))))
+        return np.concatenate(Z, axis=0)
+
     def full_taus(self, omega, phi) -> np.ndarray:
         """Delay points (P, m), seconds, from kernel coordinates (omega (P,), phi (P, mf))."""
         omega = np.asarray(omega, dtype=np.float64)
@@ -215,13 +267,18 @@ class Reduced:
         return out
 
 
-def reduce_system(system, fix: Mapping[int, float] | None = None, free: Sequence[int] | None = None) -> Reduced:
-    """The quasi-polynomial of ``system`` with the delays in ``fix`` ({J: s}, 1-based) held fixed."""
-    qp = to_quasi_polynomial(system)
-    m = qp.n_delays
+def reduce_system(system, fix: Mapping[int, float] | None = None, free: Sequence[int] | None = None,
+                  method: str = "auto"):
+    """The quasi-polynomial of ``system`` with the delays in ``fix`` ({J: s}, 1-based) held fixed; a
+    :class:`jaxctcr._pencil.MatrixReduced` (the same interface, on the matrices) where
+    :func:`uses_matrix_ctcr` says so."""
+    m = n_delays_of(system)
     fix = check_fix(fix, m) if free is None else dict(fix or {})
     if free is None:
         free = tuple(j for j in range(m) if (j + 1) not in fix)
+    if uses_matrix_ctcr(system, method):
+        return reduce_matrix(as_linear_dde(system), fix, free)
+    qp = to_quasi_polynomial(system)
     E = qp.exponents
     hfix = np.zeros(E.shape[0])
     for j, v in fix.items():
@@ -234,7 +291,10 @@ def reduce_system(system, fix: Mapping[int, float] | None = None, free: Sequence
 def absent_delays(system) -> tuple:
     """0-based indices of the delays that do not appear in the characteristic quasi-polynomial
     (e.g. a feedback channel with a zero gain). CE does not depend on them: the crossing set and
-    NU follow from the system with those delays held at any value."""
+    NU follow from the system with those delays held at any value. On the matrix path: the delays
+    whose delayed matrices are all zero."""
+    if uses_matrix_ctcr(system):
+        return absent_matrix_delays(as_linear_dde(system))
     E = to_quasi_polynomial(system).exponents
     return tuple(j for j in range(E.shape[1]) if not E[:, j].any())
 
@@ -280,7 +340,10 @@ def _coef(arrs, w):
 
 
 def _ce(arrs, w, phi):
-    """(CE(i omega; phi), scale = sum_k |term_k|) at one kernel-coordinate point."""
+    """(CE(i omega; phi), scale = sum_k |term_k|) at one kernel-coordinate point (on the matrix path
+    the scaled determinant, scale 1: :func:`jaxctcr._pencil.pencil_ce`)."""
+    if isinstance(arrs, PencilArrays):
+        return pencil_ce(arrs, w, phi)
     _, exps, _ = arrs
     t = _coef(arrs, w) * jnp.exp(-1j * (exps @ phi))
     return jnp.sum(t), jnp.sum(jnp.abs(t))
@@ -763,8 +826,7 @@ class CrossingCurves:
 # --------------------------------------------------------------------------------------------
 
 def _zero_root(red: Reduced) -> bool:
-    p0 = red.coeffs[:, -1]
-    return bool(abs(p0.sum()) <= 1e-12 * max(np.abs(p0).sum(), 1e-300))
+    return red.zero_root()
 
 
 def _omega_grid(omega_max, n):
@@ -791,13 +853,18 @@ def _crossing_set_affine(red: Reduced, omega_max, n_omega):
 
 
 def _crossing_points_general1(red: Reduced, omega_max, n_omega):
-    """One free delay, general CE: zeros of the unit-circle product of the z-roots."""
+    """One free delay, general CE: zeros of the unit-circle product of the z-roots (of the pencil's
+    eigenvalues on the matrix path)."""
     arrs = red.arrays()
-    S = _scatter(red)
+    if isinstance(red, MatrixReduced):
+        red.check_linear_last()
+        kind, params = "pencil1", (arrs,)
+    else:
+        kind, params = "general1", (arrs, _scatter(red))
     grid = _omega_grid(omega_max, n_omega)
-    _, _, fun = _root_tools("general1")
-    vals = _padded(lambda p, w: fun(p, w), grid.size, ((arrs, S),), (grid,))
-    zs, touches = _zeros_1d("general1", (arrs, S), grid, vals)
+    _, _, fun = _root_tools(kind)
+    vals = _padded(lambda p, w: fun(p, w), grid.size, (params,), (grid,))
+    zs, touches = _zeros_1d(kind, params, grid, vals)
     pts = np.sort(np.concatenate([zs, touches]))
     return np.stack([pts, pts], axis=1), touches
 
@@ -811,7 +878,8 @@ def _affine_margin1(arrs, G, w):
 
 
 def _tools_fun(kind):
-    return {"affine": _affine_margin, "affine1": _affine_margin1, "general1": _general1_margin}[kind]
+    return {"affine": _affine_margin, "affine1": _affine_margin1, "general1": _general1_margin,
+            "pencil1": unit_margin}[kind]
 
 
 @functools.lru_cache(maxsize=None)
@@ -927,13 +995,9 @@ def _seeds_general(red: Reduced, omega_max, n_omega: int, n_theta: int, wscale):
     """Seeds of every kernel curve on an (omega, theta_1) grid: where a z_2-root crosses the unit
     circle along theta_1, and where one nearly touches it (a local minimum of min_r |log|z_r||)."""
     arrs = red.arrays()
-    S = _scatter(red)
     w = np.linspace(omega_max / n_omega, omega_max, n_omega)
     th = np.linspace(0.0, TWO_PI, n_theta, endpoint=False)
-    Z = []
-    for c0 in range(0, n_omega, 256):
-        Z.append(np.asarray(_seed_grid(arrs, S, jnp.asarray(w[c0:c0 + 256]), jnp.asarray(th))))
-    Z = np.concatenate(Z, axis=0)                       # (nw, nth, D)
+    Z = red.seed_roots(w, th)                           # (nw, nth, D)
     with np.errstate(divide="ignore", invalid="ignore"):
         ell = np.log(np.abs(Z))
     ell = np.where(np.isfinite(ell), ell, np.where(np.isnan(ell), 50.0, np.sign(ell) * 50.0))
@@ -977,8 +1041,7 @@ _LOOP_CACHE: dict = {}
 def _loops_general(red: Reduced, omega_max, n_omega: int = 768, n_theta: int = 256,
                    hmax: float = 0.02, maxp: int = 16384):
     """General path (memoised on the reduced coefficients): see :func:`_loops_general_uncached`."""
-    key = (red.coeffs.tobytes(), red.exps.tobytes(), red.hfix.tobytes(), red.exps.shape, float(omega_max),
-           n_omega, n_theta, hmax, maxp)
+    key = red.key() + (float(omega_max), n_omega, n_theta, hmax, maxp)
     if key not in _LOOP_CACHE:
         if len(_LOOP_CACHE) > 64:
             _LOOP_CACHE.clear()
@@ -1256,7 +1319,6 @@ def _pieces_2d(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
 
 def _finalize(red: Reduced, pieces, wscale):
     """Curves from pieces: Newton-certified residuals, root tendencies, kernel/degenerate flags."""
-    from ._charfun import qp_arrays
     from ._tendency import proposition2, tendencies
 
     if not pieces:
@@ -1278,7 +1340,7 @@ def _finalize(red: Reduced, pieces, wscale):
         moved[redo] = close
     omega = X[:, 0]
     tau = red.full_taus(omega, X[:, 1:])
-    qpa = qp_arrays(red.qp)
+    qpa = red.tendency_arrays()
     T = tendencies(qpa, omega, tau)
     P2 = proposition2(qpa, omega, tau, red.free, rt=T.rt)
     free = list(red.free)
@@ -1311,6 +1373,12 @@ def _points_1d(red: Reduced, points, lo, hi, wscale):
         a = c @ G.T
         z = -a[:, 0] / a[:, 1]
         cand = [(w, np.mod(-np.angle(zz), TWO_PI)) for w, zz in zip(om, z)]
+    elif isinstance(red, MatrixReduced):
+        Z = red.points_1d_roots(om)
+        cand = []
+        for w, zz in zip(om, Z):
+            zz = zz[np.isfinite(zz) & (np.abs(np.abs(zz) - 1) < 1e-5)]
+            cand += [(w, np.mod(-np.angle(z), TWO_PI)) for z in zz]
     else:
         cand = []
         for w in om:
@@ -1350,8 +1418,7 @@ _SET_CACHE: dict = {}
 
 def _slice_crossing_set(red: Reduced, omega_max, n_omega, method):
     """Crossing set of the reduced problem (memoised on its coefficients). Returns (intervals, exact)."""
-    key = (red.coeffs.tobytes(), red.exps.tobytes(), red.hfix.tobytes(), red.exps.shape, float(omega_max),
-           int(n_omega), method if method == "general" else "auto")
+    key = red.key() + (float(omega_max), int(n_omega), method if method == "general" else "auto")
     if key not in _SET_CACHE:
         if len(_SET_CACHE) > 256:
             _SET_CACHE.clear()
@@ -1430,18 +1497,28 @@ def _loop_intervals(red: Reduced, loops, wscale):
 
 def _sampled_full_set(red_full: Reduced, omega_max, n_omega=512, n_theta=64, n_head=16):
     """m >= 3, non-affine: crossing evidence on a sampled torus (theta_1..theta_{m-2} on a grid)."""
-    arrs = red_full.arrays()
-    S = _scatter(red_full)
     m = red_full.mf
     w = np.linspace(omega_max / n_omega, omega_max, n_omega)
     th = np.linspace(0, TWO_PI, n_theta, endpoint=False)
     heads = np.array(list(itertools.product(*[np.linspace(0, TWO_PI, n_head, endpoint=False)] * (m - 2))))
+    if isinstance(red_full, MatrixReduced):
+        H = np.array([np.concatenate([h, [t]]) for h in heads for t in th])       # (nh*nth, m-1)
 
-    def fn(a, s, ww, hh, t):
-        return _z_last_roots(a, s, ww, tuple(hh) + (t,))
+        def f(_a, _s, ww, _h, _t):
+            ww = np.asarray(ww)
+            Zf = red_full.last_roots(np.repeat(ww, H.shape[0]), np.tile(H, (ww.size, 1)))
+            return Zf.reshape(ww.size, heads.shape[0], th.size, -1)
 
-    f = jax.jit(jax.vmap(jax.vmap(jax.vmap(fn, in_axes=(None, None, None, None, 0)),
-                                  in_axes=(None, None, None, 0, None)), in_axes=(None, None, 0, None, None)))
+        arrs = S = None
+    else:
+        arrs = red_full.arrays()
+        S = _scatter(red_full)
+
+        def fn(a, s, ww, hh, t):
+            return _z_last_roots(a, s, ww, tuple(hh) + (t,))
+
+        f = jax.jit(jax.vmap(jax.vmap(jax.vmap(fn, in_axes=(None, None, None, None, 0)),
+                                      in_axes=(None, None, None, 0, None)), in_axes=(None, None, 0, None, None)))
     has = np.zeros(n_omega, bool)
     for c0 in range(0, n_omega, 64):
         Z = np.asarray(f(arrs, S, jnp.asarray(w[c0:c0 + 64]), jnp.asarray(heads), jnp.asarray(th)))
@@ -1482,12 +1559,12 @@ def crossing_set(system, *, n_omega: int = N_OMEGA, method: str = "auto") -> Cro
     omega_max / 512).
     """
     absent = absent_delays(system)
-    m = to_quasi_polynomial(system).n_delays
+    m = n_delays_of(system)
     wmax = omega_bound(system)
     if len(absent) == m:
         return CrossingSet(np.zeros((0, 2)), wmax, True)
     # a delay CE does not depend on is held at 0: it changes no crossing frequency
-    red = reduce_system(system, {j + 1: 0.0 for j in absent})
+    red = reduce_system(system, {j + 1: 0.0 for j in absent}, method=method)
     iv, exact = _slice_crossing_set(red, wmax, n_omega, method)
     if iv is not None:
         return CrossingSet(iv, wmax, exact)
@@ -1509,7 +1586,7 @@ def _curves_with_absent(system, win, free, fix, gone, full, exact, wmax, n_omega
                               n_omega=n_omega, ndiv=ndiv, method=method)
         curves = _extrude(sub.curves, ja, float(win[ja, 0]), float(win[ja, 1]))
         slice_set, used = sub.slice_frequencies, sub.method
-    red = reduce_system(system, fix)
+    red = reduce_system(system, fix, method=method)
     return CrossingCurves(system=system, window=win, fix=fix, free=free, omega_max=wmax,
                           crossing_frequencies=np.asarray(full).reshape(-1, 2),
                           slice_frequencies=np.asarray(slice_set).reshape(-1, 2),
@@ -1531,27 +1608,31 @@ def crossing_curves(system, window, *, fix: Mapping[int, float] | None = None, n
             points tau = (theta + 2 pi k)/omega. With m >= 3, fix all but two (2-D slices).
         n_omega: samples of the dense crossing-set sweep of [0, omega_max].
         ndiv: every curve segment is shorter than 1/ndiv of the window (in tau).
-        method: "auto" (closed form where CE is affine in each exponential), "closed-form" or
-            "general" (z-polynomial sweep and continuation, for any CE; forced for cross-checks).
+        method: "auto" (closed form where CE is affine in each exponential; the matrices for
+            state-space systems with n >= CTCR_MATRIX_MIN_STATES), "closed-form", "general"
+            (z-polynomial sweep and continuation, for any CE) or "matrix" (the same on the
+            matrices, without the determinant expansion: :mod:`jaxctcr._pencil`); the last three
+            force a path, e.g. for cross-checks.
 
     Returns a :class:`CrossingCurves`: the crossing set, the curve pieces in the window with omega,
     tau, RT_j = sgn Re(ds/dtau_j) per point and delay, and the kernel / degenerate flags.
     """
-    if method not in ("auto", "closed-form", "general"):
-        raise ValueError(f"method must be 'auto', 'closed-form' or 'general'; got {method!r}")
-    qp = to_quasi_polynomial(system)
-    m = qp.n_delays
+    if method not in ("auto", "closed-form", "general", "matrix"):
+        raise ValueError(f"method must be 'auto', 'closed-form', 'general' or 'matrix'; got {method!r}")
+    m = n_delays_of(system)
     win, free, fix = check_window(window, m, fix)
     if len(free) > 2:
         raise WindowError(
             f"crossing_curves maps at most two free delays; this system has {m}: fix {m - 2} of them with "
             f"fix={{J: seconds}} (--fix J=VALUE) to map a 2-D slice (crossing_set() gives the full crossing set)")
     wmax = omega_bound(system)
-    red = reduce_system(system, fix)
+    red = reduce_system(system, fix, method=method)
     if method == "closed-form" and not red.affine:
         raise ValueError("method='closed-form' needs a CE affine in each free exponential "
                          "(a0 + a1 e^{-tau1 s} + a2 e^{-tau2 s}); use 'auto' or 'general'")
-    full, _, exact = crossing_set(system, n_omega=n_omega, method="general" if method == "general" and m == 2 else "auto")
+    set_method = method if method == "matrix" or (method == "general" and m == 2) else "auto"
+    full, _, exact = crossing_set(system, n_omega=n_omega, method=set_method)
+    matrix = isinstance(red, MatrixReduced)
     lo, hi = win[list(free), 0], win[list(free), 1]
     gone = [i for i, j in enumerate(free) if j in absent_delays(system)]
     if red.mf == 2 and gone:
@@ -1562,7 +1643,7 @@ def crossing_curves(system, window, *, fix: Mapping[int, float] | None = None, n
         pts, _ = _slice_crossing_set(red, wmax, n_omega, method)
         slice_set = pts
         pieces = _points_1d(red, pts, lo, hi, wscale)
-        used = "closed-form" if red.affine else "general"
+        used = "closed-form" if red.affine else ("matrix" if matrix else "general")
     else:
         if red.affine and method != "general":
             slice_set, _ = _slice_crossing_set(red, wmax, n_omega, method)
@@ -1571,7 +1652,7 @@ def crossing_curves(system, window, *, fix: Mapping[int, float] | None = None, n
         else:
             loops, wscale = _loops_general(red, wmax)
             slice_set = _loop_intervals(red, loops, wscale)
-            used = "general"
+            used = "matrix" if matrix else "general"
         pieces = _pieces_2d(red, loops, lo, hi, wscale, ndiv)
     curves = _finalize(red, pieces, wscale)
     if not fix:

@@ -297,3 +297,34 @@ def sensitivity_batch(M: MatrixArrays, roots, taus):
     """ds_i/dtau_j at roots (P, K) of det Delta(.; taus[p]) -> (P, K, m)."""
     per_point = jax.vmap(sensitivity_point, in_axes=(None, 0, None))
     return jax.vmap(per_point, in_axes=(None, 0, 0))(M, roots, taus)
+
+
+def tendency_point(M: MatrixArrays, w, tau):
+    """At s = i w (a crossing point): (ds/dtau (m,), multiplicity measure, backward error), the
+    matrix twin of the quasi-polynomial kernel of :mod:`jaxctcr._tendency`."""
+    s = 1j * jnp.asarray(w, dtype=jnp.float64)
+    D, dD, e, _ = _delta(M, s, tau)
+    U, S, Vh = jnp.linalg.svd(D)
+    v = jnp.conj(Vh[-1])
+    u = U[:, -1]
+    scale = jnp.maximum(_scale(M, s, e), jnp.finfo(jnp.float64).tiny)
+    den = jnp.vdot(u, dD @ v)
+    mult = jnp.abs(den) * jnp.maximum(1.0, jnp.abs(s)) / scale
+    if S.shape[0] > 1:
+        mult = jnp.minimum(mult, S[-2] / scale)
+    Av = jnp.einsum("lij,j->li", M.A, v)
+    num = (jnp.einsum("i,li->l", jnp.conj(u), Av) * e * s) @ M.E
+    return -num / den, mult, S[-1] / scale
+
+
+_tendency_jit = jax.jit(jax.vmap(tendency_point, in_axes=(None, 0, 0)))
+
+
+def tendency_batch(M: MatrixArrays, omega, taus):
+    """Root tendencies at crossing points omega (P,), taus (P, m): numpy (S (P, m), mult, residual)."""
+    omega = np.asarray(omega, dtype=np.float64)
+    taus = np.asarray(taus, dtype=np.float64)
+    P = omega.size
+    B = _bucket(P)
+    out = _tendency_jit(M, jnp.asarray(_pad(omega, B)), jnp.asarray(_pad(taus, B)))
+    return tuple(np.asarray(o)[:P] for o in out)

@@ -28,13 +28,13 @@ from typing import Mapping
 
 import numpy as np
 
-from ._charfun import qp_arrays, with_x64
+from ._charfun import with_x64
 from ._crossing import (
     N_OMEGA, RESIDUAL_TOL, TWO_PI, CrossingCurves, WindowError, _finalize, _loop_intervals, _loops_affine,
-    _loops_general, _pieces_2d, _points_1d, _project_face, _slice_crossing_set, check_fix, omega_bound,
-    reduce_system,
+    _loops_general, _pieces_2d, _points_1d, _project_face, _slice_crossing_set, check_fix, n_delays_of,
+    omega_bound, reduce_system,
 )
-from ._system import to_quasi_polynomial, zero_delay_matrix
+from ._system import zero_delay_matrix
 
 
 class StabilityMapError(RuntimeError):
@@ -102,11 +102,11 @@ def _nu_zero_delay(system, zero_root: bool = False) -> int:
     return int(np.sum(ev.real > 0))
 
 
-def _one_delay_crossings(system, j: int, at: np.ndarray, upto: float, n_omega: int):
+def _one_delay_crossings(system, j: int, at: np.ndarray, upto: float, n_omega: int, method: str = "auto"):
     """Signed crossings of the path tau_j: 0 -> upto (others held at ``at``): sum of 2 RT_j."""
     m = at.size
     fix = {i + 1: float(at[i]) for i in range(m) if i != j}
-    red = reduce_system(system, fix, free=(j,))
+    red = reduce_system(system, fix, free=(j,), method="matrix" if method == "matrix" else "auto")
     wmax = omega_bound(system)
     pts, _ = _slice_crossing_set(red, wmax, n_omega, "auto")
     pieces = _points_1d(red, pts, np.array([0.0]), np.array([upto]), wmax / TWO_PI)
@@ -174,7 +174,7 @@ def _signed(red, X, a, b, ok, direction: int):
     nearer segment end."""
     from ._tendency import tendencies
 
-    qpa = qp_arrays(red.qp)
+    qpa = red.tendency_arrays()
     j = red.free[direction]
     T = tendencies(qpa, X[:, 0], red.full_taus(X[:, 0], X[:, 1:]))
     rt = T.rt[:, j].astype(int)
@@ -220,8 +220,7 @@ def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None,
             (:func:`jaxctcr.count_right_roots`); a disagreement raises :class:`StabilityMapError`.
         n_omega, ndiv, method: as in :func:`jaxctcr.crossing_curves`.
     """
-    qp = to_quasi_polynomial(system)
-    m = qp.n_delays
+    m = n_delays_of(system)
     fix = check_fix(fix, m)
     free = tuple(j for j in range(m) if (j + 1) not in fix)
     if len(free) != 2:
@@ -231,10 +230,10 @@ def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None,
                ": for one delay use crossing_curves (the crossings are points)"))
     g1 = _check_grid(tau1, "tau1")
     g2 = _check_grid(tau2, "tau2")
-    red = reduce_system(system, fix)
+    red = reduce_system(system, fix, method=method)
     wmax = omega_bound(system)
     wscale = wmax / TWO_PI
-    zero_root = bool(abs(qp.coeffs[:, -1].sum()) <= 1e-12 * max(np.abs(qp.coeffs[:, -1]).sum(), 1e-300))
+    zero_root = reduce_system(system, {}, method=method).zero_root()
 
     # NU at zero delay, then along the fixed delays (one-delay paths), to the slice origin
     nu0 = _nu_zero_delay(system, zero_root)
@@ -247,7 +246,7 @@ def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None,
     nu_origin = nu0
     for J, v in sorted(fix.items()):
         if v > 0:
-            nu_origin += _one_delay_crossings(system, J - 1, at, v, n_omega)
+            nu_origin += _one_delay_crossings(system, J - 1, at, v, n_omega, method)
         at[J - 1] = v
 
     from ._crossing import absent_delays
@@ -357,7 +356,7 @@ def _curves_for_grid(system, red, loops, g1, g2, wscale, ndiv, fix, free, wmax, 
     win[list(free), 0], win[list(free), 1] = lo, hi
     for J, v in fix.items():
         win[J - 1] = v, v
-    full, _, exact = crossing_set(system, n_omega=n_omega)
+    full, _, exact = crossing_set(system, n_omega=n_omega, method="matrix" if method == "matrix" else "auto")
     if red.affine and method != "general":
         sl, _ = _slice_crossing_set(red, wmax, n_omega, method)
     else:
@@ -365,7 +364,8 @@ def _curves_for_grid(system, red, loops, g1, g2, wscale, ndiv, fix, free, wmax, 
     return CrossingCurves(system=system, window=win, fix=dict(fix), free=tuple(free), omega_max=wmax,
                           crossing_frequencies=np.asarray(full).reshape(-1, 2), slice_frequencies=np.asarray(sl).reshape(-1, 2),
                           crossing_set_exact=bool(exact), curves=curves, kernel_loops=[L.X for L in loops],
-                          method="closed-form" if (red.affine and method != "general") else "general",
+                          method="closed-form" if (red.affine and method != "general") else
+                          ("matrix" if red.qp is None else "general"),
                           zero_root=_zero_root(red), settings={"n_omega": int(n_omega), "ndiv": int(ndiv)})
 
 

@@ -87,7 +87,14 @@ def tendencies(qp_arrs, omega, taus) -> RootTendency:
     if omega.size == 0:
         m = taus.shape[1]
         return RootTendency(np.zeros((0, m), np.int8), np.zeros((0, m), complex), np.zeros(0, bool), np.zeros(0))
-    S, mult, res = _bucketed(qp_arrs, omega, taus)
+    from ._matrix import MatrixArrays
+
+    if isinstance(qp_arrs, MatrixArrays):
+        from ._matrix import tendency_batch
+
+        S, mult, res = tendency_batch(qp_arrs, omega, taus)
+    else:
+        S, mult, res = _bucketed(qp_arrs, omega, taus)
     re = S.real
     rt = np.where(np.abs(re) <= TANGENCY_TOL * np.abs(S), 0, np.sign(re)).astype(np.int8)
     return RootTendency(rt, S, mult < MULTIPLE_TOL, res)

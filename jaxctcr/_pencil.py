@@ -1,0 +1,284 @@
+"""CTCR without the determinant expansion: the crossing set, kernel curves and NU of a state-space
+system from its matrices (the matrix path of :mod:`jaxctcr._crossing`).
+
+An imaginary root s = i omega at delays tau is a singular point of the matrix
+
+    M(omega, phi) = i omega I - A0 - sum_l A_l e^{-i omega hfix_l} e^{-i E_l . phi},
+    phi_j = omega tau_j (free delays), hfix_l = the fixed delays' part of h_l,
+
+so everything CTCR needs comes from n x n matrices instead of the quasi-polynomial det M:
+
+* **The curve equation.** On the curves det M = 0. The continuation, projections and folds of
+  :mod:`jaxctcr._crossing` run unchanged on the scaled determinant
+
+      F(omega, phi) = det M / (sigma_1 ... sigma_{n-1} * beta),
+      beta = omega + ||A0||_2 + sum_l ||A_l||_2  (the Tisseur backward-error scale on the axis),
+
+  whose modulus is sigma_min(M) / beta: the relative backward error of the point (Tisseur 2000), so
+  the residual tolerances keep their meaning. The normaliser is held constant under
+  differentiation (``stop_gradient``): F and det M have the same zeros and, on the curve, the same
+  tangent; Newton stays quadratic (the omitted term is proportional to F). log-det keeps n = 100
+  finite.
+* **Seeds (completeness).** For fixed (omega, theta_1) and a last free delay that enters linearly
+  (every E_{l,last} in {0, 1}: state-space systems), z_2 = e^{-i theta_2} solves the pencil
+  det(M_0 - z_2 M_1) = 0 with M_1 = sum_{E_{l,2} = 1} A_l e^{...}. Where M_1 does not depend on
+  (omega, theta_1) (no cross terms), it is factored once, M_1 = U V^H of rank r, and
+  z_2 = 1 / mu for the eigenvalues mu of the r x r matrix V^H M_0^{-1} U; otherwise mu are the
+  eigenvalues of M_0^{-1} M_1. These z_2 play the role of the roots of the z_2-polynomial of the
+  expansion path: the same (omega, theta_1) sweep finds a seed wherever a root crosses or nearly
+  touches the unit circle, so the completeness argument is the expansion path's (the pencil's
+  eigenvalues ARE that polynomial's roots, computed without forming it).
+* **One free delay.** The crossing frequencies are the zeros of prod_r (1 - |mu_r|^2)/(1 + |mu_r|^2)
+  (mu_r the eigenvalues of M_0^{-1} M_1: a z on the unit circle is a |mu| = 1), continuous in omega
+  and changing sign where one z crosses the circle.
+* **Root tendencies** from the singular vectors (:func:`jaxctcr._matrix.sensitivity_point`).
+
+Every JAX kernel is a single-point function; the seed sweep is a batched numpy LAPACK loop (its
+eigenvalue problems are small and, on a GPU, better left on the host).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Mapping, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+TWO_PI = 2.0 * math.pi
+#: Matrix elements of one seed-sweep chunk (memory of the batched numpy solves: 16 bytes each).
+SEED_CHUNK_ELEMENTS = 1 << 22
+
+
+class PencilArrays(NamedTuple):
+    """The reduced matrix problem as arrays (float64): M = i w I - A0 - sum_l A_l e^{-i w hfix_l - i exps_l.phi}."""
+
+    A0: jax.Array        # (n, n)
+    A: jax.Array         # (L, n, n)
+    exps: jax.Array      # (L, mf) float: exponents of the free delays
+    hfix: jax.Array      # (L,) seconds
+    norm_A0: jax.Array   # ||A0||_2
+    norm_A: jax.Array    # (L,) ||A_l||_2
+
+
+def _matrix(P: PencilArrays, w, phi):
+    s = 1j * jnp.asarray(w, dtype=jnp.float64)
+    e = jnp.exp(-s * P.hfix - 1j * (P.exps @ phi))
+    n = P.A0.shape[0]
+    return s * jnp.eye(n, dtype=jnp.complex128) - P.A0 - jnp.einsum("l,lij->ij", e, P.A), e
+
+
+def pencil_ce(P: PencilArrays, w, phi):
+    """(F, 1.0): the scaled determinant of the module docstring (|F| = the backward error)."""
+    M, e = _matrix(P, w, phi)
+    sign, logdet = jnp.linalg.slogdet(M)
+    sv = jnp.linalg.svd(M, compute_uv=False)
+    beta = jnp.abs(w) + P.norm_A0 + jnp.sum(P.norm_A * jnp.abs(e))
+    logn = jax.lax.stop_gradient(jnp.sum(jnp.log(jnp.maximum(sv[:-1], 1e-300))) + jnp.log(jnp.maximum(beta, 1e-300)))
+    return sign * jnp.exp(logdet - logn), jnp.float64(1.0)
+
+
+def unit_margin(P: PencilArrays, w):
+    """One free delay (exps in {0, 1}): prod_r (1 - |mu_r|^2) / (1 + |mu_r|^2), mu_r the eigenvalues of
+    M_0^{-1} M_1; zero exactly where a z = 1/mu lies on the unit circle."""
+    s = 1j * jnp.asarray(w, dtype=jnp.float64)
+    e = jnp.exp(-s * P.hfix)
+    lin = P.exps[:, 0]
+    n = P.A0.shape[0]
+    M0 = s * jnp.eye(n, dtype=jnp.complex128) - P.A0 - jnp.einsum("l,lij->ij", e * (1.0 - lin), P.A)
+    M1 = jnp.einsum("l,lij->ij", e * lin, P.A)
+    mu = jnp.linalg.eigvals(jnp.linalg.solve(M0, M1))
+    a = jnp.abs(mu) ** 2
+    f = jnp.where(jnp.isfinite(a), (1.0 - a) / (1.0 + a), -1.0)
+    return jnp.prod(f)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MatrixReduced:
+    """The matrix twin of :class:`jaxctcr._crossing.Reduced` (same interface for the CTCR drivers)."""
+
+    dde: object              # the LinearDDE (state space)
+    A0: np.ndarray
+    A: np.ndarray            # (L, n, n)
+    exps: np.ndarray         # (L, mf) int
+    hfix: np.ndarray         # (L,) seconds
+    free: tuple
+    fix: dict
+    m: int
+    qp = None                # no quasi-polynomial on this path
+    coeffs = None
+
+    @property
+    def mf(self) -> int:
+        return len(self.free)
+
+    @property
+    def affine(self) -> bool:       # the closed form needs the quasi-polynomial's phasors
+        return False
+
+    @property
+    def degrees(self) -> tuple:
+        return tuple(int(d) for d in self.exps.max(axis=0))
+
+    def key(self) -> tuple:
+        return ("matrix", self.A0.tobytes(), self.A.tobytes(), self.exps.tobytes(), self.hfix.tobytes(),
+                self.exps.shape, self.A0.shape)
+
+    def arrays(self) -> PencilArrays:
+        sv = np.linalg.svd(self.A, compute_uv=False) if self.A.shape[0] else np.zeros((0, 1))
+        return PencilArrays(jnp.asarray(self.A0), jnp.asarray(self.A), jnp.asarray(self.exps, dtype=jnp.float64),
+                            jnp.asarray(self.hfix, dtype=jnp.float64),
+                            jnp.asarray(float(np.linalg.norm(self.A0, 2))), jnp.asarray(sv.max(axis=1, initial=0.0)))
+
+    def tendency_arrays(self):
+        from ._matrix import matrix_arrays
+
+        return matrix_arrays(self.dde)
+
+    def full_taus(self, omega, phi) -> np.ndarray:
+        omega = np.asarray(omega, dtype=np.float64)
+        out = np.zeros(omega.shape + (self.m,))
+        for i, j in enumerate(self.free):
+            out[..., j] = np.asarray(phi)[..., i] / omega
+        for j, v in self.fix.items():
+            out[..., j - 1] = v
+        return out
+
+    def zero_root(self) -> bool:
+        """s = 0 is a root for every delay: A0 + sum_l A_l singular (relative to its norm)."""
+        Z = self.A0 + self.A.sum(axis=0)
+        sv = np.linalg.svd(Z, compute_uv=False)
+        return bool(sv[-1] <= 1e-12 * max(sv[0], 1e-300))
+
+    # ---- the z_last pencil ------------------------------------------------------------------
+
+    def check_linear_last(self):
+        last = self.exps[:, -1]
+        if np.any(last > 1):
+            raise NotImplementedError(
+                "the matrix CTCR path needs the last free delay to enter linearly (each delayed matrix "
+                "carries that delay at most once); this system has terms e^{-k tau s} with k > 1 in it: "
+                "use the quasi-polynomial path (JAXCTCR_MAX_EXPANSION_STATES) or swap the two free delays")
+
+    def last_roots(self, w, heads) -> np.ndarray:
+        """z_last at every (omega, head) pair: w (B,), heads (B, mf - 1) phases -> (B, r) (inf where
+        the pencil has an infinite eigenvalue)."""
+        self.check_linear_last()
+        n = self.A0.shape[0]
+        w = np.asarray(w, dtype=np.float64)
+        heads = np.asarray(heads, dtype=np.float64).reshape(w.size, self.mf - 1)
+        lin = self.exps[:, -1].astype(bool)
+        head_e = self.exps[:, :-1].astype(np.float64)
+        const1 = not np.any(head_e[lin]) and not np.any(self.hfix[lin])
+        if const1:
+            U, S, Vh = np.linalg.svd(self.A[lin].sum(axis=0))
+            r = int(np.sum(S > 1e-13 * max(S.max(initial=0.0), 1e-300)))
+            U = U[:, :r] * S[:r]
+            Vh = Vh[:r]
+        else:
+            r = n
+        out = np.empty((w.size, r), dtype=np.complex128)
+        B = max(1, SEED_CHUNK_ELEMENTS // (n * n))
+        eye = np.eye(n)
+        for c0 in range(0, w.size, B):
+            ww = w[c0:c0 + B, None]
+            e = np.exp(-1j * ww * self.hfix[None, :] - 1j * heads[c0:c0 + B] @ head_e.T)      # (b, L)
+            M0 = 1j * ww[..., None] * eye - self.A0 - np.einsum("bl,lij->bij", e * ~lin, self.A)
+            if const1:
+                X = _solve(M0, np.broadcast_to(U, (M0.shape[0], n, r)))
+                W = Vh @ X
+            else:
+                M1 = np.einsum("bl,lij->bij", e * lin, self.A)
+                W = _solve(M0, M1)
+            mu = np.linalg.eigvals(W) if r else np.zeros((M0.shape[0], 0), complex)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                out[c0:c0 + B] = np.where(np.abs(mu) > 0, 1.0 / mu, np.inf)
+        return out
+
+    def seed_roots(self, w, th) -> np.ndarray:
+        """z_2 on the (omega, theta_1) seed grid: (nw, nth, r)."""
+        W, T = np.meshgrid(w, th, indexing="ij")
+        Z = self.last_roots(W.ravel(), T.ravel()[:, None])
+        return Z.reshape(W.shape + (Z.shape[-1],))
+
+    def points_1d_roots(self, w) -> np.ndarray:
+        """One free delay: z at each crossing frequency (B, r)."""
+        return self.last_roots(np.asarray(w, dtype=np.float64), np.zeros((np.size(w), 0)))
+
+
+def _solve(M, R):
+    """Batched solve; a batch member that is singular (a root of M_0 itself) gets NaN rows."""
+    try:
+        return np.linalg.solve(M, R)
+    except np.linalg.LinAlgError:
+        out = np.empty(np.broadcast_shapes(M.shape[:-2], R.shape[:-2]) + R.shape[-2:], dtype=np.complex128)
+        R = np.broadcast_to(R, out.shape)
+        for b in range(M.shape[0]):
+            try:
+                out[b] = np.linalg.solve(M[b], R[b])
+            except np.linalg.LinAlgError:
+                out[b] = np.nan
+        return out
+
+
+def reduce_matrix(dde, fix: Mapping[int, float], free: Sequence[int]) -> MatrixReduced:
+    E = np.asarray(dde.E, dtype=np.int64)
+    hfix = np.zeros(E.shape[0])
+    for j, v in fix.items():
+        hfix = hfix + E[:, j - 1] * v
+    A = np.asarray(dde.A, dtype=np.float64).reshape(-1, *np.shape(dde.A0))
+    return MatrixReduced(dde=dde, A0=np.asarray(dde.A0, dtype=np.float64), A=A, exps=E[:, list(free)],
+                         hfix=hfix, free=tuple(free), fix=dict(fix), m=E.shape[1])
+
+
+def absent_matrix_delays(dde, samples: int = 4, tol: float = 1e-10) -> tuple:
+    """0-based delays that det Delta does not depend on: their delayed matrices are all zero, or
+    M_0^{-1} M_1 (the terms carrying the delay against the rest) is nilpotent, checked as
+    det(I - z M_0^{-1} M_1) = 1 to ``tol`` for z = e^{i 1.1}, 1.7 e^{-i 2.3} at ``samples``
+    pseudo-random (omega, other phases) (e.g. a predecessor-following platoon, whose block
+    triangular matrices make its determinant independent of the communication delay)."""
+    E = np.asarray(dde.E)
+    A = np.asarray(dde.A, dtype=np.float64).reshape(E.shape[0], *np.shape(dde.A0))
+    A0 = np.asarray(dde.A0, dtype=np.float64)
+    n = A0.shape[0]
+    used = np.abs(A).reshape(E.shape[0], -1).sum(axis=1) > 0
+    scale = max(float(np.linalg.norm(A0, 2) + sum(np.linalg.norm(a, 2) for a in A)), 1.0)
+    rng = np.random.default_rng(20261216)
+    out = []
+    for j in range(E.shape[1]):
+        lin = used & (E[:, j] != 0)
+        if not lin.any():
+            out.append(j)
+            continue
+        if np.any(E[lin, j] != 1):
+            continue
+        absent = True
+        for _ in range(samples):
+            w = scale * rng.uniform(0.1, 1.0)
+            ph = rng.uniform(0, TWO_PI, E.shape[1])
+            ph[j] = 0.0
+            e = np.exp(-1j * (E @ ph)) * used
+            M0 = 1j * w * np.eye(n) - A0 - np.einsum("l,lij->ij", e * ~lin, A)
+            M1 = np.einsum("l,lij->ij", e * lin, A)
+            try:
+                W = np.linalg.solve(M0, M1)
+            except np.linalg.LinAlgError:
+                continue
+            for z in (np.exp(1.1j), 1.7 * np.exp(-2.3j)):
+                if abs(np.linalg.det(np.eye(n) - z * W) - 1.0) > tol:
+                    absent = False
+                    break
+            if not absent:
+                break
+        if absent:
+            out.append(j)
+    return tuple(out)
+
+
+def state_space_omega_bound(dde) -> float:
+    """|omega| <= ||A0||_2 + sum_l ||A_l||_2 for an imaginary root i omega (an eigenvalue of
+    A0 + sum_l A_l z_l with |z_l| = 1)."""
+    A = np.asarray(dde.A).reshape(-1, *np.shape(dde.A0))
+    return float(np.linalg.norm(dde.A0, 2) + sum(np.linalg.norm(a, 2) for a in A))
