@@ -6,6 +6,13 @@ A phi = phi' with domain {phi' (0) = A0 phi(0) + sum_l A_l phi(-h_l)} is colloca
 Chebyshev points theta_j = h_max (x_j - 1) / 2, x_j = cos(j pi / N). Its eigenvalues approximate
 the rightmost characteristic roots; their accuracy is settled per point by Newton polish and an
 argument-principle certificate in :mod:`jaxctcr._roots`.
+
+A neutral system x' - sum_l N_l x'(t - h_l) = A0 x + sum_l A_l x(t - h_l) changes only the domain
+condition: phi'(0) - sum_l N_l phi'(-h_l) = A0 phi(0) + sum_l A_l phi(-h_l). On an eigenfunction
+phi' = lambda phi, so that row becomes lambda (phi(0) - sum_l N_l phi(-h_l)) = A0 phi(0) + ...: a
+generalized eigenproblem M v = lambda B v, with B the identity except its first block row, solved
+as B^{-1} M. Its spurious eigenvalues near the essential spectrum (the chains of the difference
+operator) are expected: every candidate is polished and certified (:mod:`jaxctcr._neutral`).
 """
 
 from __future__ import annotations
@@ -49,10 +56,11 @@ def _lagrange_row(x_nodes, w, x):
     return jnp.where(jnp.any(hit), onehot, bary)
 
 
-def generator_matrix(A0, A, E, tau, order: int):
+def generator_matrix(A0, A, E, tau, order: int, N=None):
     """The n(N+1) x n(N+1) collocation matrix at ONE delay point tau (shape (m,)).
 
-    A0 (n, n), A (L, n, n) delayed matrices with delays h_l = E[l] . tau.
+    A0 (n, n), A (L, n, n) delayed matrices with delays h_l = E[l] . tau; N (L, n, n) the neutral
+    matrices (None: retarded), which make it B^{-1} M (see the module docstring).
     """
     require_f64(A0, A, tau)
     n = A0.shape[0]
@@ -67,14 +75,19 @@ def generator_matrix(A0, A, E, tau, order: int):
         xs = 1.0 - 2.0 * h / h_eff                          # theta = -h_l  ->  x
         rows = jax.vmap(lambda xv: _lagrange_row(x_nodes, w, xv))(xs)   # (L, N+1)
         first = first + jnp.einsum("lk,lij->ikj", rows, A).reshape(n, n * (order + 1))
-    return big.at[:n, :].set(first)
+    M = big.at[:n, :].set(first)
+    if N is None:
+        return M
+    B = jnp.eye(n * (order + 1))
+    B = B.at[:n, :].add(-jnp.einsum("lk,lij->ikj", rows, N).reshape(n, n * (order + 1)))
+    return jnp.linalg.solve(B, M)
 
 
 @functools.partial(jax.jit, static_argnames=("order", "n_candidates"))
-def rightmost_eigenvalues(A0, A, E, taus, order: int, n_candidates: int):
+def rightmost_eigenvalues(A0, A, E, taus, order: int, n_candidates: int, N=None):
     """The n_candidates eigenvalues of largest real part of the collocation matrix, for a batch
     of delay points taus (P, m). Returns (P, n_candidates) complex128, rightmost first."""
-    mats = jax.vmap(lambda t: generator_matrix(A0, A, E, t, order))(taus)
+    mats = jax.vmap(lambda t: generator_matrix(A0, A, E, t, order, N))(taus)
     ev = jnp.linalg.eigvals(mats)
     idx = jnp.argsort(-ev.real, axis=-1)[:, :n_candidates]
     return jnp.take_along_axis(ev, idx, axis=-1)
@@ -99,4 +112,16 @@ def numpy_generator_matrix(dde, tau, order: int) -> np.ndarray:
             row = t / t.sum()
         first += np.kron(row[None, :], Al)
     M[:n, :] = first
-    return M
+    if getattr(dde, "N", None) is None:
+        return M
+    B = np.eye(M.shape[0])
+    for Nl, hl in zip(dde.N, h):
+        xv = 1.0 - 2.0 * hl / h_eff
+        diff = xv - x_nodes
+        if np.any(np.abs(diff) < 1e-14):
+            row = (np.abs(diff) < 1e-14).astype(float)
+        else:
+            t = w / diff
+            row = t / t.sum()
+        B[:n, :] -= np.kron(row[None, :], Nl)
+    return np.linalg.solve(B, M)

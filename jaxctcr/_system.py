@@ -52,7 +52,9 @@ def max_expansion_states() -> int:
 
 
 class NeutralSystemError(SystemError_):
-    """A quasi-polynomial whose delayed terms reach the principal degree (neutral/advanced)."""
+    """A system of a kind jaxctcr refuses: an advanced quasi-polynomial (a delayed term of higher
+    degree than the delay-free one), or a neutral system that is ill-posed at the requested delays
+    (the difference operator is not atomic at zero: det(I - sum_{j: tau_j = 0} E_j) = 0)."""
 
 
 def _as_real_matrix(value: Any, name: str, shape: tuple | None = None) -> np.ndarray:
@@ -73,15 +75,19 @@ def _as_real_matrix(value: Any, name: str, shape: tuple | None = None) -> np.nda
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class DelaySystem:
-    """x'(t) = A0 x(t) + sum_j A_j x(t - tau_j), with n states and m >= 1 delays.
+    """x'(t) - sum_j E_j x'(t - tau_j) = A0 x(t) + sum_j A_j x(t - tau_j), n states, m >= 1 delays.
 
     Arguments:
         A0: (n, n) real matrix of the delay-free part.
         delayed: (m, n, n) real matrices A_1..A_m, one per delay tau_j (seconds).
+        neutral: optional (m, n, n) real matrices E_1..E_m of the difference operator
+            D x_t = x(t) - sum_j E_j x(t - tau_j) (a neutral system; see :mod:`jaxctcr._neutral`).
+            None (the default) or all zeros: the retarded system x' = A0 x + sum_j A_j x(t - tau_j).
     """
 
     A0: np.ndarray
     delayed: np.ndarray
+    neutral: Any = None
 
     def __post_init__(self):
         A0 = np.asarray(self.A0)
@@ -103,10 +109,37 @@ class DelaySystem:
                 f"got {delayed.shape}"
             )
         delayed = _as_real_matrix(delayed, "delayed", delayed.shape)
+        neutral = self.neutral
+        if neutral is not None:
+            m = delayed.shape[0]
+            try:
+                if np.iscomplexobj(np.asarray(neutral)):
+                    raise SystemError_("neutral must be real; complex entries are not supported")
+                neutral = np.asarray(neutral, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise SystemError_(
+                    f"neutral must be a list of m = {m} real ({n}, {n}) matrices E_j, one per delay "
+                    "(x'(t) - sum_j E_j x'(t - tau_j) = ...)") from None
+            if neutral.ndim == 2 and m == 1:
+                neutral = neutral[None]
+            if neutral.shape != (m, n, n):
+                raise SystemError_(
+                    f"neutral must have shape ({m}, {n}, {n}): one ({n}, {n}) matrix E_j per delay, as many as "
+                    f"'delayed' has; got {neutral.shape}")
+            neutral = _as_real_matrix(neutral, "neutral", neutral.shape)
+            if not np.any(neutral):
+                neutral = None                   # all zeros: the retarded system, exactly as before
+            else:
+                neutral.setflags(write=False)
         A0.setflags(write=False)
         delayed.setflags(write=False)
         object.__setattr__(self, "A0", A0)
         object.__setattr__(self, "delayed", delayed)
+        object.__setattr__(self, "neutral", neutral)
+
+    @property
+    def is_neutral(self) -> bool:
+        return self.neutral is not None
 
     @property
     def n_states(self) -> int:
@@ -117,7 +150,10 @@ class DelaySystem:
         return self.delayed.shape[0]
 
     def to_json(self) -> dict:
-        return {"kind": "state-space", "A0": self.A0.tolist(), "delayed": self.delayed.tolist()}
+        out = {"kind": "state-space", "A0": self.A0.tolist(), "delayed": self.delayed.tolist()}
+        if self.neutral is not None:
+            out["neutral"] = self.neutral.tolist()
+        return out
 
     def to_quasi_polynomial(self) -> "QuasiPolynomial":
         return to_quasi_polynomial(self)
@@ -132,8 +168,10 @@ class QuasiPolynomial:
         coeffs: K real coefficient sequences (highest degree first), or a (K, D+1) array.
             Terms with the same exponent vector are summed.
 
-    Retarded only: the delay-free term p_0 (k = 0) must have a degree strictly above every
-    delayed term's; a neutral quasi-polynomial is refused.
+    The delay-free term p_0 (k = 0) must have the highest degree n: delayed terms of lower degree
+    only give a retarded quasi-polynomial, delayed terms of degree n a **neutral** one (its
+    leading coefficients form the difference operator, :mod:`jaxctcr._neutral`); a delayed term of
+    higher degree (an advanced quasi-polynomial) is refused.
     After construction ``coeffs`` is a (K, n+1) array padded with leading zeros, where n is the
     principal degree, and the terms are sorted with the delay-free one first.
     """
@@ -188,11 +226,11 @@ class QuasiPolynomial:
         if n < 1:
             raise SystemError_("the delay-free term must have degree >= 1 (a characteristic polynomial)")
         for k, v in polys.items():
-            if k != zero and v.size - 1 >= n:
+            if k != zero and v.size - 1 > n:
                 raise NeutralSystemError(
-                    f"term with exponents {list(k)} has degree {v.size - 1} >= the delay-free degree {n}: "
-                    "this is a neutral (or advanced) quasi-polynomial, which jaxctcr does not support yet; "
-                    "only retarded systems (delayed terms of lower degree) are accepted"
+                    f"term with exponents {list(k)} has degree {v.size - 1} > the delay-free degree {n}: "
+                    "this is an advanced quasi-polynomial (infinitely many roots far right), which has no "
+                    "stability to map; delayed terms may reach degree n (neutral) but not exceed it"
                 )
         keys = [zero] + sorted(k for k in polys if k != zero)
         C = np.zeros((len(keys), n + 1))
@@ -211,6 +249,11 @@ class QuasiPolynomial:
     @property
     def degree(self) -> int:
         return self.coeffs.shape[1] - 1
+
+    @property
+    def is_neutral(self) -> bool:
+        """A delayed term reaches the delay-free degree (its leading coefficient is nonzero)."""
+        return bool(np.any(self.coeffs[1:, 0] != 0))
 
     def to_json(self) -> dict:
         return {
@@ -292,7 +335,8 @@ def _determinant_expansion(entries, absolute: bool = False) -> dict:
 
 
 def to_quasi_polynomial(system: System) -> QuasiPolynomial:
-    """Exact characteristic quasi-polynomial CE(s) = det(sI - A0 - sum_j A_j e^{-s tau_j}).
+    """Exact characteristic quasi-polynomial CE(s) = det(s (I - sum_j E_j e^{-s tau_j}) - A0 - sum_j A_j e^{-s tau_j})
+    (E_j = 0 for a retarded system).
 
     The determinant is expanded symbolically in s and z_j = e^{-s tau_j} (eq. (20) of the CTCR
     paper); the same expansion in absolute values bounds each coefficient's rounding error, and a
@@ -333,6 +377,11 @@ def _expand(system: DelaySystem) -> QuasiPolynomial:
             if a != 0:
                 key = (0,) + tuple(1 if q == j else 0 for q in range(m))
                 e[key] = -a if not absval else abs(a)
+            if system.neutral is not None and system.neutral[j, i, k] != 0:
+                # the difference operator: s (I - sum_j E_j z_j) - A0 - sum_j A_j z_j
+                b = system.neutral[j, i, k]
+                key = (1,) + tuple(1 if q == j else 0 for q in range(m))
+                e[key] = -b if not absval else abs(b)
         return e
 
     vals = _determinant_expansion([[entry(i, k, False) for k in range(n)] for i in range(n)])
@@ -366,6 +415,11 @@ class LinearDDE:
     E: np.ndarray           # (L, m) int
     _qp: Any = None         # the characteristic quasi-polynomial (computed on first use)
     source: Any = None      # the DelaySystem it came from (for the lazy expansion)
+    N: Any = None           # (L, n, n) neutral matrices of x'(t - h_l) (None: retarded)
+
+    @property
+    def is_neutral(self) -> bool:
+        return self.N is not None
 
     @property
     def qp(self) -> QuasiPolynomial:
@@ -391,7 +445,8 @@ class LinearDDE:
 def as_linear_dde(system: System) -> LinearDDE:
     if isinstance(system, DelaySystem):
         m = system.n_delays
-        return LinearDDE(system.A0, np.asarray(system.delayed), np.eye(m, dtype=np.int64), None, system)
+        return LinearDDE(system.A0, np.asarray(system.delayed), np.eye(m, dtype=np.int64), None, system,
+                         None if system.neutral is None else np.asarray(system.neutral))
     if isinstance(system, QuasiPolynomial):
         C = system.coeffs
         n = system.degree
@@ -405,14 +460,30 @@ def as_linear_dde(system: System) -> LinearDDE:
         A0[np.arange(n - 1), np.arange(1, n)] = 1.0
         A = np.stack([companion_last_row(r) for r in rows[1:]]) if len(rows) > 1 else np.zeros((0, n, n))
         E = system.exponents[1:]
-        return LinearDDE(A0, A, E.reshape(-1, system.n_delays), system)
+        N = None
+        if system.is_neutral:
+            # y = (x, ..., x^(n-1)): y' - sum_k N_k y'(t - h_k) = A0 y + sum_k A_k y(t - h_k), with
+            # N_k = -lead_k / lead_0 in the last row and column
+            N = np.zeros((len(rows) - 1, n, n))
+            N[:, -1, -1] = -C[1:, 0] / lead
+        return LinearDDE(A0, A, E.reshape(-1, system.n_delays), system, None, N)
     raise TypeError(f"expected a DelaySystem or QuasiPolynomial, got {type(system).__name__}")
 
 
 def zero_delay_matrix(system: System) -> np.ndarray:
-    """The delay-free state matrix A0 + sum_j A_j (its eigenvalues are the roots at tau = 0)."""
+    """The delay-free state matrix A0 + sum_j A_j (its eigenvalues are the roots at tau = 0); for a
+    neutral system (I - sum_j E_j)^{-1} (A0 + sum_j A_j), refused where I - sum_j E_j is singular."""
     dde = as_linear_dde(system)
-    return dde.A0 + dde.A.sum(axis=0)
+    M = dde.A0 + dde.A.sum(axis=0)
+    if dde.N is None:
+        return M
+    G = np.eye(dde.n) - dde.N.sum(axis=0)
+    if np.linalg.cond(G) > 1e12:
+        raise NeutralSystemError(
+            "at zero delays this neutral system is ill-posed: I - sum_j E_j is singular (the difference "
+            "operator is not atomic at zero); use delays > 0, or a difference operator with I - sum_j E_j "
+            "invertible")
+    return np.linalg.solve(G, M)
 
 
 # --------------------------------------------------------------------------------------------
@@ -606,7 +677,7 @@ def system_from_json(data: Any, source: str = "system") -> System:
         for field in ("A0", "delayed"):
             if field not in data:
                 raise SystemFileError(f"{source}: missing field '{field}' (kind 'state-space' needs A0 and delayed)")
-        _warn_unknown(data, ("kind", "A0", "delayed"), "", source)
+        _warn_unknown(data, ("kind", "A0", "delayed", "neutral"), "", source)
         A0 = data["A0"]
         if not isinstance(A0, list):
             raise SystemFileError(f"{source}: field 'A0' must be an (n, n) list of lists of numbers; got {_describe(A0)}")
@@ -623,8 +694,23 @@ def system_from_json(data: Any, source: str = "system") -> System:
                 raise SystemFileError(f"{source}: delayed[{j}] must be an ({n}, {n}) matrix (the one of delay "
                                       f"tau{j + 1}); got {_describe(mat)}")
             mats.append(_matrix(mat, f"delayed[{j}]", source, n))
+        neutral = None
+        if "neutral" in data:
+            raw = data["neutral"]
+            if not isinstance(raw, list) or len(raw) != len(mats):
+                raise SystemFileError(
+                    f"{source}: field 'neutral' must be a list of {len(mats)} ({n}, {n}) matrices E_j, one per delay "
+                    f"as in 'delayed' (x'(t) - sum_j E_j x'(t - tau_j) = ...); got "
+                    f"{_describe(raw) if not isinstance(raw, list) else f'{len(raw)} matrices'}")
+            neutral = []
+            for j, mat in enumerate(raw):
+                if not isinstance(mat, list):
+                    raise SystemFileError(f"{source}: neutral[{j}] must be an ({n}, {n}) matrix (E_{j + 1}, of "
+                                          f"x'(t - tau{j + 1})); got {_describe(mat)}")
+                neutral.append(_matrix(mat, f"neutral[{j}]", source, n))
+            neutral = np.stack(neutral)
         try:
-            return DelaySystem(A0, np.stack(mats))
+            return DelaySystem(A0, np.stack(mats), neutral)
         except SystemError_ as exc:
             raise SystemFileError(f"{source}: {exc}") from None
     if kind == "quasi-polynomial":
