@@ -222,7 +222,11 @@ def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
                  steps: int = AP_STEPS, max_passes: int = AP_MAX_PASSES, bar=None):
     """Rigorous number of roots with Re s > sigma at each point (P, m); internal codes -1 where
     the walk failed (CE ~ 0 on the line) and -2 where it did not finish in `max_passes` x `steps`
-    adaptive steps. Returns (counts int64, steps used)."""
+    adaptive steps. Returns (counts int64, steps used). A neutral quasi-polynomial is counted by
+    :func:`jaxctcr._neutral.walk_counts` (a line right of the essential spectrum, another tail)."""
+    if qp_np.is_neutral:
+        from . import _neutral
+        return _neutral.walk_counts(qp_np, taus, sigma, max_steps=int(steps) * int(max_passes)), 0
     qp = qp_arrays(qp_np)
     runner = Runner(mesh, chunk)
     taus = np.asarray(taus, dtype=np.float64)

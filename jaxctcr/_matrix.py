@@ -72,6 +72,8 @@ def uses_matrix_path(dde) -> bool:
     whose quasi-polynomial has not been expanded already, e.g. by a CTCR call)."""
     if not getattr(dde, "is_state_space", False) or dde.n < MATRIX_MIN_STATES:
         return False
+    if getattr(dde, "N", None) is not None:        # neutral: the quasi-polynomial path (jaxctcr._neutral)
+        return False
     return dde._qp is None and "_qp_cache" not in dde.source.__dict__
 
 

@@ -531,6 +531,10 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
     if order is not None and (not isinstance(order, (int, np.integer)) or order < 4):
         raise ValueError(f"order must be an integer >= 4; got {order!r}")
     dde = as_linear_dde(system)
+    if dde.is_neutral:                  # the essential spectrum first: jaxctcr._neutral
+        from . import _neutral
+        return _neutral.rightmost_roots(system, taus, count, order=order, candidates=candidates, verify=verify,
+                                        chunk=chunk, progress=progress, strict=strict)
     taus = check_taus(taus, dde.n_delays)
     batch = taus.shape[:-1]
     flat = taus.reshape(-1, dde.n_delays)
