@@ -235,22 +235,48 @@ def _run_roots(args):
         warnings.simplefilter("ignore", RuntimeWarning)          # counted and printed below
         res = rightmost_roots(system, np.array(args.tau, dtype=np.float64), count=args.count, order=args.order)
     out = []
+    neutral = hasattr(res, "essential_spectrum_bound")
     for i, t in enumerate(args.tau):
         ok = bool(res.verified[i])
         roots = [_root_json(z) for z in res.roots[i] if np.isfinite(z)]
-        o = {"tau": [float(v) for v in t], "roots": roots, "nu": int(res.nu[i]) if ok else None,
+        infinite = neutral and bool(res.nu_infinite[i])
+        o = {"tau": [float(v) for v in t], "roots": roots,
+             "nu": int(res.nu[i]) if ok and not infinite else None,
              "verified": ok, "multiple": [bool(v) for v in res.multiple[i][:len(roots)]] if ok else [],
              "diagnosis": str(res.diagnosis[i])}
         if not ok:
             o["candidates"] = [_root_json(z) for z in res.candidates[i] if np.isfinite(z)]
+        # the essential spectrum: null for a retarded system (none), else C_D (robust bound)
+        cd = float(res.essential_spectrum_bound[i]) if neutral else -np.inf
+        o["essential_spectrum_bound"] = cd if np.isfinite(cd) else None
+        if not neutral:
+            o["essential_spectrum"] = "none (retarded system)"
+        else:
+            o["essential_spectrum"] = ("none at this point (no neutral term with a delay > 0)" if not np.isfinite(cd)
+                                       else "strongly stable (C_D < 0)" if cd < 0 else "not strongly stable (C_D >= 0)")
+            cn = float(res.essential_spectrum_nominal[i])
+            o["essential_spectrum_nominal"] = cn if np.isfinite(cn) else None
+            o["certificate_line"] = float(res.certificate_line[i]) if ok and not infinite else None
+            o["rightmost_attained"] = bool(res.rightmost_attained[i])
+            o["chain_side"] = str(res.chain_side[i]) or None
+            if infinite:
+                o["nu_infinite"] = (f"the essential spectrum bound C_D = {cd:.6g} >= 0: infinitely many roots with "
+                                    "Re s >= 0 (NU is infinite, the point is not stable)")
         out.append(o)
     unknown = sum(not o["verified"] for o in out)
     if args.json:
         _print_json(out)
     else:
         for o in out:
-            if o["verified"]:
-                print(f"tau = {o['tau']} s   NU = {o['nu']}")
+            if o.get("nu_infinite"):
+                print(f"tau = {o['tau']} s   NU = infinite: {o['nu_infinite']}")
+            elif o["verified"]:
+                ess = (f"   essential spectrum bound C_D = {o['essential_spectrum_bound']:.6g}"
+                       if o["essential_spectrum_bound"] is not None else "")
+                print(f"tau = {o['tau']} s   NU = {o['nu']}{ess}")
+                if o.get("rightmost_attained") is False:
+                    print(f"   no root right of Re s = {o['certificate_line']:.6g}: the spectral abscissa lies in "
+                          f"[C_D, {o['certificate_line']:.6g}] (it may be the supremum C_D, attained by no root)")
                 for r in o["roots"]:
                     print(f"   s = {r['re']:+.10f} {'+' if r['im'] >= 0 else '-'} {abs(r['im']):.10f}i")
             else:
