@@ -50,9 +50,11 @@ def test_quasi_polynomial_sums_repeated_terms_and_sorts():
     np.testing.assert_allclose(qp.coeffs, [[1.0, 2.0], [0.0, 1.5]])
 
 
-def test_neutral_quasi_polynomial_refused():
-    with pytest.raises(NeutralSystemError, match="neutral"):
-        QuasiPolynomial([[0], [1]], [[1.0, 1.0], [0.5, 0.0]])
+def test_neutral_quasi_polynomial_accepted_advanced_refused():
+    # issue 16: a delayed term of the delay-free degree is neutral (accepted), above it advanced
+    assert QuasiPolynomial([[0], [1]], [[1.0, 1.0], [0.5, 0.0]]).is_neutral
+    with pytest.raises(NeutralSystemError, match="advanced"):
+        QuasiPolynomial([[0], [1]], [[1.0, 1.0], [0.5, 0.0, 0.0]])
 
 
 @pytest.mark.parametrize("A0,delayed,msg", [
@@ -104,7 +106,7 @@ def test_system_file_roundtrip(tmp_path, rig):
     ('{"kind": "quasi-polynomial", "terms": [{"exponents": [0.5], "coeffs": [1, 1]}]}', "exponents"),
     ('{"kind": "quasi-polynomial", "terms": [{"exponents": [0], "coeffs": ["a"]}]}', "coeffs"),
     ('{"kind": "quasi-polynomial", "terms": [{"exponents": [0], "coeffs": [1, 1]}, {"exponents": [1, 0], "coeffs": [1]}]}', "same length"),
-    ('{"kind": "quasi-polynomial", "terms": [{"exponents": [0], "coeffs": [1, 1]}, {"exponents": [1], "coeffs": [2, 1]}]}', "neutral"),
+    ('{"kind": "quasi-polynomial", "terms": [{"exponents": [0], "coeffs": [1, 1]}, {"exponents": [1], "coeffs": [2, 1, 0]}]}', "advanced"),
 ])
 def test_malformed_system_files(tmp_path, content, msg):
     path = tmp_path / "bad.json"
