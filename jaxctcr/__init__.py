@@ -37,6 +37,7 @@ _EXPORTS = {
     **dict.fromkeys(("JaxctcrError", "UncertifiedError"), "_errors"),
     **dict.fromkeys(("count_right_roots", "certify_counts"), "_certificate"),
     **dict.fromkeys(("RightmostRoots", "rightmost_roots"), "_roots"),
+    **dict.fromkeys(("essential_spectrum_bound", "EssentialSpectrum", "NeutralRightmostRoots"), "_neutral"),
     **dict.fromkeys(("fast_rightmost_grid", "FastGrid"), "_fastgrid"),
     **dict.fromkeys(("cross_check_nu", "NuCrossCheck", "DominantMap", "dominant_map", "delay_grid"), "_maps"),
     **dict.fromkeys((

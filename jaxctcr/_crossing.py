@@ -140,6 +140,8 @@ def omega_bound(system) -> float:
     i omega is an eigenvalue of A0 + sum_j A_j z_j with |z_j| = 1, so also
     |omega| <= ||A0||_2 + sum_j ||A_j||_2. The smaller bound is returned (with a 1e-9 relative margin).
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "omega_bound")
     qp = to_quasi_polynomial(system)
     C = np.abs(qp.coeffs)
     n = qp.degree
@@ -1481,6 +1483,8 @@ def crossing_set(system, *, n_omega: int = N_OMEGA, method: str = "auto") -> Cro
     system with three or more delays, whose set is sampled on a torus grid (resolution about
     omega_max / 512).
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "crossing_set")
     absent = absent_delays(system)
     m = to_quasi_polynomial(system).n_delays
     wmax = omega_bound(system)
@@ -1537,6 +1541,8 @@ def crossing_curves(system, window, *, fix: Mapping[int, float] | None = None, n
     Returns a :class:`CrossingCurves`: the crossing set, the curve pieces in the window with omega,
     tau, RT_j = sgn Re(ds/dtau_j) per point and delay, and the kernel / degenerate flags.
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "crossing_curves")
     if method not in ("auto", "closed-form", "general"):
         raise ValueError(f"method must be 'auto', 'closed-form' or 'general'; got {method!r}")
     qp = to_quasi_polynomial(system)

@@ -391,6 +391,8 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
         coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests).
         coarse_order: collocation order N of the coarse eig.
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "fast_rightmost_grid")
     if mode not in ("fast", "certified"):
         raise ValueError(f"mode must be 'fast' or 'certified' here; got {mode!r}")
     if not isinstance(keep, (int, np.integer)) or keep < 1:

@@ -141,6 +141,8 @@ def stability_intervals(system, window, *, fix: Mapping[int, float] | None = Non
     Returns a :class:`StabilityIntervals` (edges, NU per interval, switches with omega and RT,
     the delay margin, stable intervals, ``plot()``).
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "stability_intervals")
     qp = to_quasi_polynomial(system)
     m = qp.n_delays
     fix = check_fix(fix, m)

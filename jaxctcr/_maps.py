@@ -113,6 +113,8 @@ def dominant_map(system, tau1, tau2, *, fix=None, order: int | None = None, chun
     strict: raise :class:`jaxctcr.UncertifiedError` (carrying the map) if any point is unknown
         ("fast" mode certifies nothing, so strict needs "robust" or "certified").
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "dominant_map")
     check_mode(mode)
     dde = as_linear_dde(system)
     pts, axes = delay_grid(dde.n_delays, tau1, tau2, fix)

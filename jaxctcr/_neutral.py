@@ -733,3 +733,13 @@ def rightmost_roots(system, taus, count, *, order=None, candidates=None, verify=
             f"({reasons}); they are marked unknown (NaN roots, nu and gamma; see .diagnosis). strict=True "
             "makes this an error", RuntimeWarning, stacklevel=3)
     return result
+
+
+def refuse(system, what: str) -> None:
+    """Raise NeutralSystemError for a neutral system in a retarded-only computation (cheap: no
+    determinant expansion)."""
+    if is_neutral(system):
+        raise NeutralSystemError(
+            f"{what} does not support neutral systems yet: its bounds and continuation assume delayed terms of "
+            "lower degree. For a neutral system use rightmost_roots (certified roots right of the essential "
+            "spectrum, NU, C_D), count_right_roots and essential_spectrum_bound")

@@ -196,6 +196,8 @@ def decay_gradient(system, tau, count: int = ROOTS_PER_POINT, tie: float = 1e-8)
     dCE/dtau_j from JAX autodiff of the characteristic function (eq. (20)), dCE/ds in closed form.
     ``tie`` (relative) decides when two roots share the rightmost real part.
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "decay_gradient")
     m = as_linear_dde(system).n_delays
     t = check_taus(tau, m, "tau")
     if t.ndim != 1:
@@ -940,6 +942,8 @@ def schedule(system, inherent, window, objective: str = "decay", uncertainty=Non
     when no grid point near the optimum keeps stability, SampledModelUnavailable for
     model="sampled" without the sampled-data model.
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "schedule")
     m, inh, win, delta, step = _check_inputs(system, inherent, window, objective, uncertainty, step, model)
     if not (isinstance(grid, (int, np.integer)) and grid >= 3):
         raise ValueError(f"grid must be an integer >= 3 (points per axis of the global stage); got {grid!r}")

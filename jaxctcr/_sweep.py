@@ -292,6 +292,8 @@ def run_tiled_map(system, tau1, tau2, out, *, fix=None, tile_rows: int = 16, res
     written; the result is the same as in one process, bit for bit. Returns the map on process 0,
     None on the others.
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "run_tiled_map")
     out = os.fspath(out)
     if resume and restart:
         raise ValueError("resume and restart exclude each other: continue the checkpoint or discard it")

@@ -263,3 +263,18 @@ def test_cli_roots_essential_spectrum_bound(tmp_path):
     r = _cli("roots", "cart-pendulum", "--tau", "0.1", "0.05", "--json")
     o = json.loads(r.stdout)[0]
     assert o["essential_spectrum_bound"] is None and "retarded" in o["essential_spectrum"]
+
+
+@pytest.mark.parametrize("fn,args", [
+    ("crossing_set", ()), ("stability_map", ([0.1, 0.2], [0.1, 0.2])), ("dominant_map", ([0.1, 0.2], [0.1, 0.2])),
+    ("stability_intervals", ((0.0, 1.0),)), ("omega_bound", ())])
+def test_retarded_only_computations_refuse_neutral_systems(fn, args):
+    sys2 = DelaySystem([[-1.0]], [[[0.2]], [[0.1]]], neutral=[[[0.3]], [[0.1]]])
+    sys1 = scalar(-1.0, 0.5, 0.3)
+    with pytest.raises(NeutralSystemError, match="neutral systems yet"):
+        getattr(jaxctcr, fn)(sys1 if fn == "stability_intervals" else sys2, *args)
+
+
+def test_public_surface():
+    assert jaxctcr.essential_spectrum_bound(scalar(-1.0, 0.5, 0.3), [[2.0]]).bound[0] == pytest.approx(math.log(0.3) / 2)
+    assert isinstance(jaxctcr.rightmost_roots(scalar(-1.0, 0.5, 0.3), [[1.0]]), jaxctcr.NeutralRightmostRoots)
