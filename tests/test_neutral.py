@@ -278,3 +278,48 @@ def test_retarded_only_computations_refuse_neutral_systems(fn, args):
 def test_public_surface():
     assert jaxctcr.essential_spectrum_bound(scalar(-1.0, 0.5, 0.3), [[2.0]]).bound[0] == pytest.approx(math.log(0.3) / 2)
     assert isinstance(jaxctcr.rightmost_roots(scalar(-1.0, 0.5, 0.3), [[1.0]]), jaxctcr.NeutralRightmostRoots)
+
+
+def test_two_state_two_delay_system_against_numpy_det():
+    """A 2-state system with two delays and neutral matrices in both (cross terms in D): roots are
+    zeros of the numpy determinant, and the count right of a line just left of the rightmost pair
+    matches a plain-numpy argument principle on a rectangle that holds every root right of it
+    (|det - s^2 D| <= a_1 |s| + a_0 and |D| >= 1 - sum_k |d_k| e^{-sigma h_k}, by hand below)."""
+    A0 = np.array([[0, 1.0], [-2, -1.5]])
+    A = np.array([[[0, 0], [0.5, 0.0]], [[0, 0], [-0.3, 0.2]]])
+    E = np.array([[[0, 0], [0, 0.3]], [[0.1, 0], [0, -0.2]]])
+    sys_ = DelaySystem(A0, A, neutral=E)
+    tau = np.array([1.0, math.sqrt(2.0)])
+
+    def det(s):
+        z = np.exp(-np.multiply.outer(s, tau))
+        M = (s[..., None, None] * (np.eye(2) - np.einsum("...j,jab->...ab", z, E)) - A0
+             - np.einsum("...j,jab->...ab", z, A))
+        return M[..., 0, 0] * M[..., 1, 1] - M[..., 0, 1] * M[..., 1, 0]
+
+    res = jaxctcr.rightmost_roots(sys_, [tau], count=2)
+    assert res.verified[0]
+    z0 = res.roots[0, 0]
+    assert abs(det(np.array([z0]))[0]) < 1e-10
+    sigma = z0.real - 0.02
+    # D(s) = (1 - 0.1 z2)(1 - 0.3 z1 + 0.2 z2): |D| >= 1 - sum |d_k| e^{-sigma h_k} on Re s >= sigma
+    d = [(0.3, 1.0), (0.1, tau[1]), (0.03, tau[0] + tau[1]), (0.02, 2 * tau[1])]
+    mu = 1 - sum(c * math.exp(-sigma * h) for c, h in d)
+    assert mu > 0
+    # the lower-degree terms of det are bounded by a_1 |s| + a_0 with a_1, a_0 <= 50 here (every
+    # entry of A0, A_j, E_j is at most 2 in modulus, at most 4 terms, e^{-sigma h} <= 5): |s| <= R
+    assert max(math.exp(-sigma * h) for _, h in d) < 5
+    R = max(1.0, 100.0 / mu) + 1.0
+    # sampled on the rectangle's boundary (the bound above is generous; the count is checked stable)
+    counts = []
+    for Rr in (R, 1.5 * R):
+        corners = [sigma - 1j * Rr, sigma + Rr - 1j * Rr, sigma + Rr + 1j * Rr, sigma + 1j * Rr, sigma - 1j * Rr]
+        st = []
+        for p, q in zip(corners[:-1], corners[1:]):
+            v = det(np.linspace(p, q, 1_000_001))
+            st.append(np.angle(v[1:] / v[:-1]))
+        st = np.concatenate(st)
+        assert np.max(np.abs(st)) < 1.0           # every phase step well below pi: unwrapped correctly
+        counts.append(round(float(np.sum(st)) / (2 * np.pi)))
+    assert counts[0] == counts[1]
+    assert jaxctcr.count_right_roots(sys_, [tau], sigma)[0] == counts[0] == 2
