@@ -169,6 +169,8 @@ def omega_bound(system) -> float:
     |omega| <= ||A0||_2 + sum_j ||A_j||_2. The smaller bound is returned (with a 1e-9 relative margin).
     A system on the matrix CTCR path gets the state-space bound alone (no expansion).
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "omega_bound")
     if uses_matrix_ctcr(system):
         return float(state_space_omega_bound(as_linear_dde(system)) * (1 + 1e-9) + 1e-12)
     qp = to_quasi_polynomial(system)
@@ -1558,6 +1560,8 @@ def crossing_set(system, *, n_omega: int = N_OMEGA, method: str = "auto") -> Cro
     system with three or more delays, whose set is sampled on a torus grid (resolution about
     omega_max / 512).
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "crossing_set")
     absent = absent_delays(system)
     m = n_delays_of(system)
     wmax = omega_bound(system)
@@ -1617,6 +1621,8 @@ def crossing_curves(system, window, *, fix: Mapping[int, float] | None = None, n
     Returns a :class:`CrossingCurves`: the crossing set, the curve pieces in the window with omega,
     tau, RT_j = sgn Re(ds/dtau_j) per point and delay, and the kernel / degenerate flags.
     """
+    from ._neutral import refuse as _refuse_neutral
+    _refuse_neutral(system, "crossing_curves")
     if method not in ("auto", "closed-form", "general", "matrix"):
         raise ValueError(f"method must be 'auto', 'closed-form', 'general' or 'matrix'; got {method!r}")
     m = n_delays_of(system)
