@@ -9,16 +9,16 @@ An imaginary root s = i omega at delays tau is a singular point of the matrix
 so everything CTCR needs comes from n x n matrices instead of the quasi-polynomial det M:
 
 * **The curve equation.** On the curves det M = 0. The continuation, projections and folds of
-  :mod:`jaxctcr._crossing` run unchanged on the scaled determinant
+  :mod:`jaxctcr._crossing` run unchanged on the scaled determinant (one LU, P M = L U)
 
-      F(omega, phi) = det M / (sigma_1 ... sigma_{n-1} * beta),
+      F(omega, phi) = det M / (prod_{i != k} |u_ii| * beta),   k = argmin_i |u_ii|,
       beta = omega + ||A0||_2 + sum_l ||A_l||_2  (the Tisseur backward-error scale on the axis),
 
-  whose modulus is sigma_min(M) / beta: the relative backward error of the point (Tisseur 2000), so
-  the residual tolerances keep their meaning. The normaliser is held constant under
-  differentiation (``stop_gradient``): F and det M have the same zeros and, on the curve, the same
-  tangent; Newton stays quadratic (the omitted term is proportional to F). log-det keeps n = 100
-  finite.
+  whose modulus min_i |u_ii| / beta bounds the relative backward error sigma_min(M) / beta (Tisseur
+  2000) from above up to the factor ||L||_2 <= n, so the residual tolerances keep their meaning. The
+  normaliser is held constant under differentiation (``stop_gradient``): F and det M have the same
+  zeros and, on the curve, the same tangent; Newton stays quadratic (the omitted term is
+  proportional to F). The product is of unit phases, so n = 100 cannot overflow.
 * **Seeds (completeness).** For fixed (omega, theta_1) and a last free delay that enters linearly
   (every E_{l,last} in {0, 1}: state-space systems), z_2 = e^{-i theta_2} solves the pencil
   det(M_0 - z_2 M_1) = 0 with M_1 = sum_{E_{l,2} = 1} A_l e^{...}. Where M_1 does not depend on
@@ -71,13 +71,23 @@ def _matrix(P: PencilArrays, w, phi):
 
 
 def pencil_ce(P: PencilArrays, w, phi):
-    """(F, 1.0): the scaled determinant of the module docstring (|F| = the backward error)."""
+    """(F, 1.0): the scaled determinant of the module docstring from one LU factorisation.
+
+    det M = sign(P) prod_i u_ii; F = det M / (prod_{i != k} |u_ii| * beta), k the smallest pivot,
+    the normaliser held constant under differentiation. |F| = min_i |u_ii| / beta, and since
+    sigma_min(M) <= ||L||_2 min_i |u_ii| <= n min_i |u_ii| (partial pivoting: |l_ij| <= 1), a small F
+    proves a small backward error; the reverse need not hold, so a true point may be rejected
+    (reported degenerate), never a false one accepted. The curve points are then re-checked with
+    the singular-value backward error (:func:`jaxctcr._matrix.tendency_point`).
+    """
     M, e = _matrix(P, w, phi)
-    sign, logdet = jnp.linalg.slogdet(M)
-    sv = jnp.linalg.svd(M, compute_uv=False)
-    beta = jnp.abs(w) + P.norm_A0 + jnp.sum(P.norm_A * jnp.abs(e))
-    logn = jax.lax.stop_gradient(jnp.sum(jnp.log(jnp.maximum(sv[:-1], 1e-300))) + jnp.log(jnp.maximum(beta, 1e-300)))
-    return sign * jnp.exp(logdet - logn), jnp.float64(1.0)
+    lu, piv, _ = jax.lax.linalg.lu(M)
+    d = jnp.diagonal(lu)
+    ad = jax.lax.stop_gradient(jnp.maximum(jnp.abs(d), 1e-300))
+    swaps = jnp.sum(piv != jnp.arange(piv.shape[0], dtype=piv.dtype))
+    sign = jnp.where(swaps % 2 == 0, 1.0, -1.0)
+    beta = jax.lax.stop_gradient(jnp.abs(w) + P.norm_A0 + jnp.sum(P.norm_A * jnp.abs(e)))
+    return sign * jnp.prod(d / ad) * (jnp.min(ad) / jnp.maximum(beta, 1e-300)), jnp.float64(1.0)
 
 
 def unit_margin(P: PencilArrays, w):
