@@ -513,7 +513,7 @@ class AuditLog:
         except LogVerifyError as exc:
             raise AuditLogError(
                 f"the audit log {p} fails verification ({exc}); it is evidence, so the rig does not touch it: "
-                "inspect it with `python -m hw.rig --verify-log FILE --key-file KEY`, move it (and its .head "
+                "inspect it with `python -m jaxctcr_rig.rig --verify-log FILE --key-file KEY`, move it (and its .head "
                 "and numbered segments) aside, or give another --log") from None
         if rep["legacy"]:
             self.recovered.append({"what": "adopt", "records": rep["records"],

@@ -13,7 +13,7 @@ Layout (see ``hw/PROTOCOL.md`` for the wire protocol):
   validated pair to the loop through a one-slot mailbox;
 * the **audit log** thread appends every request, reply and event.
 
-The plant (``hw._plant``) is the nonlinear cart-pendulum of the simulation (eqs. (1)-(2), (5),
+The plant (``jaxctcr_rig._plant``, the folder ``hw/``) is the nonlinear cart-pendulum of the simulation (eqs. (1)-(2), (5),
 friction), or the linear eq. (15) with ``plant="linear"``; the rig is emulated, and a real controller
 replaces :meth:`Rig._read_sensor` and the actuator write. The state is clipped at the physical stops
 (track +/- 0.5 m, pendulum +/- 90 degrees) so that a forced unstable pair cannot overflow it; the

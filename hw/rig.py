@@ -1,10 +1,10 @@
-"""``python -m hw.rig``: run the rig emulator (reference controller) on loopback TCP or a serial port.
+"""``python -m jaxctcr_rig.rig``: run the rig emulator (reference controller) on loopback TCP or a serial port.
 
-    python -m hw.rig --port 5757 --key-file rig.key [--log rig_audit.jsonl]
-    python -m hw.rig --verify-log rig_audit.jsonl --key-file rig.key
+    python -m jaxctcr_rig.rig --port 5757 --key-file rig.key [--log rig_audit.jsonl]
+    python -m jaxctcr_rig.rig --verify-log rig_audit.jsonl --key-file rig.key
 
 Delays are in seconds. The emulator listens on 127.0.0.1 unless ``--host`` says otherwise, prints one
-line ``hw.rig: listening on tcp://HOST:PORT`` when it is ready, and stops on SIGINT/SIGTERM or after
+line ``jaxctcr_rig.rig: listening on tcp://HOST:PORT`` when it is ready, and stops on SIGINT/SIGTERM or after
 ``--duration`` seconds. ``--verify-log`` checks an audit log (all its segments, the head record and
 every record's HMAC) and exits 0 when it is intact, 1 naming the first bad record otherwise.
 """
@@ -25,7 +25,7 @@ from ._emulator import Rig, RigConfig, key_file_warning
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m hw.rig",
+        prog="python -m jaxctcr_rig.rig",
         description="Reference controller and emulator of the cart-pendulum rig: a 1 kHz loop with two "
         "feedback delay buffers, driven by authenticated delay pushes (see hw/PROTOCOL.md). Seconds.",
     )
@@ -71,18 +71,18 @@ def verify_main(path, key_file) -> int:
     try:
         key = load_key(key_file)
     except (ValueError, TypeError) as exc:
-        print(f"python -m hw.rig: error: {exc}", file=sys.stderr)
+        print(f"python -m jaxctcr_rig.rig: error: {exc}", file=sys.stderr)
         return 2
     if not os.path.exists(path) and not os.path.exists(path + ".head"):
-        print(f"python -m hw.rig: error: no audit log {path}; give the --log file of the rig", file=sys.stderr)
+        print(f"python -m jaxctcr_rig.rig: error: no audit log {path}; give the --log file of the rig", file=sys.stderr)
         return 2
     try:
         rep = check_log(path, key)
     except LogVerifyError as exc:
-        print(f"python -m hw.rig: {path}: NOT INTACT: {exc}", file=sys.stderr)
+        print(f"python -m jaxctcr_rig.rig: {path}: NOT INTACT: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:
-        print(f"python -m hw.rig: error: cannot read the audit log {path} ({exc.strerror}); give the --log file "
+        print(f"python -m jaxctcr_rig.rig: error: cannot read the audit log {path} ({exc.strerror}); give the --log file "
               "of the rig", file=sys.stderr)
         return 2
     files = len(rep["files"])
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     if args.verify_log is not None:
         return verify_main(args.verify_log, args.key_file)
     if args.port is None and args.serial is None:
-        print("python -m hw.rig: error: give --port PORT (TCP) and/or --serial URL", file=sys.stderr)
+        print("python -m jaxctcr_rig.rig: error: give --port PORT (TCP) and/or --serial URL", file=sys.stderr)
         return 2
     try:
         cfg = RigConfig(max_delay=args.max_delay, safe=None if args.safe_off else tuple(args.safe),
@@ -109,11 +109,11 @@ def main(argv=None) -> int:
                         idle_timeout=args.idle_timeout, log_max_bytes=args.log_max_bytes, log_keep=args.log_keep)
         rig = Rig(args.key_file, cfg, log=args.log)
     except (ValueError, TypeError, OSError) as exc:
-        print(f"python -m hw.rig: error: {exc}", file=sys.stderr)
+        print(f"python -m jaxctcr_rig.rig: error: {exc}", file=sys.stderr)
         return 2
     warn = key_file_warning(args.key_file)
     if warn:
-        print(f"python -m hw.rig: warning: {warn}", file=sys.stderr)
+        print(f"python -m jaxctcr_rig.rig: warning: {warn}", file=sys.stderr)
     done = threading.Event()
 
     def _stop(signum, frame):
@@ -127,17 +127,17 @@ def main(argv=None) -> int:
             try:
                 port = rig.serve_tcp(args.host, args.port)
             except OSError as exc:
-                print(f"python -m hw.rig: error: cannot listen on {args.host}:{args.port} ({exc}); "
+                print(f"python -m jaxctcr_rig.rig: error: cannot listen on {args.host}:{args.port} ({exc}); "
                       "pick another --port", file=sys.stderr)
                 return 2
-            print(f"hw.rig: listening on tcp://{args.host}:{port} (audit log {args.log})", flush=True)
+            print(f"jaxctcr_rig.rig: listening on tcp://{args.host}:{port} (audit log {args.log})", flush=True)
         if args.serial is not None:
             try:
                 rig.serve_serial(args.serial, args.baud)
             except Exception as exc:  # noqa: BLE001 - pyserial raises its own types
-                print(f"python -m hw.rig: error: cannot open serial port {args.serial!r} ({exc})", file=sys.stderr)
+                print(f"python -m jaxctcr_rig.rig: error: cannot open serial port {args.serial!r} ({exc})", file=sys.stderr)
                 return 2
-            print(f"hw.rig: serving serial {args.serial} (audit log {args.log})", flush=True)
+            print(f"jaxctcr_rig.rig: serving serial {args.serial} (audit log {args.log})", flush=True)
         done.wait(args.duration)
     finally:
         rig.stop()

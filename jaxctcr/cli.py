@@ -915,7 +915,7 @@ def _one_line(exc) -> str:
 
 def _is_package_error(exc) -> bool:
     mod = type(exc).__module__ or ""
-    return mod == "jaxctcr" or mod.startswith(("jaxctcr.", "hw.", "hw"))
+    return mod == "jaxctcr" or mod == "jaxctcr_rig" or mod.startswith(("jaxctcr.", "jaxctcr_rig.", "hw.", "hw"))
 
 
 def _user_error(exc) -> bool:

@@ -380,7 +380,7 @@ class RigClient:
         why = f"{type(last_exc).__name__}: {last_exc}" if last_exc else "session kept being reset"
         raise RigUnreachable(
             f"no answer from the rig at {self.url} after {self.retries + 1} attempt(s) ({why}); check that the "
-            "rig controller is running there (python -m hw.rig --port PORT --key-file KEY) and the address")
+            "rig controller is running there (python -m jaxctcr_rig.rig --port PORT --key-file KEY) and the address")
 
     # -- operations ---------------------------------------------------------------------------
     def hello(self) -> dict:
@@ -401,7 +401,7 @@ class RigClient:
         raise RigUnreachable(
             f"no answer from the rig at {self.url} after {self.retries + 1} attempt(s) "
             f"({type(last_exc).__name__}: {last_exc}); check that the rig controller is running there "
-            "(python -m hw.rig --port PORT --key-file KEY) and the address")
+            "(python -m jaxctcr_rig.rig --port PORT --key-file KEY) and the address")
 
     def check_range(self, tau) -> tuple[int, int]:
         """Samples of the pair on the rig's grid and range (as the rig reported them in its hello);

@@ -24,7 +24,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-import hw
+import jaxctcr_rig as hw
 import jaxctcr
 from jaxctcr import _protocol as P
 from jaxctcr import hw as H
@@ -626,12 +626,12 @@ def test_emulated_loop_is_stable_where_the_map_says(plant):
 # ------------------------------------------------------------------------------------------------
 
 class RigProcess:
-    """``python -m hw.rig`` in a subprocess that stops by itself (--duration)."""
+    """``python -m jaxctcr_rig.rig`` in a subprocess that stops by itself (--duration)."""
 
     def __init__(self, key_file, log, port=0, duration=60):
         env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hw.rig", "--port", str(port), "--key-file", key_file, "--log", log,
+            [sys.executable, "-m", "jaxctcr_rig.rig", "--port", str(port), "--key-file", key_file, "--log", log,
              "--duration", str(duration), "--overrun-limit", "5"],
             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.lines: queue.Queue = queue.Queue()
@@ -721,7 +721,7 @@ def test_audit_log_records_everything_and_detects_tampering(tmp_path, key_file):
 def test_rig_cli_refuses_bad_settings(tmp_path, key_file):
     short = tmp_path / "short.key"
     short.write_bytes(b"k" * 8)
-    from hw.rig import main as rig_main
+    from jaxctcr_rig.rig import main as rig_main
 
     assert rig_main(["--port", "0", "--key-file", str(short), "--log", str(tmp_path / "l")]) == 2
     assert rig_main(["--port", "0", "--key-file", key_file, "--safe", "0.0075", "0.01",
@@ -1003,3 +1003,13 @@ def test_fuzz_decoder_only_raises_protocol_errors(line, key):
         assert exc.code in ("malformed", "version", "bad_mac")
     else:  # only a correctly signed frame decodes; random bytes never are
         raise AssertionError(f"random bytes decoded: {line!r}")
+
+
+def test_rig_package_installs_as_jaxctcr_rig_not_hw():
+    """The folder hw/ installs as ``jaxctcr_rig``: no top-level ``hw`` lands in users' environments."""
+    tomllib = pytest.importorskip("tomllib")
+    with open(os.path.join(ROOT, "pyproject.toml"), "rb") as f:
+        conf = tomllib.load(f)["tool"]["setuptools"]
+    assert "hw" not in conf["packages"] and "jaxctcr_rig" in conf["packages"]
+    assert conf["package-dir"] == {"jaxctcr_rig": "hw"}
+    assert hw.__name__ == "jaxctcr_rig" and hw.Rig.__module__ == "jaxctcr_rig._emulator"

@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 import pytest
 
-import hw
+import jaxctcr_rig as hw
 import jaxctcr
 from jaxctcr import _protocol as P
 from jaxctcr import hw as H
@@ -347,7 +347,7 @@ def test_non_rig_url_schemes_are_refused_at_once(key_file, capsys):  # noqa: F81
 
 
 def test_rig_cli_settings_are_one_line_errors(tmp_path, key_file, capsys):  # noqa: F811
-    from hw.rig import main as rig_main
+    from jaxctcr_rig.rig import main as rig_main
 
     for extra, words in ((["--log-max-bytes", "10"], "log_max_bytes"), (["--handshake-timeout", "0"], "handshake"),
                          (["--max-connections", "0"], "max_connections"), (["--log-keep", "-1"], "log_keep")):

@@ -1,5 +1,5 @@
 """Issue 13, the rig's audit log: a cut tail, an edited last record, reordered or removed records or
-segments are detected (hw.verify_log, python -m hw.rig --verify-log); the log rotates with its chain
+segments are detected (hw.verify_log, python -m jaxctcr_rig.rig --verify-log); the log rotates with its chain
 intact; a second rig on the same log refuses to start; a torn last line is recovered and recorded.
 """
 
@@ -11,9 +11,9 @@ import shutil
 
 import pytest
 
-import hw
-from hw import _audit as A
-from hw.rig import main as rig_main
+import jaxctcr_rig as hw
+from jaxctcr_rig import _audit as A
+from jaxctcr_rig.rig import main as rig_main
 from jaxctcr import hw as H
 from test_hw import KEY, OTHER_KEY, STABLE, RigProcess, key_file, live_rig  # noqa: F401  (key_file: a fixture)
 
