@@ -1,7 +1,8 @@
 """The rig side of the delay push: a reference real-time controller and emulator of the cart-pendulum
 rig (1 kHz loop, two feedback delay buffers), its wire protocol (``hw/PROTOCOL.md``) and its
 append-only audit log. The folder is ``hw/``; it installs as the package ``jaxctcr_rig`` (a top-level
-``hw`` in users' environments could shadow or be shadowed). Start it with ``python -m jaxctcr_rig.rig --port PORT --key-file KEY``.
+``hw`` in users' environments could shadow or be shadowed). Start it with
+``python -m jaxctcr_rig.rig --port PORT --key-file KEY``.
 """
 
 from ._audit import AuditLog as AuditLog, AuditLogError as AuditLogError, LogVerifyError as LogVerifyError

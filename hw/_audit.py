@@ -43,6 +43,8 @@ try:  # POSIX
 except ImportError:  # pragma: no cover - Windows: no lock
     fcntl = None
 
+from jaxctcr._errors import JaxctcrError
+
 HEAD_SUFFIX = ".head"
 LOCK_SUFFIX = ".lock"
 DEFAULT_MAX_BYTES = 16 << 20
@@ -53,7 +55,7 @@ _MAC_TAIL = len(_MAC_OPEN) + 64 + len(b'"}\n')  # bytes of the mac member, the c
 _HEXB = frozenset(b"0123456789abcdef")
 
 
-class AuditLogError(ValueError):
+class AuditLogError(JaxctcrError, ValueError):
     """The audit log cannot be used: held by another rig, unwritable, or failing verification."""
 
 

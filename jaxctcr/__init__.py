@@ -34,7 +34,7 @@ _EXPORTS = {
     **dict.fromkeys(("root_tendency", "check_proposition2", "RootTendency", "Proposition2Check"), "_tendency"),
     **dict.fromkeys(("stability_intervals", "StabilityIntervals", "IntervalError"), "_intervals"),
     **dict.fromkeys(("stability_map", "StabilityMap", "StabilityMapError", "validate_map"), "_regions"),
-    **dict.fromkeys(("JaxctcrError", "UncertifiedError"), "_errors"),
+    **dict.fromkeys(("JaxctcrError", "JaxctcrWarning", "UncertifiedError"), "_errors"),
     **dict.fromkeys(("count_right_roots", "certify_counts"), "_certificate"),
     **dict.fromkeys(("RightmostRoots", "rightmost_roots"), "_roots"),
     **dict.fromkeys(("fast_rightmost_grid", "FastGrid"), "_fastgrid"),

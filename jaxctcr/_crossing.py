@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._charfun import with_x64
+from ._errors import JaxctcrError
 from ._system import DelaySystem, QuasiPolynomial, to_quasi_polynomial
 
 TWO_PI = 2.0 * math.pi
@@ -63,7 +64,7 @@ N_OMEGA = 1 << 17
 N_OMEGA_1D = 1 << 13
 
 
-class WindowError(ValueError):
+class WindowError(JaxctcrError, ValueError):
     """A delay window that is empty, negative, not finite, or of the wrong size."""
 
 

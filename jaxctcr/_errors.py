@@ -2,7 +2,8 @@
 
 Every public exception of jaxctcr derives from :class:`JaxctcrError` and from the builtin that fits
 it (ValueError for bad input, RuntimeError for a computation that could not be completed), so
-``except jaxctcr.JaxctcrError`` catches what the package raises on purpose.
+``except jaxctcr.JaxctcrError`` catches what the package raises on purpose (the rig side,
+``jaxctcr_rig``, included); its warnings derive from :class:`JaxctcrWarning` (a ``UserWarning``).
 """
 
 from __future__ import annotations
@@ -10,6 +11,10 @@ from __future__ import annotations
 
 class JaxctcrError(Exception):
     """Base class of every exception jaxctcr raises on purpose."""
+
+
+class JaxctcrWarning(UserWarning):
+    """Base class of every warning jaxctcr issues on purpose."""
 
 
 class UncertifiedError(JaxctcrError, RuntimeError):

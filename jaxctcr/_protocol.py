@@ -1,4 +1,4 @@
-"""The delay-push wire protocol, shared by the host (:mod:`jaxctcr.hw`) and the rig (:mod:`hw`).
+"""The delay-push wire protocol, shared by the host (:mod:`jaxctcr.hw`) and the rig (:mod:`jaxctcr_rig`, the folder ``hw/``).
 
 Framing, HMAC-SHA256, strict JSON, key files, rig URLs and the byte links (TCP and pyserial).
 The normative description is ``hw/PROTOCOL.md``; this module is its implementation. Nothing here
@@ -25,6 +25,8 @@ import socket
 import time
 import urllib.parse
 
+from ._errors import JaxctcrError
+
 #: Protocol version (in the prefix and in every body as ``"v"``).
 VERSION = 1
 REQUEST_PREFIX = b"CTCR/1 Q "
@@ -37,7 +39,7 @@ MAC_HEX = 64
 TOO_LONG = object()
 
 
-class ProtocolError(ValueError):
+class ProtocolError(JaxctcrError, ValueError):
     """A frame or request that breaks the protocol; ``code`` is the machine-readable reason."""
 
     def __init__(self, code: str, message: str):

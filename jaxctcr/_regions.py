@@ -29,6 +29,7 @@ from typing import Mapping
 import numpy as np
 
 from ._charfun import qp_arrays, with_x64
+from ._errors import JaxctcrError
 from ._crossing import (
     N_OMEGA, RESIDUAL_TOL, TWO_PI, CrossingCurves, WindowError, _finalize, _loop_intervals, _loops_affine,
     _loops_general, _pieces_2d, _points_1d, _project_face, _slice_crossing_set, check_fix, omega_bound,
@@ -37,7 +38,7 @@ from ._crossing import (
 from ._system import to_quasi_polynomial, zero_delay_matrix
 
 
-class StabilityMapError(RuntimeError):
+class StabilityMapError(JaxctcrError, RuntimeError):
     """The CTCR count disagrees with an independent count (a bug or an unresolved degenerate point)."""
 
 

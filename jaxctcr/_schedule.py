@@ -58,6 +58,7 @@ import scipy.optimize
 
 from ._charfun import qp_arrays, root_sensitivity, with_x64, x64
 from ._certificate import count_right_roots
+from ._errors import JaxctcrError
 from ._roots import rightmost_roots
 from ._system import as_linear_dde, check_taus, to_quasi_polynomial
 
@@ -71,7 +72,7 @@ BOX_CHECK_POINTS = 11
 _BUCKETS = (8, 16, 128, 1024)
 
 
-class ScheduleError(ValueError):
+class ScheduleError(JaxctcrError, ValueError):
     """No admissible point meets the request (no stable pocket, no stable box, ...)."""
 
 
@@ -84,7 +85,7 @@ class SnapError(ScheduleError):
         self.result = result
 
 
-class SampledModelUnavailable(NotImplementedError):
+class SampledModelUnavailable(JaxctcrError, NotImplementedError):
     """``model="sampled"`` needs the sampled-data model (:mod:`jaxctcr._sampled`) and the rig."""
 
 

@@ -36,6 +36,7 @@ import warnings
 
 import numpy as np
 
+from ._errors import JaxctcrWarning
 from ._files import check_result_target, output_lock, remove_stale_temporaries
 from ._io import ResultFileError, atomic_h5, map_arrays, map_from_arrays, write_map_datasets
 from ._grid import delay_grid, resolve_mode
@@ -52,7 +53,7 @@ class PartialFileError(ResultFileError):
     """A checkpoint file that cannot be resumed."""
 
 
-class CheckpointWarning(UserWarning):
+class CheckpointWarning(JaxctcrWarning):
     """Something about a checkpoint the user should know (e.g. tiles recomputed)."""
 
 

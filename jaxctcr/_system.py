@@ -21,7 +21,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ._errors import JaxctcrError
+from ._errors import JaxctcrError, JaxctcrWarning
 
 
 class SystemError_(JaxctcrError, ValueError):
@@ -492,7 +492,7 @@ METADATA_FIELDS = ("name", "description", "comment")
 MAX_EXPONENT = 10**6
 
 
-class SystemFileWarning(UserWarning):
+class SystemFileWarning(JaxctcrWarning):
     """A system file parsed, but with something the user should look at (e.g. an unknown field)."""
 
 

@@ -14,6 +14,8 @@ import os
 import re
 import sys
 
+from ._errors import JaxctcrError
+
 
 class _LazyNumpy:
     """numpy, imported on first use: ``--help`` and argument errors answer without it (and without
@@ -27,7 +29,7 @@ class _LazyNumpy:
 np = _LazyNumpy()
 
 
-class CLIError(Exception):
+class CLIError(JaxctcrError):
     """A user-facing error: printed as one line, exit status 2."""
 
 
@@ -919,13 +921,15 @@ def _is_package_error(exc) -> bool:
 
 
 def _user_error(exc) -> bool:
-    """An error the user can act on (bad input, a refused file, a limit): one line, exit 2."""
+    """An error the user can act on (bad input, a refused file, a limit): one line, exit 2.
+
+    A :class:`~jaxctcr.StabilityMapError` (two independent counts disagree) is a bug, not the user's:
+    it gets the internal-error report although it is a JaxctcrError."""
+    regions = sys.modules.get("jaxctcr._regions")  # loaded whenever one could have been raised
+    if regions is not None and isinstance(exc, regions.StabilityMapError):
+        return False
     if isinstance(exc, (CLIError, ValueError, OSError, NotImplementedError, MemoryError)):
         return True
-    try:
-        from ._errors import JaxctcrError
-    except ImportError:                                 # pragma: no cover
-        JaxctcrError = ()
     return isinstance(exc, JaxctcrError) or (_is_package_error(exc) and not isinstance(exc, RuntimeError))
 
 

@@ -25,6 +25,7 @@ import warnings
 
 import numpy as np
 
+from ._errors import JaxctcrError, JaxctcrWarning
 from ._protocol import (
     REPLY_PREFIX,
     REQUEST_PREFIX,
@@ -50,7 +51,7 @@ __all__ = [
 ]
 
 
-class RigError(Exception):
+class RigError(JaxctcrError):
     """Base of every refusal or failure of a push; ``code`` names the reason."""
 
     code = "error"
@@ -83,7 +84,7 @@ class UnstablePairError(RigError):
     code = "unstable"
 
 
-class MapFileError(ValueError):
+class MapFileError(JaxctcrError, ValueError):
     """The map file is missing, not HDF5, incomplete (a checkpoint), or has no valid ``system``."""
 
 
@@ -93,7 +94,7 @@ class SystemMismatchError(RigError):
     code = "system_mismatch"
 
 
-class KeyFileWarning(UserWarning):
+class KeyFileWarning(JaxctcrWarning):
     """The key file can be read by group or others."""
 
 

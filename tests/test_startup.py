@@ -16,7 +16,7 @@ import pytest
 PUBLIC = sorted("""
 BOUNDS CartPendulum CrossingCurves CrossingSet Curve DISTURBANCE_SIZES DecayGradient DelaySystem
 CheckpointWarning Disturbance DominantMap ExpansionTooLarge FastGrid FilePolicyError INHERENT_DELAY IntervalError
-JaxctcrError LimitError LinearDDE OutputLockedError SystemFileWarning
+JaxctcrError JaxctcrWarning LimitError LinearDDE OutputLockedError SystemFileWarning
 NeutralSystemError NuCrossCheck PAPER_WINDOW PRINTED_K PartialFileError Proposition2Check
 QuasiPolynomial ResultFileError RigParams RightmostRoots RootTendency SAMPLE_PERIOD SampledComparison
 SampledModelUnavailable SampledStability ScheduleError ScheduleResult SimulationResult SnapError
