@@ -387,7 +387,7 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
         iterations: Newton iterations (rounds with stride > 2, the last round).
         chunk: points per kernel call.
         mesh: a jax.sharding.Mesh; the per-point kernels are shard_mapped over all its axes.
-        progress: progress bar (default: more than 2e5 points).
+        progress: progress bar (default None: for more than 2e5 points).
         coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests).
         coarse_order: collocation order N of the coarse eig.
     """

@@ -118,9 +118,9 @@ def cart_pendulum(params: RigParams | None = None, lqr_Q=None, lqr_R=None) -> Ca
     """The paper's rig with its LQR state feedback fed back through two delays (eqs. (15)-(20)).
 
     Arguments:
-        params: Table I by default.
-        lqr_Q: state weight, diag(4500, 3000, 30, 30) by default (eq. (17)).
-        lqr_R: input weight, 1 by default.
+        params: the rig's parameters (default None: Table I).
+        lqr_Q: state weight (default None: diag(4500, 3000, 30, 30), eq. (17)).
+        lqr_R: input weight (default None: 1).
 
     Returns the two-delay system x' = A x - B K1 x(t - tau1) - B K2 x(t - tau2).
     """

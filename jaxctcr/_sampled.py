@@ -303,7 +303,7 @@ def sampled_spectral_radius(taus, *, rig=None, sample_period: float = SAMPLE_PER
     Arguments:
         taus: (..., 2) total delays (tau1 for x, x'; tau2 for theta, theta') in seconds; each
             must be a whole number of samples.
-        rig: a :class:`~jaxctcr.CartPendulum` (plant A, B and gains K1, K2); Table I by default.
+        rig: a :class:`~jaxctcr.CartPendulum` (plant A, B and gains K1, K2) (default None: Table I).
         sample_period: h, seconds (1 ms on the rig).
         velocity_bandwidth: omega_c of the filtered differentiator, rad/s; None for ideal velocities.
         progress: show a progress bar (None: only for large grids).

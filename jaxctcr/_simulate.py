@@ -441,7 +441,7 @@ class SimulationResult:
 
     Summary (batch shape; see :meth:`summary` for the JSON):
         stable: the run stayed bounded: finite, |x_d - x| <= ``bounds['tracking_error_m']`` and
-            |theta| <= ``bounds['theta_rad']`` at every sample (0.3 m and 0.35 rad by default). A
+            |theta| <= ``bounds['theta_rad']`` at every sample (default :data:`BOUNDS`, 0.05 m and 0.10 rad). A
             slowly growing response can stay inside the bound over a short run: ``decay_rate``
             > 0 says so.
         rms_tracking_error_m: sqrt(mean((x_d - x)^2)) over the samples with t >= 2 s (NaN for
@@ -722,31 +722,42 @@ def simulate(taus, duration: float = 20.0, *, disturbances: Sequence = (), linea
     Arguments:
         taus: (2,) or (..., 2) total delays (tau1 for x, x'; tau2 for theta, theta'), seconds,
             whole samples (digital) or whole integration steps (continuous). Batched with vmap.
-        duration: seconds (a whole number of samples).
-        disturbances: :class:`Disturbance` objects or ``"KIND@TIME[:SIZE]"`` strings.
+        duration: seconds, a whole number of samples (default 20.0).
+        disturbances: :class:`Disturbance` objects or ``"KIND@TIME[:SIZE]"`` strings (default ()).
         linear: the linear model eq. (15) (no Coulomb friction); with the default continuous
-            controller this is eq. (19).
-        controller: "digital" (Section IV; default for the nonlinear model) or "continuous"
-            (eq. (19)'s law; default with ``linear``).
+            controller this is eq. (19) (default False).
+        controller: "digital" (Section IV) or "continuous" (eq. (19)'s law) (default None:
+            "digital" for the nonlinear model, "continuous" with ``linear``).
         rig: a :class:`~jaxctcr.CartPendulum`: its ``params`` (Table I) define the plant, its
-            ``K1``, ``K2`` the controller, ``A``, ``B`` the linear model.
-        x0: initial plant state (x, theta, x', theta'), at rest at the origin by default.
-        amplitude, omega: eq. (24), m and rad/s (0.10 m, 0.1 pi rad/s).
+            ``K1``, ``K2`` the controller, ``A``, ``B`` the linear model (default None:
+            :func:`~jaxctcr.cart_pendulum`, Table I).
+        x0: initial plant state (x, theta, x', theta') (default None: at rest at the origin).
+        amplitude: of eq. (24), m (default 0.10).
+        omega: of eq. (24), rad/s (default :data:`REFERENCE_FREQUENCY` = 0.1 pi).
         friction: the Coulomb terms of eqs. (7) and (12) (viscous b, c and the back-emf stay; they
-            are part of eq. (15)). Nonlinear model only. stiction: the cart's stiction of eq. (7).
-        control: False runs the plant open loop (V = 0).
-        x_resolution, theta_resolution: encoder resolutions, m and rad (23 um, 2 pi / 4096); 0 is
-            exact. velocity_bandwidth: rad/s of the filtered differentiator (500), None for the
-            exact velocities. voltage_limit: V (10), None for none. These four are the digital
-            controller's; "auto" gives the defaults above for it and the ideal values for the
-            continuous one (which accepts only those, and a voltage limit).
-        substeps: RK4 steps per sample (the integration step is sample_period / substeps).
-        sample_period: h, seconds (1 ms).
-        record_every: keep every n-th sample in the time series (summary statistics use all).
-        bounds: ``{"tracking_error_m": ..., "theta_rad": ...}`` for ``stable`` (:data:`BOUNDS`).
-        max_delay: size the delay buffers for delays up to this many seconds (default: the
+            are part of eq. (15)). Nonlinear model only (default True).
+        stiction: the cart's stiction of eq. (7) (default True).
+        control: False runs the plant open loop (V = 0) (default True).
+        x_resolution: encoder resolution of x, m; 0 is exact (default "auto":
+            :data:`X_RESOLUTION` = 23e-6 with the digital controller, 0 with the continuous one).
+        theta_resolution: encoder resolution of theta, rad; 0 is exact (default "auto":
+            :data:`THETA_RESOLUTION`, 2 pi / 4096, with the digital controller, 0 with the continuous one).
+        velocity_bandwidth: rad/s of the filtered differentiator, None for the exact velocities
+            (default "auto": :data:`VELOCITY_BANDWIDTH` = 200.0 with the digital controller, None with
+            the continuous one).
+        voltage_limit: V, None for none (default "auto": :data:`VOLTAGE_LIMIT` = 10.0 with the
+            digital controller, None with the continuous one). The four sensor and actuator
+            settings are the digital controller's: the continuous one accepts only their ideal
+            values, and a voltage limit.
+        substeps: RK4 steps per sample; the integration step is sample_period / substeps (default 10).
+        sample_period: h, seconds (default :data:`SAMPLE_PERIOD` = 0.001).
+        record_every: keep every n-th sample in the time series; summary statistics use all
+            (default 1).
+        bounds: ``{"tracking_error_m": ..., "theta_rad": ...}`` for ``stable``; keys not given keep
+            theirs (default None: :data:`BOUNDS` = {"tracking_error_m": 0.05, "theta_rad": 0.10}).
+        max_delay: size the delay buffers for delays up to this many seconds (default None: the
             largest delay given); equal values let differently-delayed calls share a compilation.
-        progress: show a progress bar (None: for long runs only).
+        progress: show a progress bar (default None: for long runs only).
 
     Returns a :class:`SimulationResult` (its docstring defines every summary field).
     """

@@ -462,7 +462,7 @@ def push_delays(rig, tau, key, map=None, force=False, reason=None, *, timeout=2.
             the rig's range checks apply.
         force, reason: push a pair the map says is unstable; the reason is required and is recorded
             in the rig's audit log.
-        warn: called with a warning message (default: :func:`warnings.warn` with :class:`KeyFileWarning`).
+        warn: called with a warning message (default None: :func:`warnings.warn` with :class:`KeyFileWarning`).
 
     Returns ``{"applied": [tau1, tau2], "samples": [n1, n2], "sample": N, "map": sha256}``: the values
     the rig applied and the sample index at which both took effect.
