@@ -381,15 +381,15 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
             must be ordered along both axes (neighbouring indices are neighbouring delays).
         mode: "fast" (Newton continuation, no certificate) or "certified" (a rigorous
             argument-principle count on every point; points it does not confirm are recomputed
-            on the robust path).
-        keep: roots tracked per point (conjugate pairs once).
-        coarse: minimum number of eig nodes per axis (the coarse stride is a power of two).
-        iterations: Newton iterations (rounds with stride > 2, the last round).
-        chunk: points per kernel call.
-        mesh: a jax.sharding.Mesh; the per-point kernels are shard_mapped over all its axes.
+            on the robust path) (default "fast").
+        keep: roots tracked per point (conjugate pairs once) (default 4).
+        coarse: minimum number of eig nodes per axis (the coarse stride is a power of two) (default 33).
+        iterations: Newton iterations (rounds with stride > 2, the last round) (default (8, 6)).
+        chunk: points per kernel call (default 16384).
+        mesh: a jax.sharding.Mesh; the per-point kernels are shard_mapped over all its axes (default None).
         progress: progress bar (default None: for more than 2e5 points).
-        coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests).
-        coarse_order: collocation order N of the coarse eig.
+        coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests) (default None).
+        coarse_order: collocation order N of the coarse eig (default 16).
     """
     if mode not in ("fast", "certified"):
         raise ValueError(f"mode must be 'fast' or 'certified' here; got {mode!r}")

@@ -304,9 +304,10 @@ def sampled_spectral_radius(taus, *, rig=None, sample_period: float = SAMPLE_PER
         taus: (..., 2) total delays (tau1 for x, x'; tau2 for theta, theta') in seconds; each
             must be a whole number of samples.
         rig: a :class:`~jaxctcr.CartPendulum` (plant A, B and gains K1, K2) (default None: Table I).
-        sample_period: h, seconds (1 ms on the rig).
-        velocity_bandwidth: omega_c of the filtered differentiator, rad/s; None for ideal velocities.
-        progress: show a progress bar (None: only for large grids).
+        sample_period: h, seconds (1 ms on the rig) (default 0.001).
+        velocity_bandwidth: omega_c of the filtered differentiator, rad/s; None for ideal velocities
+            (default None).
+        progress: show a progress bar (default None: only for large grids).
 
     Returns a :class:`SampledStability`. The companion matrix of p(z) gives every root (to about
     1e-9 in z, 1e-6 /s in ``rate``: the coefficients cancel near z = 1); the dominant one is then

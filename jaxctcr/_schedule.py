@@ -925,17 +925,20 @@ def schedule(system, inherent, window, objective: str = "decay", uncertainty=Non
         inherent: (m,) the unavoidable delays, seconds (7 ms each on the rig); delays can only be added.
         window: m (lo, hi) pairs, seconds; it must contain the inherent point.
         objective: "decay" minimises Re(s_dom) (gamma = -1/Re(s_dom), eq. (25)); "robust" minimises
-            the worst Re(s_dom) over the box tau +/- uncertainty, which must lie in one stable pocket.
+            the worst Re(s_dom) over the box tau +/- uncertainty, which must lie in one stable pocket
+            (default "decay").
         uncertainty: (m,) +/- half-widths of the real delays around the chosen ones, seconds
-            (a scalar is broadcast); required by, and only by, "robust".
-        step: snap the result to the grid k * step (seconds; the rig samples at 1 ms) and re-verify.
+            (a scalar is broadcast); required by, and only by, "robust" (default None).
+        step: snap the result to the grid k * step (seconds; the rig samples at 1 ms) and re-verify
+            (default None).
         model: "continuous" (eq. (20)) or "sampled": re-make the choice on the sampled-data model of
             the rig's digital loop (step defaults to the 1 ms sample period), among points that the
-            continuous model also certifies.
-        grid: global-stage grid points per axis over [inherent, hi] (60: about 3 ms on the paper's window).
-        starts: local refinements per pocket (from its best grid local minima).
-        tol: trust-region radius (seconds) at which the local refinement stops.
-        max_iter: trust-region steps per start.
+            continuous model also certifies (default "continuous").
+        grid: global-stage grid points per axis over [inherent, hi] (default 60: about 3 ms on the
+            paper's window).
+        starts: local refinements per pocket (from its best grid local minima) (default 2).
+        tol: trust-region radius (seconds) at which the local refinement stops (default 1e-07).
+        max_iter: trust-region steps per start (default 80).
 
     Raises ScheduleError when no admissible point is stable (or no box fits a pocket), SnapError
     when no grid point near the optimum keeps stability, SampledModelUnavailable for

@@ -275,12 +275,13 @@ def run_tiled_map(system, tau1, tau2, out, *, fix=None, tile_rows: int = 16, res
     """Compute a :class:`DominantMap` tile by tile into ``out + '.partial'``, then rename to ``out``.
 
     Arguments:
-        tile_rows: rows of the tau1 grid per tile (each tile spans the whole tau2 grid).
-        resume: continue from the finished tiles of an existing partial file.
-        restart: discard an existing partial file and start afresh.
-        overwrite: replace an existing finished ``out`` (never a file that is not a jaxctcr result).
-        extras: ``extras(fh, dmap)`` may add datasets (e.g. NU regions) before the rename.
-        on_tile: ``on_tile(done, total)`` after each checkpointed tile (the CLI prints a line).
+        tile_rows: rows of the tau1 grid per tile (each tile spans the whole tau2 grid) (default 16).
+        resume: continue from the finished tiles of an existing partial file (default False).
+        restart: discard an existing partial file and start afresh (default False).
+        overwrite: replace an existing finished ``out`` (never a file that is not a jaxctcr result)
+            (default False).
+        extras: ``extras(fh, dmap)`` may add datasets (e.g. NU regions) before the rename (default None).
+        on_tile: ``on_tile(done, total)`` after each checkpointed tile (the CLI prints a line) (default None).
         map_kwargs: passed to :func:`dominant_map` for each tile (order, mode, mesh, ...).
 
     Without ``resume`` or ``restart`` an existing partial file is refused (PartialFileError). The
