@@ -179,7 +179,7 @@ def _describe(rec) -> str:
     return ""
 
 
-def check_log(path, key: bytes | None = None, *, _recover: bool = False) -> dict:
+def check_log(path: str | os.PathLike, key: bytes | None = None, *, _recover: bool = False) -> dict:
     """Verify the log ``path`` with its old segments and its head record; the report as a dict.
 
     Raises :class:`LogVerifyError` naming the first bad record (file and line) on a cut, edited,
@@ -358,7 +358,7 @@ def check_log(path, key: bytes | None = None, *, _recover: bool = False) -> dict
     )
 
 
-def verify_log(path, key=None) -> int:
+def verify_log(path: str | os.PathLike, key: bytes | str | os.PathLike | None = None) -> int:
     """Number of records of the log ``path`` (all its segments); raises :class:`LogVerifyError` (a
     ValueError) naming the first bad record on a cut, edited, reordered or forged log.
 
@@ -372,7 +372,7 @@ def verify_log(path, key=None) -> int:
     return check_log(path, None if key is None else bytes(key))["records"]
 
 
-def read_log(path) -> list[dict]:
+def read_log(path: str | os.PathLike) -> list[dict]:
     """The records of the live log file (a torn last line is skipped)."""
     out = []
     with open(path, "rb") as fh:

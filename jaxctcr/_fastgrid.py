@@ -40,6 +40,7 @@ import dataclasses
 import functools
 import time
 import warnings
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +52,11 @@ from ._charfun import qp_arrays, require_f64, with_x64
 from ._realce import _ce_ds, _horner_real, _sincos
 from ._roots import ORDER_LADDER, RESIDUAL_TOL, rightmost_roots
 from ._system import as_linear_dde, check_taus
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+    from ._system import DelaySystem
+    from ._system import QuasiPolynomial
 
 #: Certificate budget per grid point, in passes of 16 adaptive steps (1024 steps).
 GRID_AP_PASSES = 64
@@ -368,9 +374,10 @@ def _coarse_roots(dde, qp, pts, keep: int, order: int, chunk: int = 256):
 
 
 @with_x64
-def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_KEEP,
-                        coarse: int = DEFAULT_COARSE, iterations=DEFAULT_ITERATIONS,
-                        chunk: int = DEFAULT_CHUNK, mesh=None, progress: bool | None = None,
+def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *, mode: str = "fast", keep: int = DEFAULT_KEEP,
+                        coarse: int = DEFAULT_COARSE, iterations: tuple[int, int] = DEFAULT_ITERATIONS,
+                        chunk: int = DEFAULT_CHUNK, mesh: jax.sharding.Mesh | None = None,
+                        progress: bool | None = None,
                         coarse_stride: tuple | None = None, coarse_order: int = COARSE_ORDER,
                         robust_chunk: int = 1024) -> FastGrid:
     """Rightmost roots on a 2-D grid of delay points by coarse eig + hierarchical Newton.

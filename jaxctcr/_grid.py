@@ -3,11 +3,14 @@ request with these before anything heavy is imported)."""
 
 from __future__ import annotations
 
-from typing import Mapping
+from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 
 from ._system import as_linear_dde, check_taus, max_expansion_states
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
 
 #: The values of ``dominant_map(mode=...)`` / ``jaxctcr map --mode``.
 MAP_MODES = ("auto", "robust", "fast", "certified")
@@ -23,7 +26,8 @@ MAP_MODES = ("auto", "robust", "fast", "certified")
 AUTO_ROBUST_MAX_POINTS = 64
 
 
-def delay_grid(n_delays: int, tau1, tau2, fix: Mapping[int, float] | None = None):
+def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
+               fix: Mapping[int, float] | None = None) -> tuple[np.ndarray, tuple[int, int]]:
     """Delay points (n1, n2, m) for a 2-D map, and the 1-based indices of its two axes.
 
     ``tau1``/``tau2`` are the grids of the first and second *free* delay; ``fix`` maps a 1-based

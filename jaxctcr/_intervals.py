@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
-from typing import Mapping
+from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 
@@ -26,6 +26,11 @@ from ._charfun import with_x64
 from ._crossing import N_OMEGA, WindowError, check_fix, crossing_curves
 from ._errors import JaxctcrError
 from ._system import to_quasi_polynomial
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+    from ._system import DelaySystem
+    from ._system import QuasiPolynomial
 
 
 class IntervalError(JaxctcrError, RuntimeError):
@@ -126,7 +131,7 @@ def _nu_origin(system, qp, fix, m):
 
 
 @with_x64
-def stability_intervals(system, window, *, fix: Mapping[int, float] | None = None,
+def stability_intervals(system: DelaySystem | QuasiPolynomial, window: ArrayLike, *, fix: Mapping[int, float] | None = None,
                         check: bool = True) -> StabilityIntervals:
     """Stability intervals along the one free delay of ``system`` (CTCR in one delay).
 

@@ -26,12 +26,20 @@ import contextlib
 import json
 import os
 import tempfile
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ._errors import REASON_CODES, JaxctcrError, reason_codes
 
 from ._system import system_from_json
+
+if TYPE_CHECKING:  # annotations only
+    import h5py
+    from typing import Callable
+    from ._maps import DominantMap
+    from ._regions import StabilityMap
+    from ._system import DelaySystem
 
 
 class ResultFileError(JaxctcrError, ValueError):
@@ -148,7 +156,7 @@ def write_map_datasets(fh, dmap) -> None:
     fh.attrs["complete"] = 1
 
 
-def write_map(path, dmap, extra=None) -> None:
+def write_map(path: str | os.PathLike, dmap: DominantMap, extra: Callable | None = None) -> None:
     """Write a DominantMap to ``path`` atomically. ``extra(fh)`` may add datasets before the rename."""
     with atomic_h5(path) as fh:
         write_map_datasets(fh, dmap)
@@ -187,7 +195,7 @@ def _open(path):
         raise ResultFileError(f"{path}: not a readable HDF5 file ({exc}); it may be truncated or foreign") from None
 
 
-def read_system(path):
+def read_system(path: str | os.PathLike) -> DelaySystem:
     """The system stored in a result file's ``system`` attribute."""
     with _open(path) as fh:
         if "system" not in fh.attrs:
@@ -198,7 +206,7 @@ def read_system(path):
             raise ResultFileError(f"{os.fspath(path)}: the 'system' attribute is not JSON ({exc})") from None
 
 
-def read_map(path):
+def read_map(path: str | os.PathLike) -> DominantMap:
     """Read a map file written by :func:`write_map` back into a DominantMap."""
     from ._maps import DominantMap
 
@@ -277,7 +285,7 @@ def _attr(v):
     return v
 
 
-def describe_file(path) -> dict:
+def describe_file(path: str | os.PathLike) -> dict:
     """A JSON-able summary of a jaxctcr result file (map, sweep checkpoint, simulation, ...)."""
     path = os.fspath(path)
     with _open(path) as fh:
@@ -350,7 +358,7 @@ def describe_file(path) -> dict:
 #   /curves/curve_000/  tau (P, m) s, omega (P) rad/s, rt (P, m) int8, kernel (P) uint8,
 #                       degenerate (P) uint8, re_ds_dtau (P, m) 1/s^2 (Re ds/dtau_j, for the arrows)
 
-def write_stability(fh, smap) -> None:
+def write_stability(fh: h5py.Group, smap: StabilityMap) -> None:
     """Write a :class:`~jaxctcr._regions.StabilityMap` into an open HDF5 file or group.
 
     Writes /tau1 and /tau2 too when the group has none yet (a stand-alone stability file)."""
@@ -392,7 +400,7 @@ def write_stability(fh, smap) -> None:
         g.create_dataset("re_ds_dtau", data=np.asarray(c.sensitivity.real, dtype=np.float64))
 
 
-def read_stability(source):
+def read_stability(source: str | os.PathLike | h5py.Group) -> StabilityMap:
     """Read /nu, /stable and /curves/ (a path or an open HDF5 file/group) back into a StabilityMap."""
     import h5py
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 import numpy as np
 
 import warnings
@@ -14,6 +15,13 @@ from . import _matrix
 # delay_grid, AUTO_ROBUST_MAX_POINTS and resolve_mode live in the JAX-free _grid (the CLI's checks)
 from ._grid import AUTO_ROBUST_MAX_POINTS, check_mode, delay_grid, resolve_mode  # noqa: F401
 from ._system import as_linear_dde, max_expansion_states
+
+if TYPE_CHECKING:  # annotations only
+    import jax
+    from numpy.typing import ArrayLike
+    from typing import Mapping
+    from ._system import DelaySystem
+    from ._system import QuasiPolynomial
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -88,8 +96,9 @@ class DominantMap(CertifiedPoints):
         return plot_dominant_map(self, ax=ax, quantity=quantity, points=points, **kwargs)
 
 
-def dominant_map(system, tau1, tau2, *, fix=None, order: int | None = None, chunk: int = 1024,
-                 progress: bool | None = None, mode: str = "robust", mesh=None,
+def dominant_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: ArrayLike, *,
+                 fix: Mapping[int, float] | None = None, order: int | None = None, chunk: int = 1024,
+                 progress: bool | None = None, mode: str = "robust", mesh: jax.sharding.Mesh | None = None,
                  strict: bool = False) -> DominantMap:
     """Rightmost-root / dominant time-constant map on the grid tau1 x tau2 (seconds).
 
@@ -221,7 +230,7 @@ class NuCrossCheck:
                 "spectral_contradicted": int(self.spectral_contradicted.sum())}
 
 
-def cross_check_nu(dmap: DominantMap, nu_ctcr, *, margin: float = 1e-7):
+def cross_check_nu(dmap: DominantMap, nu_ctcr: ArrayLike, *, margin: float = 1e-7) -> NuCrossCheck:
     """Compare the certified spectral NU of ``dmap`` with a CTCR NU map on the same grid, and
     investigate every disagreement instead of averaging it away.
 

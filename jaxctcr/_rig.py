@@ -13,11 +13,15 @@ Its zero-delay eigenvalues are -23.07, -9.29, -2.73 +/- 1.54i.
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.linalg
 
 from ._system import DelaySystem
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
 
 #: Rig constants of Section IV (seconds).
 SAMPLE_PERIOD = 1e-3
@@ -90,7 +94,7 @@ def linear_model(params: RigParams | None = None) -> tuple[np.ndarray, np.ndarra
     return A, B
 
 
-def lqr_gain(A, B, Q, R) -> np.ndarray:
+def lqr_gain(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike) -> np.ndarray:
     """K minimising eq. (16) for x' = A x + B V, V = -K x (scipy's continuous ARE)."""
     B2 = np.asarray(B, dtype=np.float64).reshape(A.shape[0], -1)
     R2 = np.atleast_2d(np.asarray(R, dtype=np.float64))
@@ -114,7 +118,8 @@ class CartPendulum(DelaySystem):
     K2: np.ndarray = None
 
 
-def cart_pendulum(params: RigParams | None = None, lqr_Q=None, lqr_R=None) -> CartPendulum:
+def cart_pendulum(params: RigParams | None = None, lqr_Q: ArrayLike | None = None,
+                  lqr_R: float | None = None) -> CartPendulum:
     """The paper's rig with its LQR state feedback fed back through two delays (eqs. (15)-(20)).
 
     Arguments:

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.linalg
@@ -52,6 +53,9 @@ from tqdm.auto import tqdm
 
 from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
 from ._system import check_taus, whole_steps
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
 
 __all__ = [
     "SampledStability",
@@ -70,7 +74,7 @@ _PROGRESS_POINTS = 2000
 _CHUNK = 256
 
 
-def zoh_discretise(A, B, h: float):
+def zoh_discretise(A: ArrayLike, B: ArrayLike, h: float) -> tuple[np.ndarray, np.ndarray]:
     """Ad = e^{A h} and Bd = int_0^h e^{A s} ds B (exact zero-order-hold discretisation)."""
     A = np.asarray(A, dtype=np.float64)
     B = np.asarray(B, dtype=np.float64).reshape(-1)
@@ -188,8 +192,9 @@ class _Loop:
         return p
 
 
-def sampled_characteristic_polynomial(d1: int, d2: int, *, rig=None, sample_period: float = SAMPLE_PERIOD,
-                                      velocity_bandwidth=None) -> np.ndarray:
+def sampled_characteristic_polynomial(d1: int, d2: int, *, rig: CartPendulum | None = None,
+                                      sample_period: float = SAMPLE_PERIOD,
+                                      velocity_bandwidth: float | None = None) -> np.ndarray:
     """p(z) of the digital loop with whole-sample delays d1, d2 (coefficients, highest first).
 
     ``velocity_bandwidth`` (rad/s) adds the simulator's filtered differentiator; None means ideal
@@ -296,7 +301,8 @@ def _largest_roots(polys: np.ndarray) -> np.ndarray:
     return ev[np.arange(N), pick]
 
 
-def sampled_spectral_radius(taus, *, rig=None, sample_period: float = SAMPLE_PERIOD, velocity_bandwidth=None,
+def sampled_spectral_radius(taus: ArrayLike, *, rig: CartPendulum | None = None,
+                            sample_period: float = SAMPLE_PERIOD, velocity_bandwidth: float | None = None,
                             progress: bool | None = None) -> SampledStability:
     """Spectral radius of the rig's digital loop at each delay point (exact, whole samples).
 
@@ -341,8 +347,9 @@ def sampled_spectral_radius(taus, *, rig=None, sample_period: float = SAMPLE_PER
                             velocity_bandwidth=_check_bandwidth(velocity_bandwidth))
 
 
-def sampled_map(tau1_max: float = 0.180, tau2_max: float = 0.170, *, step: float = SAMPLE_PERIOD, rig=None,
-                sample_period: float = SAMPLE_PERIOD, velocity_bandwidth=None,
+def sampled_map(tau1_max: float = 0.180, tau2_max: float = 0.170, *, step: float = SAMPLE_PERIOD,
+                rig: CartPendulum | None = None, sample_period: float = SAMPLE_PERIOD,
+                velocity_bandwidth: float | None = None,
                 progress: bool | None = None) -> SampledStability:
     """:func:`sampled_spectral_radius` on the grid tau_j = 0, step, ..., tau_j_max (integer samples).
 
@@ -382,7 +389,7 @@ class SampledComparison:
         return (self.sampled_rate < 0) != (self.continuous_rate < 0)
 
 
-def compare_with_continuous(sampled: SampledStability, *, rig=None) -> SampledComparison:
+def compare_with_continuous(sampled: SampledStability, *, rig: CartPendulum | None = None) -> SampledComparison:
     """The continuous rightmost roots (:func:`jaxctcr.rightmost_roots`) at the points of ``sampled``.
 
     The continuous map half a sample later (tau + h/2) reproduces the digital rates to 1e-5 /s at

@@ -48,7 +48,7 @@ import dataclasses
 import itertools
 import math
 import warnings
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -61,6 +61,11 @@ from ._certificate import count_right_roots
 from ._errors import JaxctcrError
 from ._roots import rightmost_roots
 from ._system import as_linear_dde, check_taus, to_quasi_polynomial
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+    from ._system import DelaySystem
+    from ._system import QuasiPolynomial
 
 OBJECTIVES = ("decay", "robust")
 MODELS = ("continuous", "sampled")
@@ -190,7 +195,8 @@ class DecayGradient(NamedTuple):
 
 
 @with_x64
-def decay_gradient(system, tau, count: int = ROOTS_PER_POINT, tie: float = 1e-8) -> DecayGradient:
+def decay_gradient(system: DelaySystem | QuasiPolynomial, tau: ArrayLike, count: int = ROOTS_PER_POINT,
+                   tie: float = 1e-8) -> DecayGradient:
     """Gradient of Re(s_dom) with respect to the delays at one point tau (seconds).
 
     By implicit differentiation of CE(s; tau) = 0 at s = s_dom: ds/dtau_j = -(dCE/dtau_j)/(dCE/ds),
@@ -915,7 +921,8 @@ def _box_dense_check(eng: _Engine, system, tau, delta, n=BOX_CHECK_POINTS):
 
 
 @with_x64
-def schedule(system, inherent, window, objective: str = "decay", uncertainty=None, step=None,
+def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window: ArrayLike, objective: str = "decay",
+             uncertainty: ArrayLike | None = None, step: float | None = None,
              model: str = "continuous", *, grid: int = 60, starts: int = 2, tol: float = 1e-7,
              max_iter: int = 80) -> ScheduleResult:
     """Delay scheduling: the delays tau_j >= inherent_j (seconds) in the window that settle fastest.

@@ -66,7 +66,7 @@ import dataclasses
 import functools
 import math
 import os
-from typing import NamedTuple, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -76,6 +76,9 @@ from tqdm.auto import tqdm
 from ._charfun import x64
 from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
 from ._system import check_taus, whole_steps
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
 
 __all__ = [
     "Disturbance",
@@ -600,7 +603,7 @@ def _json_dumps(obj) -> str:
     return json.dumps(obj)
 
 
-def load_simulation(path) -> SimulationResult:
+def load_simulation(path: str | os.PathLike) -> SimulationResult:
     """Read a file written by :meth:`SimulationResult.to_hdf5`."""
     import json
 
@@ -709,11 +712,12 @@ def _delay_steps(taus, step, what):
     return whole_steps(taus, step, what, "tau")
 
 
-def simulate(taus, duration: float = 20.0, *, disturbances: Sequence = (), linear: bool = False,
-             controller: str | None = None, rig: CartPendulum | None = None, x0=None,
+def simulate(taus: ArrayLike, duration: float = 20.0, *, disturbances: Sequence = (), linear: bool = False,
+             controller: str | None = None, rig: CartPendulum | None = None, x0: ArrayLike | None = None,
              amplitude: float = REFERENCE_AMPLITUDE, omega: float = REFERENCE_FREQUENCY,
              friction: bool = True, stiction: bool = True, control: bool = True,
-             x_resolution=_AUTO, theta_resolution=_AUTO, velocity_bandwidth=_AUTO, voltage_limit=_AUTO,
+             x_resolution: float | str = _AUTO, theta_resolution: float | str = _AUTO,
+             velocity_bandwidth: float | str | None = _AUTO, voltage_limit: float | str | None = _AUTO,
              substeps: int = SUBSTEPS, sample_period: float = SAMPLE_PERIOD, record_every: int = 1,
              bounds: dict | None = None, max_delay: float | None = None,
              progress: bool | None = None) -> SimulationResult:

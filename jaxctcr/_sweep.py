@@ -33,6 +33,7 @@ import json
 import os
 import sys
 import warnings
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -41,6 +42,14 @@ from ._files import check_result_target, output_lock, remove_stale_temporaries
 from ._io import ResultFileError, atomic_h5, map_arrays, map_from_arrays, write_map_datasets
 from ._grid import delay_grid, resolve_mode
 from ._system import as_linear_dde
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+    from typing import Callable
+    from typing import Mapping
+    from ._maps import DominantMap
+    from ._system import DelaySystem
+    from ._system import QuasiPolynomial
 
 SWEEP_FORMAT = 2
 #: Bytes of JSON kept per tile for its method settings.
@@ -269,9 +278,11 @@ def _settings_bytes(settings: dict) -> bytes:
     return text.encode()
 
 
-def run_tiled_map(system, tau1, tau2, out, *, fix=None, tile_rows: int = 16, resume: bool = False,
-                  restart: bool = False, overwrite: bool = False, extras=None, progress=None,
-                  on_tile=None, **map_kwargs) -> DominantMap:
+def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: ArrayLike, out: str | os.PathLike, *,
+                  fix: Mapping[int, float] | None = None, tile_rows: int = 16, resume: bool = False,
+                  restart: bool = False, overwrite: bool = False, extras: Callable | None = None,
+                  progress: bool | None = None, on_tile: Callable[[int, int], None] | None = None,
+                  **map_kwargs) -> DominantMap | None:
     """Compute a :class:`DominantMap` tile by tile into ``out + '.partial'``, then rename to ``out``.
 
     Arguments:

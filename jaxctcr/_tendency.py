@@ -27,6 +27,7 @@ The derivative dCE/dtau_j is taken by JAX autodiff (:func:`jaxctcr._charfun.root
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +35,12 @@ import numpy as np
 
 from ._charfun import characteristic_and_ds, qp_arrays, root_sensitivity, with_x64
 from ._system import to_quasi_polynomial
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+    from typing import Sequence
+    from ._system import DelaySystem
+    from ._system import QuasiPolynomial
 
 #: |Re(ds/dtau_j)| <= TANGENCY_TOL |ds/dtau_j| counts as RT_j = 0 (a tangential, non-crossing touch).
 TANGENCY_TOL = 1e-9
@@ -94,7 +101,7 @@ def tendencies(qp_arrs, omega, taus) -> RootTendency:
 
 
 @with_x64
-def root_tendency(system, omega, taus) -> RootTendency:
+def root_tendency(system: DelaySystem | QuasiPolynomial, omega: ArrayLike, taus: ArrayLike) -> RootTendency:
     """Root tendencies RT_j = sgn Re(ds/dtau_j) (eqs. (22)-(23)) at crossing points.
 
     Arguments:
@@ -151,7 +158,8 @@ def proposition2(qp_arrs, omega, taus, free=None, rt=None) -> Proposition2Check:
 
 
 @with_x64
-def check_proposition2(system, omega, taus, free=None) -> Proposition2Check:
+def check_proposition2(system: DelaySystem | QuasiPolynomial, omega: ArrayLike, taus: ArrayLike,
+                       free: Sequence[int] | None = None) -> Proposition2Check:
     """Check Proposition 2 (RT_j invariant under shifts of tau_j alone by 2 pi/omega) at crossing points.
 
     Arguments: as :func:`root_tendency`; ``free`` the 0-based delays to check (default all).

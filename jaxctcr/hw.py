@@ -22,6 +22,7 @@ import secrets
 import sys
 import time
 import warnings
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -98,7 +99,7 @@ class KeyFileWarning(JaxctcrWarning):
     """The key file can be read by group or others."""
 
 
-def stderr_warner(prog: str):
+def stderr_warner(prog: str) -> Callable[[str], None]:
     """A ``warn`` callback printing ``PROG: warning: MESSAGE`` on stderr (for command lines)."""
     def warn(message: str) -> None:
         print(f"{prog}: warning: {message}", file=sys.stderr)
@@ -198,7 +199,7 @@ def _map_system(path):
     return system, digest
 
 
-def check_map_file(path) -> dict:
+def check_map_file(path: str | os.PathLike) -> dict:
     """Check that ``path`` is a complete two-delay map; ``{"system", "map" (file sha256), "system_sha256"}``.
 
     Raises :class:`MapFileError` (a ValueError) naming the problem and the fix."""
@@ -213,7 +214,7 @@ def _rightmost(system, tau):
     return rightmost_roots(system, np.asarray(tau, dtype=np.float64), count=1)
 
 
-def check_pair(map_path, tau, *, _checked=None) -> dict:
+def check_pair(map_path: str | os.PathLike, tau: Sequence[float], *, _checked=None) -> dict:
     """Stability of the exact pair on the map's system.
 
     Returns ``{"stable": bool, "root": complex, "nu": int, "map": sha256 hex}``; stable means no root
@@ -447,7 +448,9 @@ class RigClient:
         return self.request("release")
 
 
-def push_delays(rig, tau, key, map=None, force=False, reason=None, *, timeout=2.0, retries=2, warn=None) -> dict:
+def push_delays(rig: str, tau: Sequence[float], key: bytes | str | os.PathLike, map: str | os.PathLike | None = None,
+                force: bool = False, reason: str | None = None, *, timeout: float = 2.0, retries: int = 2,
+                warn: Callable[[str], None] | None = None) -> dict:
     """Push the delay pair ``tau = (tau1, tau2)`` (seconds) to the rig controller at ``rig``.
 
     Arguments:
@@ -505,7 +508,8 @@ def push_delays(rig, tau, key, map=None, force=False, reason=None, *, timeout=2.
         return client.push(t, map_hash=map_hash, force=force, reason=reason)
 
 
-def read_delays(rig, key, *, timeout=2.0, retries=2, warn=None) -> dict:
+def read_delays(rig: str, key: bytes | str | os.PathLike, *, timeout: float = 2.0, retries: int = 2,
+                warn: Callable[[str], None] | None = None) -> dict:
     """The delays in force at the rig: ``{"tau": [tau1, tau2], "sample": N, ...}``.
 
     ``sample`` is the index at which the pair took effect (the ``sample`` of the push that set it);
