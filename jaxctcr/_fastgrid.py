@@ -49,6 +49,7 @@ import numpy as np
 from ._batching import Runner
 from ._certificate import DEFAULT_CHUNK, _line_batch, _walk_counts
 from ._charfun import qp_arrays, require_f64, with_x64
+from ._progress import progress_bar
 from ._realce import _ce_ds, _horner_real, _sincos
 from ._roots import ORDER_LADDER, RESIDUAL_TOL, rightmost_roots
 from ._system import as_linear_dde, check_taus
@@ -417,12 +418,8 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
     runner = Runner(mesh, chunk)
     timings = {}
     total = n1 * n2
-    show = progress if progress is not None else total > 200_000
-    bar = None
-    if show:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=total * (2 if mode == "certified" else 1), desc=f"rightmost roots ({mode})",
-                   unit="pt", unit_scale=True, smoothing=0.1)
+    bar = progress_bar(progress, total > 200_000, total=total * (2 if mode == "certified" else 1),
+                       desc=f"rightmost roots ({mode})", unit="pt", unit_scale=True, smoothing=0.1)
 
     roots = np.full((n1, n2, keep), np.nan + 0j)
     order = np.zeros((n1, n2), dtype=np.int64)
@@ -468,8 +465,7 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
             lost_total += int(lost.sum())
             if lost.any():
                 robust_fill(ci[lost], cj[lost])
-            if bar is not None:
-                bar.update(ci.size)
+            bar.update(ci.size)
             if coarse_stride is not None:
                 break
             # the coarse spacing must resolve the rotation of e^{-s h_k}: halve the stride of an
@@ -585,8 +581,7 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
             line[todo] = line_t
             verified.reshape(-1)[todo] = good
             timings["certificate_s"] = time.perf_counter() - t0
-            if bar is not None:
-                bar.update(total - todo.size)
+            bar.update(total - todo.size)
             # 4. recompute what the certificate did not confirm
             t0 = time.perf_counter()
             bad = todo[~good]
@@ -601,8 +596,7 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
         diagnosis[not_run] = ("not-verified: fast mode (Newton continuation, no certificate)" if mode == "fast"
                               else "not-verified: the certificate did not confirm the point")
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
 
     info = {
         "mode": mode,

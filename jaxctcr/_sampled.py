@@ -49,8 +49,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.linalg
-from tqdm.auto import tqdm
 
+from ._progress import progress_bar
 from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
 from ._system import check_taus, whole_steps
 
@@ -327,10 +327,9 @@ def sampled_spectral_radius(taus: ArrayLike, *, rig: CartPendulum | None = None,
     dom = np.zeros(flat.shape[0], dtype=np.complex128)
     log_rho = np.zeros(flat.shape[0])
     Dmax = flat.max(axis=1) if flat.size else np.zeros(0, dtype=np.int64)
-    show = (flat.shape[0] > _PROGRESS_POINTS) if progress is None else bool(progress)
     groups = np.unique(Dmax)
-    with tqdm(total=flat.shape[0], desc="sampled-data radius", unit="pt", disable=not show) as bar, \
-            _single_threaded_blas():
+    with progress_bar(progress, flat.shape[0] > _PROGRESS_POINTS, total=flat.shape[0],
+                      desc="sampled-data radius", unit="pt") as bar, _single_threaded_blas():
         for D in groups:
             idx = np.nonzero(Dmax == D)[0]
             for start in range(0, idx.size, _CHUNK):

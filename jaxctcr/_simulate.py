@@ -71,9 +71,9 @@ from typing import TYPE_CHECKING, NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
 from ._charfun import x64
+from ._progress import progress_bar
 from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
 from ._system import check_taus, whole_steps
 
@@ -881,10 +881,10 @@ def simulate(taus: ArrayLike, duration: float = 20.0, *, disturbances: Sequence 
                                (x_res, th_res))
         fn = _compiled(cfg)
         dj = jnp.asarray(flat_d, dtype=jnp.int64)
-        show = (N * n_samples * (1 if digital else 2) > 3_000_000) if progress is None else bool(progress)
         qs, Vs, devs = [], [], []
-        with tqdm(total=n_seg * seg_blocks * record_every * h, desc="simulate", unit="s sim",
-                  disable=not show, bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]") as bar:
+        with progress_bar(progress, N * n_samples * (1 if digital else 2) > 3_000_000,
+                          total=n_seg * seg_blocks * record_every * h, desc="simulate", unit="s sim",
+                          bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]") as bar:
             for s in range(n_seg):
                 k0 = jnp.asarray(s * seg_blocks * record_every, dtype=jnp.int64)
                 carry, (q_b, V_b, dev_b) = fn(prm, carry, k0, dj)

@@ -41,6 +41,7 @@ from ._errors import JaxctcrWarning
 from ._files import check_result_target, output_lock, remove_stale_temporaries
 from ._io import ResultFileError, atomic_h5, map_arrays, map_from_arrays, write_map_datasets
 from ._grid import delay_grid, resolve_mode
+from ._progress import progress_bar
 from ._system import as_linear_dde
 
 if TYPE_CHECKING:  # annotations only
@@ -548,10 +549,8 @@ def _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, ext
     link.plan(~done)
     bar = None
     try:
-        show = progress if progress is not None else (sys.stderr.isatty() and todo.size > 1)
-        if show:
-            from tqdm.auto import tqdm
-            bar = tqdm(total=n_tiles, initial=int(done.sum()), desc="map tiles", unit="tile")
+        bar = progress_bar(progress, sys.stderr.isatty() and todo.size > 1, total=n_tiles,
+                           initial=int(done.sum()), desc="map tiles", unit="tile")
         for t in todo:
             rows = tile_rows_slice(t, tile_rows, n1)
             link.go()
@@ -569,8 +568,7 @@ def _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, ext
             fh["tile_done"][t] = 1
             fh.flush()                                  # ... then the flag that says it is there
             link.written()
-            if bar is not None:
-                bar.update(1)
+            bar.update(1)
             if on_tile is not None:
                 on_tile(int(np.count_nonzero(fh["tile_done"][()])), n_tiles)
     except BaseException as exc:
