@@ -54,6 +54,7 @@ from jaxctcr._protocol import (
     load_key,
     system_digest,
 )
+from jaxctcr._tolerances import steps_up_to
 
 from ._audit import DEFAULT_KEEP, DEFAULT_MAX_BYTES, AuditLog
 from ._plant import V_MAX as _V_MAX
@@ -291,7 +292,7 @@ class Rig:
         self.dt = SAMPLE_PERIOD
         self._hz = round(1.0 / SAMPLE_PERIOD)
         self.min_samples = int(round(INHERENT_DELAY / self.dt))
-        self.max_samples = int(math.floor(cfg.max_delay / self.dt + 1e-9))
+        self.max_samples = steps_up_to(cfg.max_delay, self.dt)
         if self.max_samples < self.min_samples:
             raise ValueError(
                 f"max_delay = {cfg.max_delay} s is below the inherent delay {INHERENT_DELAY} s; "

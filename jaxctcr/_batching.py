@@ -16,6 +16,24 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def bucket(n: int, sizes: tuple[int, ...], *, cap: bool = False) -> int:
+    """The static batch size for n points: the first of ``sizes`` (ascending) that holds them; beyond
+    the largest, the next multiple of it, or (``cap=True``, for callers that chunk by it) the largest."""
+    for b in sizes:
+        if n <= b:
+            return b
+    return sizes[-1] if cap else -(-n // sizes[-1]) * sizes[-1]
+
+
+def pad_rows(arr, size: int) -> np.ndarray:
+    """``arr`` padded along axis 0 to ``size`` rows by repeating its last row (a no-op at size or
+    above it); callers cut the results back to the real rows."""
+    arr = np.asarray(arr)
+    if arr.shape[0] >= size:
+        return arr
+    return np.concatenate([arr, np.repeat(arr[-1:], size - arr.shape[0], axis=0)], axis=0)
+
+
 def _mesh_axes(mesh):
     return tuple(mesh.axis_names)
 

@@ -57,10 +57,12 @@ import scipy.ndimage
 import scipy.optimize
 
 from ._charfun import qp_arrays, root_sensitivity, with_x64, x64
+from ._batching import bucket, pad_rows
 from ._certificate import count_right_roots
 from ._errors import JaxctcrError
 from ._roots import rightmost_roots
 from ._system import as_linear_dde, check_taus, to_quasi_polynomial
+from ._tolerances import steps_from, steps_up_to, whole_multiple
 
 if TYPE_CHECKING:  # annotations only
     from numpy.typing import ArrayLike
@@ -98,24 +100,11 @@ class SampledModelUnavailable(JaxctcrError, NotImplementedError):
 # The engine: certified roots and their delay sensitivities at batches of points
 # --------------------------------------------------------------------------------------------
 
-def _bucket(n: int) -> int:
-    for b in _BUCKETS:
-        if n <= b:
-            return b
-    return -(-n // _BUCKETS[-1]) * _BUCKETS[-1]
-
-
 @jax.jit
 def _sensitivity_batch(qp, roots, taus):
     """ds_i/dtau_j at roots (P, K) of CE(.; taus[p]) (P, m) -> (P, K, m) complex."""
     per_point = jax.vmap(root_sensitivity, in_axes=(None, 0, None))
     return jax.vmap(per_point, in_axes=(None, 0, 0))(qp, roots, taus)
-
-
-def _pad(arr, size):
-    if arr.shape[0] == size:
-        return arr
-    return np.concatenate([arr, np.repeat(arr[-1:], size - arr.shape[0], axis=0)], axis=0)
 
 
 class _Engine:
@@ -143,7 +132,7 @@ class _Engine:
             return np.zeros((0, self.count), complex), np.zeros(0, bool)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            res = rightmost_roots(self.system, _pad(pts, _bucket(P)), count=self.count, progress=False)
+            res = rightmost_roots(self.system, pad_rows(pts, bucket(P, _BUCKETS)), count=self.count, progress=False)
         self.points += P
         ver = np.asarray(res.verified[:P])
         self.uncertified += int((~ver).sum())
@@ -158,12 +147,12 @@ class _Engine:
             return np.zeros((0, roots.shape[1], self.m), complex)
         good = np.isfinite(roots)
         safe = np.where(good, roots, 0.0)
-        B = _bucket(P)
+        B = bucket(P, _BUCKETS)
         fn = _sensitivity_batch
         if self.matrix:
             from ._matrix import sensitivity_batch as fn
         with x64():
-            S = np.array(fn(self.qp, jnp.asarray(_pad(safe, B)), jnp.asarray(_pad(pts, B))))[:P]
+            S = np.array(fn(self.qp, jnp.asarray(pad_rows(safe, B)), jnp.asarray(pad_rows(pts, B))))[:P]
         S[~good] = np.nan
         return S
 
@@ -285,8 +274,7 @@ def _check_inputs(system, inherent, window, objective, uncertainty, step, model)
 
 def _grid_values(lo, hi, step):
     """The multiples k * step in [lo, hi] (rounded to 1e-12 s so that 7 * 1 ms is 7 ms)."""
-    k0 = math.ceil(lo / step - 1e-9)
-    k1 = math.floor(hi / step + 1e-9)
+    k0, k1 = steps_from(lo, step), steps_up_to(hi, step)
     vals = np.round(np.arange(k0, k1 + 1) * step, 12)
     return vals[(vals >= lo - 1e-12) & (vals <= hi + 1e-12)]
 
@@ -501,8 +489,8 @@ def _global_axes(inh, win, delta, grid):
             h = (inh[j] - low) / max(2, grid // 4)
         else:
             h = max(d / 2, 1e-3)
-        k_lo = -int(math.floor((inh[j] - low) / h + 1e-9))
-        k_hi = int(math.ceil((hi + d - inh[j]) / h - 1e-9))
+        k_lo = -steps_up_to(inh[j] - low, h)
+        k_hi = steps_from(hi + d - inh[j], h)
         ax = inh[j] + h * np.arange(k_lo, k_hi + 1)
         ax = ax[ax >= -1e-15]
         axes.append(np.maximum(ax, 0.0))
@@ -863,8 +851,8 @@ def _check_sampled(system, step):
             f"a {type(system).__name__} has no sampled-data model: use model='continuous'")
     if step is None:
         step = SAMPLE_PERIOD
-    k = step / SAMPLE_PERIOD
-    if abs(k - round(k)) > 1e-6 * max(1.0, k) or round(k) < 1:
+    k, whole = whole_multiple(step, SAMPLE_PERIOD)
+    if not whole or k < 1:
         raise ValueError(f"model='sampled' needs step to be a whole number of samples "
                          f"(h = {SAMPLE_PERIOD * 1e3:g} ms); got {step:g} s")
     return fn, float(step)
@@ -978,7 +966,7 @@ def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window:
         stable &= nu_grid == 0
     labels, _ = scipy.ndimage.label(stable & admissible, structure=np.ones((3,) * m))
     if objective == "robust":
-        size = tuple(int(2 * math.ceil(d / h - 1e-9) + 1) if d > 0 else 1 for d, h in zip(delta, spacing))
+        size = tuple(2 * steps_from(d, h) + 1 if d > 0 else 1 for d, h in zip(delta, spacing))
         values = scipy.ndimage.maximum_filter(np.where(np.isfinite(re_grid), re_grid, np.inf), size=size,
                                               mode="nearest")
         candidates = admissible & (values < 0)
@@ -1220,7 +1208,7 @@ def _sampled_selection(eng, system, sampled_fn, objective, tau_c, step, lower, u
         rate[sel] = np.asarray(sampled_fn(mesh[sel], rig=system, progress=False).rate)
     admissible = np.all((mesh >= lower - 1e-12) & (mesh <= upper + 1e-12), axis=-1)
     if objective == "robust":
-        size = tuple(int(2 * math.floor(dj / step + 1e-9) + 1) for dj in d)
+        size = tuple(2 * steps_up_to(dj, step) + 1 for dj in d)
         obj = scipy.ndimage.maximum_filter(rate, size=size, mode="nearest")
     else:
         obj = rate

@@ -76,6 +76,7 @@ from ._charfun import x64
 from ._progress import progress_bar
 from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
 from ._system import check_taus, whole_steps
+from ._tolerances import whole_multiple
 
 if TYPE_CHECKING:  # annotations only
     from numpy.typing import ArrayLike
@@ -784,8 +785,8 @@ def simulate(taus: ArrayLike, duration: float = 20.0, *, disturbances: Sequence 
     dur = float(duration)
     if not (math.isfinite(dur) and dur > 0):
         raise ValueError(f"duration must be a positive number of seconds; got {duration!r}")
-    n_samples = int(round(dur / h))
-    if abs(dur / h - n_samples) > 1e-6 * max(1, n_samples) or n_samples < 1:
+    n_samples, whole = whole_multiple(dur, h)
+    if not whole or n_samples < 1:
         raise ValueError(f"duration {dur:g} s is not a whole number of samples (h = {h * 1e3:g} ms)")
     dt = h / substeps
     d = _delay_steps(taus, h, "samples") if digital else _delay_steps(taus, dt, "integration steps")

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._batching import bucket, pad_rows
 from ._charfun import characteristic_and_ds, qp_arrays, root_sensitivity, with_x64
 from ._system import to_quasi_polynomial
 
@@ -59,15 +60,14 @@ def _sens_single(qp, w, tau):
 _sens_batch = jax.jit(jax.vmap(_sens_single, in_axes=(None, 0, 0)))
 
 
-def _bucketed(qp, omega, taus):
-    from ._crossing import _bucket
+#: Static batch sizes of the sensitivity kernel (the crossing sweep's; one compilation each).
+_BUCKETS = (256, 2048, 16384)
 
+
+def _bucketed(qp, omega, taus):
     n = omega.shape[0]
-    N = _bucket(n)
-    if N > n:
-        omega = np.concatenate([omega, np.repeat(omega[-1:], N - n)])
-        taus = np.concatenate([taus, np.repeat(taus[-1:], N - n, axis=0)])
-    S, mult, res = _sens_batch(qp, jnp.asarray(omega), jnp.asarray(taus))
+    N = bucket(n, _BUCKETS, cap=True)
+    S, mult, res = _sens_batch(qp, jnp.asarray(pad_rows(omega, N)), jnp.asarray(pad_rows(taus, N)))
     return np.asarray(S)[:n], np.asarray(mult)[:n], np.asarray(res)[:n]
 
 

@@ -44,6 +44,7 @@ from ._protocol import (
     sha256_file,
     system_digest,
 )
+from ._tolerances import steps_up_to
 
 __all__ = [
     "push_delays", "read_delays", "check_pair", "RigClient",
@@ -413,7 +414,7 @@ class RigClient:
         if not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in (dt, inherent, top)):
             raise RigRefused(f"the rig at {self.url} reported no usable dt/inherent/max_delay in its hello",
                              code="malformed")
-        lo, hi = int(round(inherent / dt)), int(math.floor(top / dt + 1e-9))
+        lo, hi = int(round(inherent / dt)), steps_up_to(top, dt)
         try:
             return (delay_samples(tau[0], "tau1", dt, lo, hi), delay_samples(tau[1], "tau2", dt, lo, hi))
         except ProtocolError as exc:
