@@ -1,4 +1,4 @@
-"""Issue 15: the rig's two plant models agree. The simulation's (``jaxctcr._simulate._rhs``, JAX, for
+"""Issue 15: the rig's two plant models agree. The simulation's (``jaxctcr._sim_kernel._rhs``, JAX, for
 whole runs) and the rig emulator's (``jaxctcr_rig._plant``, plain floats, one sample at a time) are
 written twice on purpose (one JAX dispatch per 1 ms sample would be too slow for the emulator);
 this test holds them to the same equations: eqs. (1)-(2) with the motor eq. (5), viscous and Coulomb
@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from jaxctcr import _sim_kernel as K
 from jaxctcr import _simulate as S
 from jaxctcr import cart_pendulum
 from jaxctcr._charfun import x64
@@ -25,11 +26,11 @@ def _params(dt, tau_stick):
     given = dict(M=p.M, m=p.m, l=p.l, J=p.I + p.m * p.l ** 2, g=p.g, alpha=p.alpha, beta=p.beta, b=p.b,
                  b0=p.b_0, c=p.c, c0=p.c_0, A=RIG.A, B=RIG.B, dt=dt, h=dt, veps=S.STICK_VELOCITY,
                  tau_stick=tau_stick)
-    return S._Params(**{k: f(given.get(k, 0.0)) for k in S._Params._fields})
+    return K._Params(**{k: f(given.get(k, 0.0)) for k in K._Params._fields})
 
 
 def _config(linear):
-    return S._Config(linear=linear, digital=True, substeps=1, record_every=1, seg_blocks=1, buffer=1,
+    return K._Config(linear=linear, digital=True, substeps=1, record_every=1, seg_blocks=1, buffer=1,
                      n_dist=0, runs=1, filtered=False, limited=False, friction=not linear, stiction=True)
 
 
@@ -58,8 +59,8 @@ def test_nonlinear_plant_derivative_and_step_agree(dt):
     with x64():
         prm = _params(dt, plant.tau_stick)
         cfg = _config(linear=False)
-        d_sim = np.asarray(S._rhs(cfg, prm, jnp.asarray(q), jnp.asarray(V)))
-        step_sim = np.asarray(S._rk4(cfg, prm, jnp.asarray(q), lambda frac, qs: jnp.asarray(V)))
+        d_sim = np.asarray(K._rhs(cfg, prm, jnp.asarray(q), jnp.asarray(V)))
+        step_sim = np.asarray(K._rk4(cfg, prm, jnp.asarray(q), lambda frac, qs: jnp.asarray(V)))
     d_rig = np.array([plant.rhs(list(qi), float(vi)) for qi, vi in zip(q, V)])
     np.testing.assert_allclose(d_rig, d_sim, rtol=1e-12, atol=1e-12)
     # one RK4 step with the voltage held (the rig clips at the stops; these states stay inside them)
@@ -82,9 +83,9 @@ def test_linear_plant_step_is_the_simulations_linear_model():
         prm = _params(h / sub, 1.0)
         cfg = _config(linear=True)
         qs = jnp.asarray(q)
-        np.testing.assert_allclose(np.asarray(S._rhs(cfg, prm, qs, jnp.asarray(V))),
+        np.testing.assert_allclose(np.asarray(K._rhs(cfg, prm, qs, jnp.asarray(V))),
                                    q @ RIG.A.T + V[:, None] * RIG.B, rtol=1e-13, atol=1e-15)
         for _ in range(sub):
-            qs = S._rk4(cfg, prm, qs, lambda frac, qq: jnp.asarray(V))
+            qs = K._rk4(cfg, prm, qs, lambda frac, qq: jnp.asarray(V))
     step_rig = np.array([plant.step(list(qi), float(vi)) for qi, vi in zip(q, V)])
     np.testing.assert_allclose(step_rig, np.asarray(qs), rtol=1e-9, atol=1e-12)
