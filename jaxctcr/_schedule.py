@@ -40,6 +40,11 @@ Stages:
    continuous model also certifies.
 
 All delays in seconds, roots in 1/s.
+
+Layout: this module is the driver (validation, the global stage, snapping, the sampled-data
+re-check, :class:`ScheduleResult`, :func:`schedule`, :func:`decay_gradient`); the spectral engine is
+:mod:`jaxctcr._sched_engine`, the trust-region LP and the two objectives :mod:`jaxctcr._sched_local`,
+the margin to the nearest crossing curve :mod:`jaxctcr._sched_margin`.
 """
 
 from __future__ import annotations
@@ -50,18 +55,18 @@ import math
 import warnings
 from typing import TYPE_CHECKING, Any, NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import scipy.ndimage
-import scipy.optimize
 
-from ._charfun import qp_arrays, root_sensitivity, with_x64, x64
-from ._batching import bucket, pad_rows
+from ._charfun import with_x64
 from ._certificate import count_right_roots
 from ._errors import JaxctcrError
 from ._roots import rightmost_roots
-from ._system import as_linear_dde, check_taus, to_quasi_polynomial
+from ._sched_engine import ROOTS_PER_POINT, _Engine
+from ._sched_local import (_active_set, _box_grid, _decay_model_fn, _distinct_pieces, _robust_model_fn,
+                           _trust_region, _worst_case)
+from ._sched_margin import _margin
+from ._system import as_linear_dde, check_taus
 from ._tolerances import steps_from, steps_up_to, whole_multiple
 
 if TYPE_CHECKING:  # annotations only
@@ -71,12 +76,8 @@ if TYPE_CHECKING:  # annotations only
 
 OBJECTIVES = ("decay", "robust")
 MODELS = ("continuous", "sampled")
-#: k: rightmost roots tracked per point (the pieces of the max whose linearisations the LP sees).
-ROOTS_PER_POINT = 4
 #: Grid points per axis of the box check (NU and Re s_dom on an n^m grid over the box).
 BOX_CHECK_POINTS = 11
-#: Static batch sizes (one compilation each) for the spectral engine.
-_BUCKETS = (8, 16, 128, 1024)
 
 
 class ScheduleError(JaxctcrError, ValueError):
@@ -94,71 +95,6 @@ class SnapError(ScheduleError):
 
 class SampledModelUnavailable(JaxctcrError, NotImplementedError):
     """``model="sampled"`` needs the sampled-data model (:mod:`jaxctcr._sampled`) and the rig."""
-
-
-# --------------------------------------------------------------------------------------------
-# The engine: certified roots and their delay sensitivities at batches of points
-# --------------------------------------------------------------------------------------------
-
-@jax.jit
-def _sensitivity_batch(qp, roots, taus):
-    """ds_i/dtau_j at roots (P, K) of CE(.; taus[p]) (P, m) -> (P, K, m) complex."""
-    per_point = jax.vmap(root_sensitivity, in_axes=(None, 0, None))
-    return jax.vmap(per_point, in_axes=(None, 0, 0))(qp, roots, taus)
-
-
-class _Engine:
-    """Certified k rightmost roots (:func:`rightmost_roots`) and their sensitivities ds/dtau at
-    batches of delay points, padded to a few static batch sizes so that nothing recompiles."""
-
-    def __init__(self, system, count: int = ROOTS_PER_POINT):
-        from . import _matrix
-        from ._system import as_linear_dde
-
-        self.system = system
-        dde = as_linear_dde(system)
-        self.matrix = _matrix.uses_matrix_path(dde)          # large state space: det Delta by LU
-        with x64():
-            self.qp = _matrix.matrix_arrays(dde) if self.matrix else qp_arrays(system)
-        self.m = dde.n_delays
-        self.count = count
-        self.points = 0
-        self.uncertified = 0
-
-    def roots(self, pts):
-        pts = np.asarray(pts, dtype=np.float64).reshape(-1, self.m)
-        P = pts.shape[0]
-        if P == 0:
-            return np.zeros((0, self.count), complex), np.zeros(0, bool)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            res = rightmost_roots(self.system, pad_rows(pts, bucket(P, _BUCKETS)), count=self.count, progress=False)
-        self.points += P
-        ver = np.asarray(res.verified[:P])
-        self.uncertified += int((~ver).sum())
-        # the optimiser steps on the best roots found; points it reports carry `verified`
-        return np.asarray(res.candidates[:P]), ver
-
-    def sensitivities(self, pts, roots):
-        pts = np.asarray(pts, dtype=np.float64).reshape(-1, self.m)
-        roots = np.asarray(roots, dtype=np.complex128).reshape(pts.shape[0], -1)
-        P = pts.shape[0]
-        if P == 0:
-            return np.zeros((0, roots.shape[1], self.m), complex)
-        good = np.isfinite(roots)
-        safe = np.where(good, roots, 0.0)
-        B = bucket(P, _BUCKETS)
-        fn = _sensitivity_batch
-        if self.matrix:
-            from ._matrix import sensitivity_batch as fn
-        with x64():
-            S = np.array(fn(self.qp, jnp.asarray(pad_rows(safe, B)), jnp.asarray(pad_rows(pts, B))))[:P]
-        S[~good] = np.nan
-        return S
-
-    def rightmost_re(self, pts):
-        r, _ = self.roots(pts)
-        return r[:, 0].real
 
 
 # --------------------------------------------------------------------------------------------
@@ -280,198 +216,6 @@ def _grid_values(lo, hi, step):
 
 
 # --------------------------------------------------------------------------------------------
-# Local refinement: trust-region LP on the max of linearised root real parts (bundle step)
-# --------------------------------------------------------------------------------------------
-
-@dataclasses.dataclass
-class _Model:
-    """The objective at one point and the pieces of its max: value_i + grad_i . d."""
-
-    tau: np.ndarray
-    value: float
-    values: np.ndarray        # (n,)
-    grads: np.ndarray         # (n, m)
-    roots: np.ndarray         # (n,) the root behind each piece
-    offsets: np.ndarray       # (n, m) the box point behind each piece (0 for "decay")
-    verified: bool
-    worst: np.ndarray         # the point of the box where the max is attained (= tau for "decay")
-    sampling: bool = False    # the pieces come from gradient sampling (a multiple root)
-
-
-def _lp_step(values, grads, tau, lower, upper, radius):
-    """min_{d, t} t  s.t.  values_i + grads_i . d <= t,  lower <= tau + d <= upper,  |d|_inf <= radius."""
-    n, m = grads.shape
-    c = np.zeros(m + 1)
-    c[-1] = 1.0
-    A = np.hstack([grads, -np.ones((n, 1))])
-    bounds = [(max(lower[j] - tau[j], -radius), min(upper[j] - tau[j], radius)) for j in range(m)]
-    bounds = [(min(a, 0.0), max(b, 0.0)) for a, b in bounds] + [(None, None)]
-    res = scipy.optimize.linprog(c, A_ub=A, b_ub=-values, bounds=bounds, method="highs")
-    if res.status != 0:
-        return np.zeros(m), float(np.max(values)), np.zeros(n)
-    return res.x[:m], float(res.x[m]), -np.asarray(res.ineqlin.marginals)
-
-
-def _active_set(model: _Model, lower, upper, eps):
-    """Pieces within eps of the max, the steepest L-inf descent rate of their max at tau (1/s per s,
-    >= 0; 0 at a Clarke-stationary point of the box-constrained problem), and the LP multipliers."""
-    near = model.values >= model.value - eps
-    g = model.grads[near]
-    m = g.shape[1]
-    lo = np.where(model.tau <= lower + 1e-12, 0.0, -1.0)
-    hi = np.where(model.tau >= upper - 1e-12, 0.0, 1.0)
-    c = np.zeros(m + 1)
-    c[-1] = 1.0
-    A = np.hstack([g, -np.ones((g.shape[0], 1))])
-    res = scipy.optimize.linprog(c, A_ub=A, b_ub=np.zeros(g.shape[0]),
-                                 bounds=[(lo[j], hi[j]) for j in range(m)] + [(None, None)], method="highs")
-    if res.status != 0:
-        return near, np.nan, np.zeros(int(near.sum()))
-    return near, max(0.0, -float(res.x[m])), -np.asarray(res.ineqlin.marginals)
-
-
-def _distinct_pieces(model: _Model, near, duals):
-    """Active pieces with distinct gradients (one per root the max really switches between)."""
-    idx = np.nonzero(near)[0]
-    if idx.size == 0:
-        return idx
-    g = model.grads[idx]
-    scale = max(1.0, float(np.max(np.abs(g))))
-    order = np.argsort(-duals) if duals.size == idx.size else np.arange(idx.size)
-    chosen = []
-    for k in order:
-        if all(np.max(np.abs(g[k] - g[c])) > 1e-3 * scale for c in chosen):
-            chosen.append(k)
-    return idx[np.array(chosen, dtype=int)]
-
-
-def _trust_region(model_at, tau0, lower, upper, radius0, tol_tau, max_iter):
-    """Minimise the max-of-smooth objective from tau0 by trust-region LPs (a bundle method).
-
-    Each step solves the LP on the current model's pieces in the box |d|_inf <= radius; the step
-    is accepted when the true (certified) objective falls by at least 10% of the LP's prediction.
-    Stops when the radius falls below tol_tau (seconds) or the model predicts no decrease.
-    """
-    tau = np.clip(np.asarray(tau0, dtype=np.float64), lower, upper)
-    model = model_at(tau)
-    radius = float(radius0)
-    history = [(tau.copy(), model.value)]
-    evaluations = 1
-    for _ in range(max_iter):
-        if radius < tol_tau:
-            break
-        d, t, _ = _lp_step(model.values, model.grads, tau, lower, upper, radius)
-        predicted = model.value - t
-        if not predicted > 1e-13 * max(1.0, abs(model.value)) or not np.any(d):
-            radius *= 0.25
-            continue
-        trial = model_at(np.clip(tau + d, lower, upper))
-        evaluations += 1
-        rho = (model.value - trial.value) / predicted
-        if rho >= 0.1:
-            tau, model = trial.tau, trial
-            history.append((tau.copy(), model.value))
-            if rho >= 0.75 and np.max(np.abs(d)) >= 0.99 * radius:
-                radius *= 2.0
-        else:
-            radius = 0.25 * min(radius, float(np.max(np.abs(d))))
-    return model, radius, history, evaluations
-
-
-# --------------------------------------------------------------------------------------------
-# The two objectives as models
-# --------------------------------------------------------------------------------------------
-
-def _sampling_pieces(eng: _Engine, tau, radius, lower, upper, rng):
-    """Gradient sampling (Burke, Lewis & Overton) where s_dom is a multiple root: linearisations
-    of Re s_dom at random points within radius, moved to tau (cutting planes of the max)."""
-    m = tau.size
-    pts = np.clip(tau + radius * rng.uniform(-1, 1, size=(2 * m + 2, m)), lower, upper)
-    roots, _ = eng.roots(pts)
-    S = eng.sensitivities(pts, roots[:, :1])[:, 0].real
-    vals = roots[:, 0].real + np.sum(S * (tau - pts), axis=1)
-    ok = np.all(np.isfinite(S), axis=1) & np.isfinite(vals)
-    return vals[ok], S[ok], roots[ok, 0]
-
-
-def _decay_model_fn(eng: _Engine, lower, upper, seed=0):
-    rng = np.random.default_rng(seed)
-
-    def model_at(tau):
-        tau = np.asarray(tau, dtype=np.float64)
-        roots, ver = eng.roots(tau[None])
-        r = roots[0]
-        S = eng.sensitivities(tau[None], roots)[0].real
-        ok = np.isfinite(r) & np.all(np.isfinite(S), axis=1)
-        vals, grads, rts = r.real[ok], S[ok], r[ok]
-        sampling = not ok[0]
-        if sampling:
-            sv, sg, sr = _sampling_pieces(eng, tau, 1e-6, lower, upper, rng)   # within 1 us
-            vals, grads, rts = np.concatenate([vals, sv]), np.concatenate([grads, sg]), np.concatenate([rts, sr])
-        return _Model(tau=tau, value=float(r[0].real), values=vals, grads=grads, roots=rts,
-                      offsets=np.zeros_like(grads), verified=bool(ver[0]), worst=tau, sampling=sampling)
-
-    return model_at
-
-
-def _box_grid(delta, n):
-    axes = [np.linspace(-d, d, n) if d > 0 else np.zeros(1) for d in delta]
-    return np.array(list(itertools.product(*axes)), dtype=np.float64).reshape(-1, len(delta))
-
-
-def _worst_case(eng: _Engine, tau, delta, n_inner=5, rounds=3):
-    """W(tau) = max_{|u| <= delta} Re s_dom(tau + u) (the box clipped at 0 s): an n^m grid over the
-    box, then `rounds` of a 3^m stencil of halving spacing around the worst sample.
-
-    Returns (W, worst point, offsets (P, m), points (P, m), roots (P, k), verified (P,))."""
-    m = tau.size
-    U = _box_grid(delta, n_inner)
-    pts = np.maximum(tau + U, 0.0)
-    roots, ver = eng.roots(pts)
-    Us, Ps, Rs, Vs = [U], [pts], [roots], [ver]
-    f = roots[:, 0].real
-    best = int(np.nanargmax(f))
-    u_best, f_best = U[best], f[best]
-    spacing = np.where(delta > 0, 2 * delta / max(n_inner - 1, 1), 0.0)
-    stencil = np.array(list(itertools.product((-1.0, 0.0, 1.0), repeat=m)))
-    stencil = stencil[np.any(stencil != 0, axis=1)]
-    for _ in range(rounds):
-        spacing = spacing / 2
-        if not np.any(spacing > 0):
-            break
-        u = np.clip(u_best + stencil * spacing, -delta, delta)
-        p = np.maximum(tau + u, 0.0)
-        r, v = eng.roots(p)
-        Us.append(u), Ps.append(p), Rs.append(r), Vs.append(v)
-        fr = r[:, 0].real
-        k = int(np.nanargmax(fr))
-        if fr[k] > f_best:
-            u_best, f_best = u[k], fr[k]
-    U, P, R, V = (np.concatenate(a) for a in (Us, Ps, Rs, Vs))
-    return float(f_best), np.maximum(tau + u_best, 0.0), U, P, R, V
-
-
-def _robust_model_fn(eng: _Engine, delta, n_inner=3, rounds=1, top=16):
-    def model_at(tau):
-        tau = np.asarray(tau, dtype=np.float64)
-        W, worst, U, P, R, V = _worst_case(eng, tau, delta, n_inner, rounds)
-        f = R[:, 0].real
-        sel = np.argsort(-np.where(np.isfinite(f), f, -np.inf))[:top]
-        S = eng.sensitivities(P[sel], R[sel]).real                      # (top, k, m)
-        clipped = (tau + U[sel]) < 0                                     # moving tau does not move a clipped delay
-        S = np.where(clipped[:, None, :], 0.0, S)
-        vals = R[sel].real.reshape(-1)
-        grads = S.reshape(-1, tau.size)
-        rts = R[sel].reshape(-1)
-        offs = np.repeat(U[sel], R.shape[1], axis=0)
-        ok = np.isfinite(vals) & np.all(np.isfinite(grads), axis=1)
-        return _Model(tau=tau, value=W, values=vals[ok], grads=grads[ok], roots=rts[ok], offsets=offs[ok],
-                      verified=bool(V.all()), worst=worst)
-
-    return model_at
-
-
-# --------------------------------------------------------------------------------------------
 # Global stage
 # --------------------------------------------------------------------------------------------
 
@@ -532,184 +276,6 @@ def _local_minima_starts(values, candidates, labels, starts, grid_shape):
                 break
         out += [(int(lab), tuple(int(v) for v in c), float(F[tuple(c)])) for c in chosen]
     return out, len(pockets)
-
-
-# --------------------------------------------------------------------------------------------
-# Margin: L-inf distance to the nearest crossing curve
-# --------------------------------------------------------------------------------------------
-
-def _square_directions(p):
-    """Points of the L-inf unit circle at perimeter parameter p in [0, 8) (corners at 0, 2, 4, 6)."""
-    p = np.mod(np.asarray(p, dtype=np.float64), 8.0)
-    side = np.minimum(np.floor(p / 2).astype(int), 3)
-    a = p - 2 * side - 1
-    d = np.empty(p.shape + (2,))
-    for s, (x, y) in enumerate([(1 + 0 * a, a), (-a, 1 + 0 * a), (-1 + 0 * a, -a), (a, -1 + 0 * a)]):
-        sel = side == s
-        d[sel, 0], d[sel, 1] = x[sel], y[sel]
-    return d
-
-
-def _sphere_directions(m, per_side):
-    if m == 1:
-        return np.array([[1.0], [-1.0]])
-    if m == 2:
-        return _square_directions(np.arange(4 * per_side) * (8.0 / (4 * per_side)))
-    g = np.linspace(-1, 1, max(3, per_side // 2 + 1))
-    dirs = []
-    for j in range(m):
-        for sgn in (-1.0, 1.0):
-            for rest in itertools.product(g, repeat=m - 1):
-                d = np.insert(np.array(rest), j, sgn)
-                dirs.append(d)
-    return np.unique(np.round(np.array(dirs), 12), axis=0)
-
-
-def _first_crossings(eng: _Engine, tau, dirs, scale, step, reach, tol):
-    """Per ray tau + t * scale * d (|d|_inf = 1) the first t in (0, reach] with Re s_dom >= 0, to tol;
-    inf where none (or where the ray leaves the orthant tau >= 0 first). Rays march in lockstep and
-    stop at the first step where any ray hits (the smaller hits cannot lie on the others)."""
-    dirs = np.asarray(dirs, dtype=np.float64)
-    vec = dirs * scale
-    with np.errstate(divide="ignore", invalid="ignore"):
-        exit_t = np.where(vec < 0, tau / -vec, np.inf).min(axis=1)
-    limit = np.minimum(exit_t, reach)
-    n_steps = int(math.ceil(reach / step))
-    hit = np.full(dirs.shape[0], np.inf)
-    lo = np.zeros(dirs.shape[0])
-    for k in range(1, n_steps + 1):
-        t = np.minimum(k * step, limit)
-        alive = (k - 1) * step < limit
-        if not np.any(alive):
-            break
-        re = eng.rightmost_re(tau + t[alive, None] * vec[alive])
-        hits = np.zeros(dirs.shape[0], bool)
-        hits[alive] = re >= 0
-        if np.any(hits):
-            hi_t = t.copy()
-            lo_t = np.full_like(t, (k - 1) * step)
-            idx = np.nonzero(hits)[0]
-            a, b = lo_t[idx], hi_t[idx]
-            while np.max(b - a) > tol:
-                mid = 0.5 * (a + b)
-                r = eng.rightmost_re(tau + mid[:, None] * vec[idx])
-                up = r >= 0
-                b = np.where(up, mid, b)
-                a = np.where(up, a, mid)
-            hit[idx] = b
-            return hit
-        lo = t
-    return hit
-
-
-def _spectral_margin(eng: _Engine, tau, scale=None, step=5e-4, reach=None, tol=1e-7, per_side=8):
-    """L-inf distance (scaled by `scale` per delay) from tau to the nearest point with
-    Re s_dom >= 0, by ray marching and bisection, then a fan of rays around the nearest one.
-
-    A fallback for the crossing curves: a crossing curve that only touches the imaginary axis
-    (tangency) and pieces thinner than the ray spacing can be missed."""
-    m = tau.size
-    scale = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
-    reach = 0.2 if reach is None else reach
-    dirs = _sphere_directions(m, per_side)
-    hits = _first_crossings(eng, tau, dirs, scale, step, reach, tol)
-    if not np.any(np.isfinite(hits)):
-        return np.inf, None
-    best = int(np.argmin(hits))
-    margin, where = hits[best], dirs[best]
-    if m == 2:
-        p_all = np.arange(4 * per_side) * (8.0 / (4 * per_side))
-        dp = 8.0 / (4 * per_side)
-        fan = p_all[best] + np.linspace(-dp, dp, 11)[1:-1]
-        fan_dirs = _square_directions(fan)
-        fh = _first_crossings(eng, tau, fan_dirs, scale, step / 2, min(reach, margin + step), tol)
-        if np.any(fh < margin):
-            k = int(np.argmin(fh))
-            margin, where = fh[k], fan_dirs[k]
-    return float(margin), tau + margin * scale * where
-
-
-def _segment_linf_distance(p, a, b, scale):
-    """Exact min over t in [0, 1] of max_j |a_j + t (b_j - a_j) - p_j| / scale_j for segments (S, m)."""
-    c = (a - p) / scale
-    e = (b - a) / scale
-    S, m = c.shape
-    cands = [np.zeros(S), np.ones(S)]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for j in range(m):
-            cands.append(-c[:, j] / e[:, j])
-            for k in range(j + 1, m):
-                cands.append(-(c[:, j] - c[:, k]) / (e[:, j] - e[:, k]))
-                cands.append(-(c[:, j] + c[:, k]) / (e[:, j] + e[:, k]))
-    T = np.clip(np.nan_to_num(np.stack(cands, axis=1), nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)
-    vals = np.max(np.abs(c[:, None, :] + T[:, :, None] * e[:, None, :]), axis=2)
-    k = np.argmin(vals, axis=1)
-    return vals[np.arange(S), k], a + T[np.arange(S), k][:, None] * (b - a)
-
-
-def _crossing_curves_fn():
-    try:
-        from ._crossing import crossing_curves
-    except ImportError:
-        return None
-    return crossing_curves
-
-
-def _curve_margin(curves_obj, tau, scale):
-    best, where = np.inf, None
-    for curve in curves_obj.curves:
-        pts = np.asarray(curve.tau, dtype=np.float64)
-        if pts.shape[0] == 0:
-            continue
-        if pts.shape[0] == 1:
-            a = b = pts
-        else:
-            a, b = pts[:-1], pts[1:]
-        d, w = _segment_linf_distance(tau[None], a, b, scale)
-        k = int(np.argmin(d))
-        if d[k] < best:
-            best, where = float(d[k]), w[k]
-    return best, where
-
-
-def _margin(eng: _Engine, system, tau, win, scale=None, curves_cache=None):
-    """(margin, nearest point, method). The crossing curves of :mod:`jaxctcr._crossing` give the
-    exact distance when that module is present; otherwise the spectral ray fallback runs."""
-    m = tau.size
-    sc = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
-    cc_fn = _crossing_curves_fn()
-    reason = ("the CTCR crossing curves (jaxctcr._crossing) are not available" if cc_fn is None
-              else "crossing curves are used for two free delays only")
-    if cc_fn is not None and m == 2:
-        try:
-            if curves_cache is not None and "curves" in curves_cache:
-                curves = curves_cache["curves"]
-            else:
-                ext = 0.25 * float(np.max(win[:, 1] - win[:, 0])) + float(np.max(sc)) * 0.01
-                cwin = np.stack([np.maximum(win[:, 0] - ext, 0.0), win[:, 1] + ext], axis=1)
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    curves = cc_fn(system, cwin)
-                if curves_cache is not None:
-                    curves_cache["curves"] = curves
-            d, where = _curve_margin(curves, tau, sc)
-            cwin = curves.window
-            # a nearest curve beyond the searched window could be closer: then the rays decide
-            below = np.where(cwin[:, 0] > 0, (tau - cwin[:, 0]) / sc, np.inf)
-            inside = float(min(np.min(below), np.min((cwin[:, 1] - tau) / sc)))
-            if np.isfinite(d) and d <= inside:
-                return d, where, "crossing-curves", ""
-            reason = (f"no crossing curve lies within {inside * 1e3:.3g} ms of tau inside the window searched "
-                      "for curves, so the rays (not bounded by that window) measure it")
-        except Exception as exc:  # the CTCR module is young; say so and fall back
-            warnings.warn(f"crossing_curves failed ({exc}); margin from the spectral ray fallback",
-                          RuntimeWarning, stacklevel=3)
-            reason = f"crossing_curves failed ({exc})"
-    reach = float(max(0.05, np.max(win[:, 1] - win[:, 0]))) / float(np.max(sc))
-    step = 5e-4 / float(np.max(sc)) if scale is None else 0.125
-    d, where = _spectral_margin(eng, tau, scale=sc, step=step, reach=reach,
-                                tol=1e-7 / float(np.max(sc)))
-    return d, where, "spectral-rays", reason
 
 
 # --------------------------------------------------------------------------------------------

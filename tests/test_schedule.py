@@ -17,8 +17,9 @@ import pytest
 
 import jaxctcr
 from jaxctcr import cli
-from jaxctcr._schedule import (SampledModelUnavailable, ScheduleError, SnapError, _Engine,
-                               _spectral_margin, decay_gradient, schedule)
+from jaxctcr._sched_margin import _spectral_margin
+from jaxctcr._schedule import (SampledModelUnavailable, ScheduleError, SnapError, _Engine, decay_gradient,
+                               schedule)
 
 from conftest import det_characteristic
 

@@ -1,0 +1,85 @@
+"""The spectral engine of :func:`jaxctcr.schedule`: certified k rightmost roots and their delay
+sensitivities ds/dtau at batches of delay points, padded to a few static batch sizes."""
+
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._batching import bucket, pad_rows
+from ._charfun import qp_arrays, root_sensitivity, x64
+from ._roots import rightmost_roots
+from ._system import as_linear_dde
+
+#: k: rightmost roots tracked per point (the pieces of the max whose linearisations the LP sees).
+ROOTS_PER_POINT = 4
+#: Static batch sizes (one compilation each) for the spectral engine.
+_BUCKETS = (8, 16, 128, 1024)
+
+
+# --------------------------------------------------------------------------------------------
+# The engine: certified roots and their delay sensitivities at batches of points
+# --------------------------------------------------------------------------------------------
+
+@jax.jit
+def _sensitivity_batch(qp, roots, taus):
+    """ds_i/dtau_j at roots (P, K) of CE(.; taus[p]) (P, m) -> (P, K, m) complex."""
+    per_point = jax.vmap(root_sensitivity, in_axes=(None, 0, None))
+    return jax.vmap(per_point, in_axes=(None, 0, 0))(qp, roots, taus)
+
+
+class _Engine:
+    """Certified k rightmost roots (:func:`rightmost_roots`) and their sensitivities ds/dtau at
+    batches of delay points, padded to a few static batch sizes so that nothing recompiles."""
+
+    def __init__(self, system, count: int = ROOTS_PER_POINT):
+        from . import _matrix
+        from ._system import as_linear_dde
+
+        self.system = system
+        dde = as_linear_dde(system)
+        self.matrix = _matrix.uses_matrix_path(dde)          # large state space: det Delta by LU
+        with x64():
+            self.qp = _matrix.matrix_arrays(dde) if self.matrix else qp_arrays(system)
+        self.m = dde.n_delays
+        self.count = count
+        self.points = 0
+        self.uncertified = 0
+
+    def roots(self, pts):
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, self.m)
+        P = pts.shape[0]
+        if P == 0:
+            return np.zeros((0, self.count), complex), np.zeros(0, bool)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            res = rightmost_roots(self.system, pad_rows(pts, bucket(P, _BUCKETS)), count=self.count, progress=False)
+        self.points += P
+        ver = np.asarray(res.verified[:P])
+        self.uncertified += int((~ver).sum())
+        # the optimiser steps on the best roots found; points it reports carry `verified`
+        return np.asarray(res.candidates[:P]), ver
+
+    def sensitivities(self, pts, roots):
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, self.m)
+        roots = np.asarray(roots, dtype=np.complex128).reshape(pts.shape[0], -1)
+        P = pts.shape[0]
+        if P == 0:
+            return np.zeros((0, roots.shape[1], self.m), complex)
+        good = np.isfinite(roots)
+        safe = np.where(good, roots, 0.0)
+        B = bucket(P, _BUCKETS)
+        fn = _sensitivity_batch
+        if self.matrix:
+            from ._matrix import sensitivity_batch as fn
+        with x64():
+            S = np.array(fn(self.qp, jnp.asarray(pad_rows(safe, B)), jnp.asarray(pad_rows(pts, B))))[:P]
+        S[~good] = np.nan
+        return S
+
+    def rightmost_re(self, pts):
+        r, _ = self.roots(pts)
+        return r[:, 0].real
