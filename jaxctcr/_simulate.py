@@ -402,6 +402,95 @@ def _delay_steps(taus, step, what):
     return whole_steps(taus, step, what, "tau")
 
 
+def _checked_disturbances(disturbances, dur):
+    """The disturbances as :class:`Disturbance` objects in time order; each before the end of the run."""
+    dist = []
+    for item in disturbances:
+        dd = item if isinstance(item, Disturbance) else parse_disturbance(item)
+        if dd.time >= dur:
+            raise ValueError(f"disturbance {dd.spec()} is at or after the end of the run ({dur:g} s); "
+                             "move it earlier or lengthen --duration")
+        dist.append(dd)
+    dist.sort(key=lambda z: z.time)
+    return dist
+
+
+def _sensor_settings(digital, x_resolution, theta_resolution, velocity_bandwidth, voltage_limit):
+    """(x_res, th_res, wc, vlim): "auto" resolved for the controller, and checked."""
+    def pick(value, digital_default, ideal, name):
+        if isinstance(value, str):
+            if value != _AUTO:
+                raise ValueError(f"{name} must be a number, None or 'auto'; got {value!r}")
+            return digital_default if digital else ideal
+        if not digital and value != ideal and name != "voltage_limit":
+            raise ValueError(f"{name}={value!r} needs the digital controller; pass controller='digital' "
+                             f"(the continuous law of eq. (19) has exact sensors)")
+        return value
+
+    x_res = pick(x_resolution, X_RESOLUTION, 0.0, "x_resolution")
+    th_res = pick(theta_resolution, THETA_RESOLUTION, 0.0, "theta_resolution")
+    wc = pick(velocity_bandwidth, VELOCITY_BANDWIDTH, None, "velocity_bandwidth")
+    vlim = pick(voltage_limit, VOLTAGE_LIMIT, None, "voltage_limit")
+    for name, v in (("x_resolution", x_res), ("theta_resolution", th_res)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be a finite number >= 0 (0 = exact); got {v!r}")
+    if wc is not None and not (math.isfinite(float(wc)) and float(wc) > 0):
+        raise ValueError(f"velocity_bandwidth must be a positive number of rad/s or None; got {wc!r}")
+    if vlim is not None and not (math.isfinite(float(vlim)) and float(vlim) > 0):
+        raise ValueError(f"voltage_limit must be a positive number of volts or None; got {vlim!r}")
+    return x_res, th_res, wc, vlim
+
+
+def _checked_bounds(bounds):
+    """:data:`BOUNDS` updated with the given ones (known keys only)."""
+    bnd = dict(BOUNDS)
+    if bounds is not None:
+        unknown = set(bounds) - set(BOUNDS)
+        if unknown:
+            raise ValueError(f"unknown bounds {sorted(unknown)}; the keys are {sorted(BOUNDS)}")
+        bnd.update({k: float(v) for k, v in bounds.items()})
+    return bnd
+
+
+def _run_segments(cfg, prm, carry, flat_d, n_seg, n_blocks, h, progress, large):
+    """The compiled kernel over the run, one segment (about a second) at a time; returns the final
+    carry (numpy) and the recorded state, voltage and deviation cut to ``n_blocks``."""
+    seg_blocks, record_every = cfg.seg_blocks, cfg.record_every
+    fn = _compiled(cfg)
+    dj = jnp.asarray(flat_d, dtype=jnp.int64)
+    qs, Vs, devs = [], [], []
+    with progress_bar(progress, large, total=n_seg * seg_blocks * record_every * h, desc="simulate",
+                      unit="s sim", bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]") as bar:
+        for s in range(n_seg):
+            k0 = jnp.asarray(s * seg_blocks * record_every, dtype=jnp.int64)
+            carry, (q_b, V_b, dev_b) = fn(prm, carry, k0, dj)
+            qs.append(np.asarray(q_b))
+            Vs.append(np.asarray(V_b))
+            devs.append(np.asarray(dev_b))
+            bar.update(seg_blocks * record_every * h)
+    carry = jax.tree_util.tree_map(np.asarray, carry)
+    cut = lambda parts: np.concatenate(parts, axis=1)[:, :n_blocks]
+    return carry, cut(qs), cut(Vs), cut(devs)
+
+
+def _summary(carry, t, dev, dist, h, record_every, settle_floor):
+    """Per run: rms tracking error, stable, exceed time, decay rate and settling time."""
+    cnt = carry.cnt
+    rms = np.where(cnt > 0, np.sqrt(carry.sse / np.maximum(cnt, 1)), np.nan)
+    stable = carry.exceed_k < 0
+    exceed_t = np.where(stable, np.nan, carry.exceed_k * h)
+    t0 = dist[-1].time if dist else 0.0
+    t0 = round(t0 / h) * h
+    N = cnt.shape[0]
+    rates = np.full(N, np.nan)
+    settle = np.full(N, np.nan)
+    for i in range(N):
+        fk = carry.freeze_k[i]
+        stop = None if np.all(fk < 0) else int(fk[fk >= 0].min()) // record_every
+        rates[i], settle[i] = _decay_and_settling(t, dev[i], t0, settle_floor, stop)
+    return rms, stable, exceed_t, rates, settle
+
+
 def simulate(taus: ArrayLike, duration: float = 20.0, *, disturbances: Sequence = (), linear: bool = False,
              controller: str | None = None, rig: CartPendulum | None = None, x0: ArrayLike | None = None,
              amplitude: float = REFERENCE_AMPLITUDE, omega: float = REFERENCE_FREQUENCY,
@@ -480,42 +569,10 @@ def simulate(taus: ArrayLike, duration: float = 20.0, *, disturbances: Sequence 
     dt = h / substeps
     d = _delay_steps(taus, h, "samples") if digital else _delay_steps(taus, dt, "integration steps")
 
-    dist = []
-    for item in disturbances:
-        dd = item if isinstance(item, Disturbance) else parse_disturbance(item)
-        if dd.time >= dur:
-            raise ValueError(f"disturbance {dd.spec()} is at or after the end of the run ({dur:g} s); "
-                             "move it earlier or lengthen --duration")
-        dist.append(dd)
-    dist.sort(key=lambda z: z.time)
-
-    def pick(value, digital_default, ideal, name):
-        if isinstance(value, str):
-            if value != _AUTO:
-                raise ValueError(f"{name} must be a number, None or 'auto'; got {value!r}")
-            return digital_default if digital else ideal
-        if not digital and value != ideal and name != "voltage_limit":
-            raise ValueError(f"{name}={value!r} needs the digital controller; pass controller='digital' "
-                             f"(the continuous law of eq. (19) has exact sensors)")
-        return value
-
-    x_res = pick(x_resolution, X_RESOLUTION, 0.0, "x_resolution")
-    th_res = pick(theta_resolution, THETA_RESOLUTION, 0.0, "theta_resolution")
-    wc = pick(velocity_bandwidth, VELOCITY_BANDWIDTH, None, "velocity_bandwidth")
-    vlim = pick(voltage_limit, VOLTAGE_LIMIT, None, "voltage_limit")
-    for name, v in (("x_resolution", x_res), ("theta_resolution", th_res)):
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-            raise ValueError(f"{name} must be a finite number >= 0 (0 = exact); got {v!r}")
-    if wc is not None and not (math.isfinite(float(wc)) and float(wc) > 0):
-        raise ValueError(f"velocity_bandwidth must be a positive number of rad/s or None; got {wc!r}")
-    if vlim is not None and not (math.isfinite(float(vlim)) and float(vlim) > 0):
-        raise ValueError(f"voltage_limit must be a positive number of volts or None; got {vlim!r}")
-    bnd = dict(BOUNDS)
-    if bounds is not None:
-        unknown = set(bounds) - set(BOUNDS)
-        if unknown:
-            raise ValueError(f"unknown bounds {sorted(unknown)}; the keys are {sorted(BOUNDS)}")
-        bnd.update({k: float(v) for k, v in bounds.items()})
+    dist = _checked_disturbances(disturbances, dur)
+    x_res, th_res, wc, vlim = _sensor_settings(digital, x_resolution, theta_resolution, velocity_bandwidth,
+                                               voltage_limit)
+    bnd = _checked_bounds(bounds)
     x0 = np.zeros(4) if x0 is None else np.asarray(x0, dtype=np.float64)
     if x0.shape != (4,) or not np.all(np.isfinite(x0)):
         raise ValueError(f"x0 must be a finite (x, theta, x', theta') state of shape (4,); got {x0!r}")
@@ -569,39 +626,12 @@ def simulate(taus: ArrayLike, duration: float = 20.0, *, disturbances: Sequence 
         )
         carry = _initial_carry(cfg, rig, flat_taus, flat_d, x0, amplitude, omega, h, dt, K, ss_start,
                                (x_res, th_res))
-        fn = _compiled(cfg)
-        dj = jnp.asarray(flat_d, dtype=jnp.int64)
-        qs, Vs, devs = [], [], []
-        with progress_bar(progress, N * n_samples * (1 if digital else 2) > 3_000_000,
-                          total=n_seg * seg_blocks * record_every * h, desc="simulate", unit="s sim",
-                          bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} s [{elapsed}<{remaining}]") as bar:
-            for s in range(n_seg):
-                k0 = jnp.asarray(s * seg_blocks * record_every, dtype=jnp.int64)
-                carry, (q_b, V_b, dev_b) = fn(prm, carry, k0, dj)
-                qs.append(np.asarray(q_b))
-                Vs.append(np.asarray(V_b))
-                devs.append(np.asarray(dev_b))
-                bar.update(seg_blocks * record_every * h)
-        carry = jax.tree_util.tree_map(np.asarray, carry)
-
-    state = np.concatenate(qs, axis=1)[:, :n_blocks]
-    V = np.concatenate(Vs, axis=1)[:, :n_blocks]
-    dev = np.concatenate(devs, axis=1)[:, :n_blocks]
+        large = N * n_samples * (1 if digital else 2) > 3_000_000
+        carry, state, V, dev = _run_segments(cfg, prm, carry, flat_d, n_seg, n_blocks, h, progress, large)
     t = np.arange(n_blocks) * record_every * h
     x_d = amplitude * np.sin(omega * t)
 
-    cnt = carry.cnt
-    rms = np.where(cnt > 0, np.sqrt(carry.sse / np.maximum(cnt, 1)), np.nan)
-    stable = carry.exceed_k < 0
-    exceed_t = np.where(stable, np.nan, carry.exceed_k * h)
-    t0 = dist[-1].time if dist else 0.0
-    t0 = round(t0 / h) * h
-    rates = np.full(N, np.nan)
-    settle = np.full(N, np.nan)
-    for i in range(N):
-        fk = carry.freeze_k[i]
-        stop = None if np.all(fk < 0) else int(fk[fk >= 0].min()) // record_every
-        rates[i], settle[i] = _decay_and_settling(t, dev[i], t0, settle_floor, stop)
+    rms, stable, exceed_t, rates, settle = _summary(carry, t, dev, dist, h, record_every, settle_floor)
 
     settings = {
         "model": "linear" if linear else "nonlinear", "controller": controller, "duration": dur,
