@@ -474,6 +474,90 @@ def _box_dense_check(eng: _Engine, system, tau, delta, n=BOX_CHECK_POINTS):
     return out
 
 
+class _Global(NamedTuple):
+    """The global stage on its grid: axes and spacing, the map, the mesh of points, the certified
+    stable points, the objective's values, the admissible start candidates and the pocket labels."""
+
+    axes: list
+    spacing: np.ndarray
+    dmap: Any
+    mesh: np.ndarray
+    stable: np.ndarray
+    values: np.ndarray
+    candidates: np.ndarray
+    labels: np.ndarray
+
+
+def _global_stage(system, objective, inh, win, delta, grid, lower, upper):
+    """Stage 1: the certified map on the global grid, its stable pockets and the start candidates;
+    returns (:class:`_Global`, notes). Raises ScheduleError when nothing admissible is stable."""
+    notes = []
+    m = inh.size
+    axes, spacing = _global_axes(inh, win, delta, grid)
+    dmap, re_grid, ver_grid = _global_map(system, axes, m)
+    mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    admissible = np.all((mesh >= lower - 1e-12) & (mesh <= upper + 1e-12), axis=-1)
+    stable = np.isfinite(re_grid) & (re_grid < 0) & np.asarray(ver_grid, dtype=bool)   # certified only
+    nu_grid = _ctcr_nu(system, axes)
+    if nu_grid is not None:
+        disagree = int(np.sum(stable != (nu_grid == 0)))
+        if disagree:
+            notes.append(f"the spectral map and the CTCR NU map disagree on stability at {disagree} of "
+                         f"{stable.size} global grid points; only points stable in both are used")
+        stable &= nu_grid == 0
+    labels, _ = scipy.ndimage.label(stable & admissible, structure=np.ones((3,) * m))
+    if objective == "robust":
+        size = tuple(2 * steps_from(d, h) + 1 if d > 0 else 1 for d, h in zip(delta, spacing))
+        values = scipy.ndimage.maximum_filter(np.where(np.isfinite(re_grid), re_grid, np.inf), size=size,
+                                              mode="nearest")
+        candidates = admissible & (values < 0)
+        if not candidates.any():
+            values = scipy.ndimage.maximum_filter(np.where(np.isfinite(re_grid), re_grid, np.inf),
+                                                  size=tuple(max(1, s - 2) for s in size), mode="nearest")
+            candidates = admissible & (values < 0) & stable
+            notes.append("no grid box was stable with the outer grid hull; starts from the inner hull")
+    else:
+        values = re_grid
+        candidates = admissible & stable
+    if not (admissible & stable).any():
+        raise ScheduleError(
+            f"no stable point in the admissible set (tau_j >= inherent {inh.tolist()} s, inside the window) on the "
+            f"{'x'.join(str(a.size) for a in axes)} global grid: widen the window or refine it (grid=)")
+    if not candidates.any():
+        cheb = scipy.ndimage.distance_transform_cdt(stable, metric="chessboard")
+        widest = float(np.max(cheb[admissible]) * np.min(spacing)) if admissible.any() else 0.0
+        raise ScheduleError(
+            f"no admissible point has its +/- {np.asarray(delta).tolist()} s box inside a stable pocket on the global grid "
+            f"(the widest stable L-inf half-width there is about {widest * 1e3:.3g} ms): reduce the uncertainty, "
+            "widen the window, or refine the grid (grid=)")
+    return _Global(axes, spacing, dmap, mesh, stable, values, candidates, labels), notes
+
+
+def _first_verified(eng, system, refined, objective, delta):
+    """Stage 3: the best refined candidate that is stable (and, robust, whose box passes the dense
+    check and the finer worst case); returns (candidate or None, box check or None, notes)."""
+    notes = []
+    for cand in refined:
+        mdl = cand["model"]
+        if not mdl.value < 0:
+            continue
+        box_check = None
+        if objective == "robust":
+            bc = _box_dense_check(eng, system, mdl.tau, delta)
+            if bc["nu_max"] != 0 or not bc["re_max"] < 0:
+                notes.append(f"candidate {np.round(mdl.tau * 1e3, 4).tolist()} ms rejected: its box is not clear "
+                             f"on the dense check (NU max {bc['nu_max']}, Re max {bc['re_max']:.4g})")
+                continue
+            W_fine, worst_fine, *_ = _worst_case(eng, mdl.tau, delta, 5, 3)
+            if not W_fine < 0:
+                continue
+            box_check = bc
+            if W_fine > mdl.value:
+                mdl.value, mdl.worst = W_fine, worst_fine
+        return cand, box_check, notes
+    return None, None, notes
+
+
 @with_x64
 def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window: ArrayLike, objective: str = "decay",
              uncertainty: ArrayLike | None = None, step: float | None = None,
@@ -518,44 +602,11 @@ def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window:
     eng = _Engine(system)
 
     # ---- 1. global
-    axes, spacing = _global_axes(inh, win, delta, grid)
-    dmap, re_grid, ver_grid = _global_map(system, axes, m)
-    mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
-    admissible = np.all((mesh >= lower - 1e-12) & (mesh <= upper + 1e-12), axis=-1)
-    stable = np.isfinite(re_grid) & (re_grid < 0) & np.asarray(ver_grid, dtype=bool)   # certified only
-    nu_grid = _ctcr_nu(system, axes)
-    if nu_grid is not None:
-        disagree = int(np.sum(stable != (nu_grid == 0)))
-        if disagree:
-            notes.append(f"the spectral map and the CTCR NU map disagree on stability at {disagree} of "
-                         f"{stable.size} global grid points; only points stable in both are used")
-        stable &= nu_grid == 0
-    labels, _ = scipy.ndimage.label(stable & admissible, structure=np.ones((3,) * m))
-    if objective == "robust":
-        size = tuple(2 * steps_from(d, h) + 1 if d > 0 else 1 for d, h in zip(delta, spacing))
-        values = scipy.ndimage.maximum_filter(np.where(np.isfinite(re_grid), re_grid, np.inf), size=size,
-                                              mode="nearest")
-        candidates = admissible & (values < 0)
-        if not candidates.any():
-            values = scipy.ndimage.maximum_filter(np.where(np.isfinite(re_grid), re_grid, np.inf),
-                                                  size=tuple(max(1, s - 2) for s in size), mode="nearest")
-            candidates = admissible & (values < 0) & stable
-            notes.append("no grid box was stable with the outer grid hull; starts from the inner hull")
-    else:
-        values = re_grid
-        candidates = admissible & stable
-    if not (admissible & stable).any():
-        raise ScheduleError(
-            f"no stable point in the admissible set (tau_j >= inherent {inh.tolist()} s, inside the window) on the "
-            f"{'x'.join(str(a.size) for a in axes)} global grid: widen the window or refine it (grid=)")
-    if not candidates.any():
-        cheb = scipy.ndimage.distance_transform_cdt(stable, metric="chessboard")
-        widest = float(np.max(cheb[admissible]) * np.min(spacing)) if admissible.any() else 0.0
-        raise ScheduleError(
-            f"no admissible point has its +/- {np.asarray(delta).tolist()} s box inside a stable pocket on the global grid "
-            f"(the widest stable L-inf half-width there is about {widest * 1e3:.3g} ms): reduce the uncertainty, "
-            "widen the window, or refine the grid (grid=)")
-    start_list, n_pockets = _local_minima_starts(values, candidates, labels, starts, re_grid.shape)
+    glob, glob_notes = _global_stage(system, objective, inh, win, delta, grid, lower, upper)
+    notes += glob_notes
+    axes, spacing, dmap, mesh, stable = glob.axes, glob.spacing, glob.dmap, glob.mesh, glob.stable
+    start_list, n_pockets = _local_minima_starts(glob.values, glob.candidates, glob.labels, starts,
+                                                 glob.values.shape)
 
     # ---- 2. local
     if objective == "decay":
@@ -572,26 +623,8 @@ def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window:
     refined.sort(key=lambda r: r["model"].value)
 
     # ---- 3. verification of the best refined candidates
-    chosen = None
-    box_check = None
-    for cand in refined:
-        mdl = cand["model"]
-        if not mdl.value < 0:
-            continue
-        if objective == "robust":
-            bc = _box_dense_check(eng, system, mdl.tau, delta)
-            if bc["nu_max"] != 0 or not bc["re_max"] < 0:
-                notes.append(f"candidate {np.round(mdl.tau * 1e3, 4).tolist()} ms rejected: its box is not clear "
-                             f"on the dense check (NU max {bc['nu_max']}, Re max {bc['re_max']:.4g})")
-                continue
-            W_fine, worst_fine, *_ = _worst_case(eng, mdl.tau, delta, 5, 3)
-            if not W_fine < 0:
-                continue
-            box_check = bc
-            if W_fine > mdl.value:
-                mdl.value, mdl.worst = W_fine, worst_fine
-        chosen = cand
-        break
+    chosen, box_check, verify_notes = _first_verified(eng, system, refined, objective, delta)
+    notes += verify_notes
     if chosen is None:
         what = "box" if objective == "robust" else "point"
         raise ScheduleError(f"no refined {what} is stable and certified; refine the global grid (grid=) or widen the window")
