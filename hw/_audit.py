@@ -43,6 +43,8 @@ try:  # POSIX
 except ImportError:  # pragma: no cover - Windows: no lock
     fcntl = None
 
+from jaxctcr._errors import JaxctcrError
+
 HEAD_SUFFIX = ".head"
 LOCK_SUFFIX = ".lock"
 DEFAULT_MAX_BYTES = 16 << 20
@@ -53,7 +55,7 @@ _MAC_TAIL = len(_MAC_OPEN) + 64 + len(b'"}\n')  # bytes of the mac member, the c
 _HEXB = frozenset(b"0123456789abcdef")
 
 
-class AuditLogError(ValueError):
+class AuditLogError(JaxctcrError, ValueError):
     """The audit log cannot be used: held by another rig, unwritable, or failing verification."""
 
 
@@ -177,7 +179,7 @@ def _describe(rec) -> str:
     return ""
 
 
-def check_log(path, key: bytes | None = None, *, _recover: bool = False) -> dict:
+def check_log(path: str | os.PathLike, key: bytes | None = None, *, _recover: bool = False) -> dict:
     """Verify the log ``path`` with its old segments and its head record; the report as a dict.
 
     Raises :class:`LogVerifyError` naming the first bad record (file and line) on a cut, edited,
@@ -356,7 +358,7 @@ def check_log(path, key: bytes | None = None, *, _recover: bool = False) -> dict
     )
 
 
-def verify_log(path, key=None) -> int:
+def verify_log(path: str | os.PathLike, key: bytes | str | os.PathLike | None = None) -> int:
     """Number of records of the log ``path`` (all its segments); raises :class:`LogVerifyError` (a
     ValueError) naming the first bad record on a cut, edited, reordered or forged log.
 
@@ -370,7 +372,7 @@ def verify_log(path, key=None) -> int:
     return check_log(path, None if key is None else bytes(key))["records"]
 
 
-def read_log(path) -> list[dict]:
+def read_log(path: str | os.PathLike) -> list[dict]:
     """The records of the live log file (a torn last line is skipped)."""
     out = []
     with open(path, "rb") as fh:
@@ -513,7 +515,7 @@ class AuditLog:
         except LogVerifyError as exc:
             raise AuditLogError(
                 f"the audit log {p} fails verification ({exc}); it is evidence, so the rig does not touch it: "
-                "inspect it with `python -m hw.rig --verify-log FILE --key-file KEY`, move it (and its .head "
+                "inspect it with `python -m jaxctcr_rig.rig --verify-log FILE --key-file KEY`, move it (and its .head "
                 "and numbered segments) aside, or give another --log") from None
         if rep["legacy"]:
             self.recovered.append({"what": "adopt", "records": rep["records"],

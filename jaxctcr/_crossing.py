@@ -52,6 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._charfun import with_x64
+from ._errors import JaxctcrError
 from ._pencil import (MatrixReduced, PencilArrays, absent_matrix_delays, pencil_ce, reduce_matrix,
                       state_space_omega_bound, unit_margin)
 from ._system import DelaySystem, QuasiPolynomial, as_linear_dde, max_expansion_states, to_quasi_polynomial
@@ -65,7 +66,7 @@ N_OMEGA = 1 << 17
 N_OMEGA_1D = 1 << 13
 
 
-class WindowError(ValueError):
+class WindowError(JaxctcrError, ValueError):
     """A delay window that is empty, negative, not finite, or of the wrong size."""
 
 

@@ -40,6 +40,7 @@ import dataclasses
 import functools
 import time
 import warnings
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -48,9 +49,15 @@ import numpy as np
 from ._batching import Runner
 from ._certificate import DEFAULT_CHUNK, _line_batch, _walk_counts
 from ._charfun import qp_arrays, require_f64, with_x64
+from ._progress import progress_bar
 from ._realce import _ce_ds, _horner_real, _sincos
 from ._roots import ORDER_LADDER, RESIDUAL_TOL, rightmost_roots
 from ._system import as_linear_dde, check_taus
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+    from ._system import DelaySystem
+    from ._system import QuasiPolynomial
 
 #: Certificate budget per grid point, in passes of 16 adaptive steps (1024 steps).
 GRID_AP_PASSES = 64
@@ -368,9 +375,10 @@ def _coarse_roots(dde, qp, pts, keep: int, order: int, chunk: int = 256):
 
 
 @with_x64
-def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_KEEP,
-                        coarse: int = DEFAULT_COARSE, iterations=DEFAULT_ITERATIONS,
-                        chunk: int = DEFAULT_CHUNK, mesh=None, progress: bool | None = None,
+def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *, mode: str = "fast", keep: int = DEFAULT_KEEP,
+                        coarse: int = DEFAULT_COARSE, iterations: tuple[int, int] = DEFAULT_ITERATIONS,
+                        chunk: int = DEFAULT_CHUNK, mesh: jax.sharding.Mesh | None = None,
+                        progress: bool | None = None,
                         coarse_stride: tuple | None = None, coarse_order: int = COARSE_ORDER,
                         robust_chunk: int = 1024) -> FastGrid:
     """Rightmost roots on a 2-D grid of delay points by coarse eig + hierarchical Newton.
@@ -381,15 +389,15 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
             must be ordered along both axes (neighbouring indices are neighbouring delays).
         mode: "fast" (Newton continuation, no certificate) or "certified" (a rigorous
             argument-principle count on every point; points it does not confirm are recomputed
-            on the robust path).
-        keep: roots tracked per point (conjugate pairs once).
-        coarse: minimum number of eig nodes per axis (the coarse stride is a power of two).
-        iterations: Newton iterations (rounds with stride > 2, the last round).
-        chunk: points per kernel call.
-        mesh: a jax.sharding.Mesh; the per-point kernels are shard_mapped over all its axes.
-        progress: progress bar (default: more than 2e5 points).
-        coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests).
-        coarse_order: collocation order N of the coarse eig.
+            on the robust path) (default "fast").
+        keep: roots tracked per point (conjugate pairs once) (default 4).
+        coarse: minimum number of eig nodes per axis (the coarse stride is a power of two) (default 33).
+        iterations: Newton iterations (rounds with stride > 2, the last round) (default (8, 6)).
+        chunk: points per kernel call (default 16384).
+        mesh: a jax.sharding.Mesh; the per-point kernels are shard_mapped over all its axes (default None).
+        progress: progress bar (default None: for more than 2e5 points).
+        coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests) (default None).
+        coarse_order: collocation order N of the coarse eig (default 16).
     """
     from ._neutral import refuse as _refuse_neutral
     _refuse_neutral(system, "fast_rightmost_grid")
@@ -412,12 +420,8 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
     runner = Runner(mesh, chunk)
     timings = {}
     total = n1 * n2
-    show = progress if progress is not None else total > 200_000
-    bar = None
-    if show:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=total * (2 if mode == "certified" else 1), desc=f"rightmost roots ({mode})",
-                   unit="pt", unit_scale=True, smoothing=0.1)
+    bar = progress_bar(progress, total > 200_000, total=total * (2 if mode == "certified" else 1),
+                       desc=f"rightmost roots ({mode})", unit="pt", unit_scale=True, smoothing=0.1)
 
     roots = np.full((n1, n2, keep), np.nan + 0j)
     order = np.zeros((n1, n2), dtype=np.int64)
@@ -463,8 +467,7 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
             lost_total += int(lost.sum())
             if lost.any():
                 robust_fill(ci[lost], cj[lost])
-            if bar is not None:
-                bar.update(ci.size)
+            bar.update(ci.size)
             if coarse_stride is not None:
                 break
             # the coarse spacing must resolve the rotation of e^{-s h_k}: halve the stride of an
@@ -580,8 +583,7 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
             line[todo] = line_t
             verified.reshape(-1)[todo] = good
             timings["certificate_s"] = time.perf_counter() - t0
-            if bar is not None:
-                bar.update(total - todo.size)
+            bar.update(total - todo.size)
             # 4. recompute what the certificate did not confirm
             t0 = time.perf_counter()
             bad = todo[~good]
@@ -596,8 +598,7 @@ def fast_rightmost_grid(system, pts, *, mode: str = "fast", keep: int = DEFAULT_
         diagnosis[not_run] = ("not-verified: fast mode (Newton continuation, no certificate)" if mode == "fast"
                               else "not-verified: the certificate did not confirm the point")
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
 
     info = {
         "mode": mode,

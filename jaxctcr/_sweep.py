@@ -33,13 +33,24 @@ import json
 import os
 import sys
 import warnings
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ._errors import JaxctcrWarning
 from ._files import check_result_target, output_lock, remove_stale_temporaries
 from ._io import ResultFileError, atomic_h5, map_arrays, map_from_arrays, write_map_datasets
 from ._grid import delay_grid, resolve_mode
+from ._progress import progress_bar
 from ._system import as_linear_dde
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+    from typing import Callable
+    from typing import Mapping
+    from ._maps import DominantMap
+    from ._system import DelaySystem
+    from ._system import QuasiPolynomial
 
 SWEEP_FORMAT = 2
 #: Bytes of JSON kept per tile for its method settings.
@@ -52,7 +63,7 @@ class PartialFileError(ResultFileError):
     """A checkpoint file that cannot be resumed."""
 
 
-class CheckpointWarning(UserWarning):
+class CheckpointWarning(JaxctcrWarning):
     """Something about a checkpoint the user should know (e.g. tiles recomputed)."""
 
 
@@ -268,18 +279,21 @@ def _settings_bytes(settings: dict) -> bytes:
     return text.encode()
 
 
-def run_tiled_map(system, tau1, tau2, out, *, fix=None, tile_rows: int = 16, resume: bool = False,
-                  restart: bool = False, overwrite: bool = False, extras=None, progress=None,
-                  on_tile=None, **map_kwargs) -> DominantMap:
+def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: ArrayLike, out: str | os.PathLike, *,
+                  fix: Mapping[int, float] | None = None, tile_rows: int = 16, resume: bool = False,
+                  restart: bool = False, overwrite: bool = False, extras: Callable | None = None,
+                  progress: bool | None = None, on_tile: Callable[[int, int], None] | None = None,
+                  **map_kwargs) -> DominantMap | None:
     """Compute a :class:`DominantMap` tile by tile into ``out + '.partial'``, then rename to ``out``.
 
     Arguments:
-        tile_rows: rows of the tau1 grid per tile (each tile spans the whole tau2 grid).
-        resume: continue from the finished tiles of an existing partial file.
-        restart: discard an existing partial file and start afresh.
-        overwrite: replace an existing finished ``out`` (never a file that is not a jaxctcr result).
-        extras: ``extras(fh, dmap)`` may add datasets (e.g. NU regions) before the rename.
-        on_tile: ``on_tile(done, total)`` after each checkpointed tile (the CLI prints a line).
+        tile_rows: rows of the tau1 grid per tile (each tile spans the whole tau2 grid) (default 16).
+        resume: continue from the finished tiles of an existing partial file (default False).
+        restart: discard an existing partial file and start afresh (default False).
+        overwrite: replace an existing finished ``out`` (never a file that is not a jaxctcr result)
+            (default False).
+        extras: ``extras(fh, dmap)`` may add datasets (e.g. NU regions) before the rename (default None).
+        on_tile: ``on_tile(done, total)`` after each checkpointed tile (the CLI prints a line) (default None).
         map_kwargs: passed to :func:`dominant_map` for each tile (order, mode, mesh, ...).
 
     Without ``resume`` or ``restart`` an existing partial file is refused (PartialFileError). The
@@ -537,10 +551,8 @@ def _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, ext
     link.plan(~done)
     bar = None
     try:
-        show = progress if progress is not None else (sys.stderr.isatty() and todo.size > 1)
-        if show:
-            from tqdm.auto import tqdm
-            bar = tqdm(total=n_tiles, initial=int(done.sum()), desc="map tiles", unit="tile")
+        bar = progress_bar(progress, sys.stderr.isatty() and todo.size > 1, total=n_tiles,
+                           initial=int(done.sum()), desc="map tiles", unit="tile")
         for t in todo:
             rows = tile_rows_slice(t, tile_rows, n1)
             link.go()
@@ -558,8 +570,7 @@ def _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, ext
             fh["tile_done"][t] = 1
             fh.flush()                                  # ... then the flag that says it is there
             link.written()
-            if bar is not None:
-                bar.update(1)
+            bar.update(1)
             if on_tile is not None:
                 on_tile(int(np.count_nonzero(fh["tile_done"][()])), n_tiles)
     except BaseException as exc:

@@ -27,13 +27,21 @@ The derivative dCE/dtau_j is taken by JAX autodiff (:func:`jaxctcr._charfun.root
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._batching import bucket, pad_rows
 from ._charfun import characteristic_and_ds, qp_arrays, root_sensitivity, with_x64
 from ._system import to_quasi_polynomial
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+    from typing import Sequence
+    from ._system import DelaySystem
+    from ._system import QuasiPolynomial
 
 #: |Re(ds/dtau_j)| <= TANGENCY_TOL |ds/dtau_j| counts as RT_j = 0 (a tangential, non-crossing touch).
 TANGENCY_TOL = 1e-9
@@ -52,15 +60,14 @@ def _sens_single(qp, w, tau):
 _sens_batch = jax.jit(jax.vmap(_sens_single, in_axes=(None, 0, 0)))
 
 
-def _bucketed(qp, omega, taus):
-    from ._crossing import _bucket
+#: Static batch sizes of the sensitivity kernel (the crossing sweep's; one compilation each).
+_BUCKETS = (256, 2048, 16384)
 
+
+def _bucketed(qp, omega, taus):
     n = omega.shape[0]
-    N = _bucket(n)
-    if N > n:
-        omega = np.concatenate([omega, np.repeat(omega[-1:], N - n)])
-        taus = np.concatenate([taus, np.repeat(taus[-1:], N - n, axis=0)])
-    S, mult, res = _sens_batch(qp, jnp.asarray(omega), jnp.asarray(taus))
+    N = bucket(n, _BUCKETS, cap=True)
+    S, mult, res = _sens_batch(qp, jnp.asarray(pad_rows(omega, N)), jnp.asarray(pad_rows(taus, N)))
     return np.asarray(S)[:n], np.asarray(mult)[:n], np.asarray(res)[:n]
 
 
@@ -101,7 +108,7 @@ def tendencies(qp_arrs, omega, taus) -> RootTendency:
 
 
 @with_x64
-def root_tendency(system, omega, taus) -> RootTendency:
+def root_tendency(system: DelaySystem | QuasiPolynomial, omega: ArrayLike, taus: ArrayLike) -> RootTendency:
     """Root tendencies RT_j = sgn Re(ds/dtau_j) (eqs. (22)-(23)) at crossing points.
 
     Arguments:
@@ -158,7 +165,8 @@ def proposition2(qp_arrs, omega, taus, free=None, rt=None) -> Proposition2Check:
 
 
 @with_x64
-def check_proposition2(system, omega, taus, free=None) -> Proposition2Check:
+def check_proposition2(system: DelaySystem | QuasiPolynomial, omega: ArrayLike, taus: ArrayLike,
+                       free: Sequence[int] | None = None) -> Proposition2Check:
     """Check Proposition 2 (RT_j invariant under shifts of tau_j alone by 2 pi/omega) at crossing points.
 
     Arguments: as :func:`root_tendency`; ``free`` the 0-based delays to check (default all).

@@ -22,9 +22,11 @@ import secrets
 import sys
 import time
 import warnings
+from typing import Callable, Sequence
 
 import numpy as np
 
+from ._errors import JaxctcrError, JaxctcrWarning
 from ._protocol import (
     REPLY_PREFIX,
     REQUEST_PREFIX,
@@ -42,6 +44,7 @@ from ._protocol import (
     sha256_file,
     system_digest,
 )
+from ._tolerances import steps_up_to
 
 __all__ = [
     "push_delays", "read_delays", "check_pair", "RigClient",
@@ -50,7 +53,7 @@ __all__ = [
 ]
 
 
-class RigError(Exception):
+class RigError(JaxctcrError):
     """Base of every refusal or failure of a push; ``code`` names the reason."""
 
     code = "error"
@@ -83,7 +86,7 @@ class UnstablePairError(RigError):
     code = "unstable"
 
 
-class MapFileError(ValueError):
+class MapFileError(JaxctcrError, ValueError):
     """The map file is missing, not HDF5, incomplete (a checkpoint), or has no valid ``system``."""
 
 
@@ -93,11 +96,11 @@ class SystemMismatchError(RigError):
     code = "system_mismatch"
 
 
-class KeyFileWarning(UserWarning):
+class KeyFileWarning(JaxctcrWarning):
     """The key file can be read by group or others."""
 
 
-def stderr_warner(prog: str):
+def stderr_warner(prog: str) -> Callable[[str], None]:
     """A ``warn`` callback printing ``PROG: warning: MESSAGE`` on stderr (for command lines)."""
     def warn(message: str) -> None:
         print(f"{prog}: warning: {message}", file=sys.stderr)
@@ -197,7 +200,7 @@ def _map_system(path):
     return system, digest
 
 
-def check_map_file(path) -> dict:
+def check_map_file(path: str | os.PathLike) -> dict:
     """Check that ``path`` is a complete two-delay map; ``{"system", "map" (file sha256), "system_sha256"}``.
 
     Raises :class:`MapFileError` (a ValueError) naming the problem and the fix."""
@@ -212,7 +215,7 @@ def _rightmost(system, tau):
     return rightmost_roots(system, np.asarray(tau, dtype=np.float64), count=1)
 
 
-def check_pair(map_path, tau, *, _checked=None) -> dict:
+def check_pair(map_path: str | os.PathLike, tau: Sequence[float], *, _checked=None) -> dict:
     """Stability of the exact pair on the map's system.
 
     Returns ``{"stable": bool, "root": complex, "nu": int, "map": sha256 hex}``; stable means no root
@@ -380,7 +383,7 @@ class RigClient:
         why = f"{type(last_exc).__name__}: {last_exc}" if last_exc else "session kept being reset"
         raise RigUnreachable(
             f"no answer from the rig at {self.url} after {self.retries + 1} attempt(s) ({why}); check that the "
-            "rig controller is running there (python -m hw.rig --port PORT --key-file KEY) and the address")
+            "rig controller is running there (python -m jaxctcr_rig.rig --port PORT --key-file KEY) and the address")
 
     # -- operations ---------------------------------------------------------------------------
     def hello(self) -> dict:
@@ -401,7 +404,7 @@ class RigClient:
         raise RigUnreachable(
             f"no answer from the rig at {self.url} after {self.retries + 1} attempt(s) "
             f"({type(last_exc).__name__}: {last_exc}); check that the rig controller is running there "
-            "(python -m hw.rig --port PORT --key-file KEY) and the address")
+            "(python -m jaxctcr_rig.rig --port PORT --key-file KEY) and the address")
 
     def check_range(self, tau) -> tuple[int, int]:
         """Samples of the pair on the rig's grid and range (as the rig reported them in its hello);
@@ -411,7 +414,7 @@ class RigClient:
         if not all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in (dt, inherent, top)):
             raise RigRefused(f"the rig at {self.url} reported no usable dt/inherent/max_delay in its hello",
                              code="malformed")
-        lo, hi = int(round(inherent / dt)), int(math.floor(top / dt + 1e-9))
+        lo, hi = int(round(inherent / dt)), steps_up_to(top, dt)
         try:
             return (delay_samples(tau[0], "tau1", dt, lo, hi), delay_samples(tau[1], "tau2", dt, lo, hi))
         except ProtocolError as exc:
@@ -446,7 +449,9 @@ class RigClient:
         return self.request("release")
 
 
-def push_delays(rig, tau, key, map=None, force=False, reason=None, *, timeout=2.0, retries=2, warn=None) -> dict:
+def push_delays(rig: str, tau: Sequence[float], key: bytes | str | os.PathLike, map: str | os.PathLike | None = None,
+                force: bool = False, reason: str | None = None, *, timeout: float = 2.0, retries: int = 2,
+                warn: Callable[[str], None] | None = None) -> dict:
     """Push the delay pair ``tau = (tau1, tau2)`` (seconds) to the rig controller at ``rig``.
 
     Arguments:
@@ -461,7 +466,7 @@ def push_delays(rig, tau, key, map=None, force=False, reason=None, *, timeout=2.
             the rig's range checks apply.
         force, reason: push a pair the map says is unstable; the reason is required and is recorded
             in the rig's audit log.
-        warn: called with a warning message (default: :func:`warnings.warn` with :class:`KeyFileWarning`).
+        warn: called with a warning message (default None: :func:`warnings.warn` with :class:`KeyFileWarning`).
 
     Returns ``{"applied": [tau1, tau2], "samples": [n1, n2], "sample": N, "map": sha256}``: the values
     the rig applied and the sample index at which both took effect.
@@ -504,7 +509,8 @@ def push_delays(rig, tau, key, map=None, force=False, reason=None, *, timeout=2.
         return client.push(t, map_hash=map_hash, force=force, reason=reason)
 
 
-def read_delays(rig, key, *, timeout=2.0, retries=2, warn=None) -> dict:
+def read_delays(rig: str, key: bytes | str | os.PathLike, *, timeout: float = 2.0, retries: int = 2,
+                warn: Callable[[str], None] | None = None) -> dict:
     """The delays in force at the rig: ``{"tau": [tau1, tau2], "sample": N, ...}``.
 
     ``sample`` is the index at which the pair took effect (the ``sample`` of the push that set it);
