@@ -28,6 +28,7 @@ _EXPORTS = {
     **dict.fromkeys((
         "RigParams", "CartPendulum", "cart_pendulum", "linear_model", "lqr_gain", "SAMPLE_PERIOD",
         "INHERENT_DELAY", "T1", "T2", "PAPER_WINDOW", "PRINTED_K"), "_rig"),
+    "platoon": "_platoon",
     "x64": "_charfun",
     **dict.fromkeys((
         "crossing_curves", "crossing_set", "CrossingSet", "omega_bound", "CrossingCurves", "Curve",

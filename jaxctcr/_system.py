@@ -797,14 +797,22 @@ def parse_system_text(text: str, source: str = "system") -> System:
 
 
 def load_system(spec: str | os.PathLike) -> System:
-    """A system by name (``cart-pendulum``) or from a JSON system file."""
+    """A system by name (``cart-pendulum``; ``platoon`` or ``platoon:N``, the connected-vehicle
+    platoon of :func:`jaxctcr.platoon` with N followers, default 10, n = 2N) or from a JSON file."""
     if str(spec) == "cart-pendulum":
         from ._rig import cart_pendulum
         return cart_pendulum()
+    name = str(spec)
+    if (name == "platoon" or name.startswith("platoon:")) and not os.path.exists(name):
+        from ._platoon import platoon
+        count = name.partition(":")[2] or "10"
+        if not count.isdigit() or not 1 <= int(count) <= 10000:
+            raise SystemFileError(f"system {name!r}: give platoon:N with N followers, an integer in 1..10000")
+        return platoon(int(count))
     path = os.fspath(spec)
     if not os.path.exists(path):
         raise SystemFileError(
-            f"system {path!r}: no such file; give 'cart-pendulum' or the path of a JSON system file"
+            f"system {path!r}: no such file; give 'cart-pendulum', 'platoon[:N]' or the path of a JSON system file"
         )
     if not os.path.isfile(path):
         raise SystemFileError(f"system {path!r}: not a regular file; give the path of a JSON system file")

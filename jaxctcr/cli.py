@@ -210,7 +210,7 @@ def _root_json(z):
 def _add_roots(sub):
     p = sub.add_parser("roots", help="rightmost characteristic roots at delay points",
                        description="The K rightmost roots (one per conjugate pair, Im >= 0) at each point.")
-    p.add_argument("system", help="'cart-pendulum' or a JSON system file")
+    p.add_argument("system", help="'cart-pendulum', 'platoon[:N]' or a JSON system file")
     p.add_argument("--tau", nargs="+", type=float, action="append", required=True, metavar="T",
                    help="the delays of one point, seconds (repeat --tau for several points)")
     p.add_argument("--count", type=int, default=1, help="roots per point (default 1)")
@@ -315,7 +315,7 @@ def _check_roots_request(system, args):
 
 def _add_map(sub):
     p = sub.add_parser("map", help="rightmost-root / dominant time-constant map on a delay grid")
-    p.add_argument("system", help="'cart-pendulum' or a JSON system file")
+    p.add_argument("system", help="'cart-pendulum', 'platoon[:N]' or a JSON system file")
     p.add_argument("--tau1", required=True, metavar="START:STOP:NUM",
                    help="grid of the first free delay, seconds, both ends included")
     p.add_argument("--tau2", required=True, metavar="START:STOP:NUM",
@@ -365,14 +365,11 @@ def _map_regions(system, tau1, tau2, fix, args):
 
     from ._crossing import WindowError
     from ._regions import stability_map
-    from ._system import DelaySystem, max_expansion_states
+    from ._crossing import uses_matrix_ctcr
 
-    if isinstance(system, DelaySystem) and system.n_states > max_expansion_states():
-        print(f"jaxctcr map: no CTCR regions for a {system.n_states}-state system (they need the "
-              f"quasi-polynomial expansion, limited to {max_expansion_states()} states by "
-              "JAXCTCR_MAX_EXPANSION_STATES); the map is the certified spectral one (matrix path)",
-              file=sys.stderr)
-        return None
+    if uses_matrix_ctcr(system):
+        print(f"jaxctcr map: CTCR regions of a {system.n_states}-state system on its matrices (no "
+              "determinant expansion; minutes at n = 20: --no-regions skips them)", file=sys.stderr)
 
     try:
         with warnings.catch_warnings():
@@ -544,7 +541,7 @@ def _add_curves(sub):
         description="The crossing set (omega intervals, rad/s) of the system and every crossing curve "
         "(kernel and offspring, eq. (21)) inside the window, with RT_j = sgn Re(ds/dtau_j) per point. "
         "Delays in seconds.")
-    p.add_argument("system", help="'cart-pendulum' or a JSON system file")
+    p.add_argument("system", help="'cart-pendulum', 'platoon[:N]' or a JSON system file")
     p.add_argument("--window", nargs="+", required=True, metavar="LO:HI",
                    help="one LO:HI per free delay (seconds), e.g. --window 0:0.18 0:0.17")
     p.add_argument("--fix", action="append", metavar="J=VALUE",
@@ -700,7 +697,7 @@ def _add_schedule(sub):
         "eq. (25)); with --uncertainty, minimise the worst Re(s_dom) over the +/- box, which must lie in one "
         "stable pocket. Global map, then trust-region LP refinement with implicit root gradients; the "
         "margin is the L-inf distance to the nearest crossing curve. Delays in seconds.")
-    p.add_argument("system", help="'cart-pendulum' or a JSON system file")
+    p.add_argument("system", help="'cart-pendulum', 'platoon[:N]' or a JSON system file")
     p.add_argument("--inherent", nargs="+", type=float, required=True, metavar="T",
                    help="the unavoidable delays, seconds (the rig: 0.007 0.007)")
     p.add_argument("--window", nargs="+", required=True, metavar="LO:HI",

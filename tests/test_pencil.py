@@ -128,10 +128,10 @@ def test_predecessor_platoon_tau2_absent_and_closed_form():
 
 
 @pytest.mark.slow
-def test_platoon_n20_map_against_counts():
-    """The built-in platoon (N = 10, n = 20): the CTCR NU map on the matrices agrees with the
-    argument-principle count (matrix LU walk) at sampled grid points."""
-    sysp = platoon(10)
+def test_platoon_map_against_counts():
+    """The built-in platoon (N = 7, n = 14; benchmarks/ctcr_vs_n.py runs N = 10): the CTCR NU map on
+    the matrices agrees with the argument-principle count (matrix LU walk) at sampled grid points."""
+    sysp = platoon(7)
     g1 = np.linspace(0.0, 1.2, 13)
     g2 = np.linspace(0.0, 1.2, 13)
     smap = jaxctcr.stability_map(sysp, g1, g2)
