@@ -71,12 +71,17 @@ def needs_matrix_path(system) -> bool:
     return bool(dde.is_state_space and dde.n > max_expansion_states())
 
 
+def is_neutral_system(system) -> bool:
+    """A neutral system (its maps run robust: the grid continuation assumes a retarded system)."""
+    return bool(as_linear_dde(system).is_neutral)
+
+
 def resolve_mode(mode: str, system, n_points: int, mesh=None) -> str:
     """The path a map of ``n_points`` points runs for the requested ``mode``: "robust",
     "certified" or "fast" ("auto" picks robust or certified; a state-space system beyond the
-    expansion limit runs robust whatever the request)."""
+    expansion limit, and a neutral system, run robust whatever the request)."""
     check_mode(mode)
-    if mode != "robust" and needs_matrix_path(system):
+    if mode != "robust" and (needs_matrix_path(system) or is_neutral_system(system)):
         return "robust"
     if mode == "auto":
         return "certified" if mesh is not None or int(n_points) > AUTO_ROBUST_MAX_POINTS else "robust"

@@ -13,6 +13,17 @@ Map file layout (``jaxctcr map``):
     attrs: system (the system as JSON), jaxctcr_version, kind = "map", axes (1-based delay
            indices of axis 0/1), fixed (JSON {J: seconds}), method settings (JSON)
 
+    A neutral system's map also holds (attrs neutral = 1; see :class:`jaxctcr.DominantMap`):
+
+    /essential_spectrum_bound         (n1, n2) C_D(tau), the robust essential spectrum bound, 1/s
+                                      (-inf where no neutral term has a delay > 0); where C_D >= 0
+                                      nu_spectral and gamma are +inf, rightmost NaN, verified 1
+    /rightmost_attained               (n1, n2) uint8, a certified root attains the spectral abscissa;
+                                      0 at a verified point: no root right of certificate_line
+                                      (rightmost NaN, gamma the upper bound -1/certificate_line)
+    /certificate_line                 (n1, n2) abscissa of the neutral certificate, 1/s (NaN where
+                                      unknown or C_D >= 0)
+
     attrs also: complete = 1 (a sweep checkpoint FILE.h5.partial has complete = 0 and a tile ledger,
            see :mod:`jaxctcr._sweep`; :func:`read_map` refuses it)
 
@@ -92,7 +103,10 @@ def _version():
 
 #: Units of the per-point map datasets.
 MAP_UNITS = {"rightmost_re": "1/s", "rightmost_im": "rad/s", "gamma": "s", "estimate_re": "1/s",
-             "estimate_im": "rad/s"}
+             "estimate_im": "rad/s", "essential_spectrum_bound": "1/s", "certificate_line": "1/s"}
+
+#: The per-point datasets a neutral system's map adds.
+NEUTRAL_MAP_DATASETS = ("essential_spectrum_bound", "rightmost_attained", "certificate_line")
 
 
 def map_arrays(dmap) -> dict:
@@ -108,7 +122,20 @@ def map_arrays(dmap) -> dict:
         "estimate_re": np.asarray(dmap.estimate.real, dtype=np.float64),
         "estimate_im": np.abs(np.asarray(dmap.estimate.imag, dtype=np.float64)),
         "unknown_reason": reason_codes(dmap.diagnosis),
+        **({"essential_spectrum_bound": np.asarray(dmap.essential_spectrum_bound, dtype=np.float64),
+            "rightmost_attained": np.asarray(dmap.rightmost_attained).astype(np.uint8),
+            "certificate_line": np.asarray(dmap.certificate_line, dtype=np.float64)}
+           if getattr(dmap, "is_neutral", False) else {}),
     }
+
+
+def _neutral_fields(arrays: dict) -> dict:
+    """The DominantMap fields of a neutral map's datasets ({} for a retarded map)."""
+    if "essential_spectrum_bound" not in arrays:
+        return {}
+    return {"essential_spectrum_bound": np.asarray(arrays["essential_spectrum_bound"], dtype=np.float64),
+            "rightmost_attained": np.asarray(arrays["rightmost_attained"]).astype(bool),
+            "certificate_line": np.asarray(arrays["certificate_line"], dtype=np.float64)}
 
 
 def _diagnosis(codes):
@@ -126,7 +153,7 @@ def map_from_arrays(system, tau1, tau2, arrays: dict, axes, fixed, settings):
     return DominantMap(system=system, tau1=tau1, tau2=tau2, rightmost=rm, estimate=est, diagnosis=diag,
                        nu_spectral=np.asarray(arrays["nu_spectral"], dtype=np.float64),
                        verified=arrays["verified"].astype(bool), order=arrays["order"], axes=tuple(axes),
-                       fixed=dict(fixed or {}), settings=settings)
+                       fixed=dict(fixed or {}), settings=settings, **_neutral_fields(arrays))
 
 
 def write_map_datasets(fh, dmap) -> None:
@@ -151,6 +178,7 @@ def write_map_datasets(fh, dmap) -> None:
     fh.attrs["fixed"] = json.dumps({str(k): float(v) for k, v in dmap.fixed.items()})
     fh.attrs["settings"] = json.dumps(dmap.settings)
     fh.attrs["uncertified_points"] = int(dmap.verified.size - np.count_nonzero(dmap.verified))
+    fh.attrs["neutral"] = int(bool(getattr(dmap, "is_neutral", False)))
     for k, v in dmap.settings.items():
         fh.attrs[f"method_{k}"] = json.dumps(v) if not isinstance(v, (str, int, float)) else v
     fh.attrs["complete"] = 1
@@ -240,6 +268,13 @@ def read_map(path: str | os.PathLike) -> DominantMap:
         est = (get("estimate_re") + 1j * get("estimate_im")) if "estimate_re" in fh else rm
         diag = _diagnosis(get("unknown_reason")) if "unknown_reason" in fh else None
         nu = np.asarray(get("nu_spectral", np.full(rm.shape, np.nan)), dtype=np.float64)
+        if "essential_spectrum_bound" in fh:
+            neutral = _neutral_fields({k: get(k) for k in NEUTRAL_MAP_DATASETS})
+        elif system.is_neutral:
+            raise ResultFileError(f"{os.fspath(path)}: a neutral system's map without the dataset "
+                                  "'essential_spectrum_bound'; the file is incomplete or corrupt")
+        else:
+            neutral = {}
         return DominantMap(
             system=system, tau1=tau1, tau2=tau2, rightmost=rm, estimate=est, diagnosis=diag,
             nu_spectral=nu,
@@ -247,7 +282,7 @@ def read_map(path: str | os.PathLike) -> DominantMap:
             order=get("order", np.zeros(rm.shape, np.int32)),
             axes=tuple(int(v) for v in fh.attrs.get("axes", (1, 2))),
             fixed={int(k): float(v) for k, v in json.loads(fh.attrs.get("fixed", "{}")).items()},
-            settings=json.loads(fh.attrs.get("settings", "{}")),
+            settings=json.loads(fh.attrs.get("settings", "{}")), **neutral,
         )
 
 
@@ -319,7 +354,15 @@ def describe_file(path: str | os.PathLike) -> dict:
             info["grid"] = {"tau1": [float(t1.min()), float(t1.max()), int(t1.size)],
                             "tau2": [float(t2.min()), float(t2.max()), int(t2.size)],
                             "axes": attrs.get("axes"), "fixed": attrs.get("fixed")}
-            stable = (fh["stable"][()].astype(bool) if "stable" in fh else re < 0)
+            if int(np.asarray(attrs.get("neutral", 0) or 0)) and "gamma" in fh:
+                # a neutral map: stable where gamma is finite (a point whose abscissa no root attains
+                # may be stable with rightmost NaN; C_D >= 0 is never stable)
+                stable = np.isfinite(fh["gamma"][()])
+                cd = fh["essential_spectrum_bound"][()] if "essential_spectrum_bound" in fh else None
+                if cd is not None and np.isfinite(cd).any():
+                    info["essential_spectrum_bound"] = [float(np.nanmin(cd)), float(np.nanmax(cd))]
+            else:
+                stable = (fh["stable"][()].astype(bool) if "stable" in fh else re < 0)
             info["stable_fraction"] = float(np.mean(stable))
             if np.isfinite(re).any():
                 i, j = np.unravel_index(np.nanargmin(re), re.shape)

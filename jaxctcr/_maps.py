@@ -43,6 +43,22 @@ class DominantMap(CertifiedPoints):
         verified, order: per point, from :func:`rightmost_roots`.
         estimate: (n1, n2) the rightmost root found at every point, certified or not.
         diagnosis: (n1, n2) '' where certified, else the reason (see :class:`RightmostRoots`).
+
+    A neutral system's map (``is_neutral``) also holds, per point (see
+    :class:`jaxctcr.NeutralRightmostRoots`):
+
+        essential_spectrum_bound: (n1, n2) C_D(tau), the robust essential spectrum bound (-inf where
+            no neutral term has a delay > 0). Where C_D >= 0 (``nu_infinite``) infinitely many roots
+            have Re s >= 0: ``nu_spectral`` is +inf, ``gamma`` +inf, ``stable`` False and
+            ``rightmost`` NaN (there is no rightmost root), yet the point is ``verified``.
+        rightmost_attained: (n1, n2) a certified root lies right of the certificate line, so
+            ``rightmost`` attains the spectral abscissa. Where False at a verified point no root lies
+            right of ``certificate_line``: ``rightmost`` is NaN, the abscissa lies in
+            [C_D, certificate_line], and ``gamma`` is the upper bound -1/certificate_line (stable
+            where certificate_line < 0).
+        certificate_line: (n1, n2) the abscissa of the neutral certificate (NaN where unknown or
+            C_D >= 0).
+    Retarded maps leave the three None.
     """
 
     system: object
@@ -57,6 +73,9 @@ class DominantMap(CertifiedPoints):
     settings: dict = dataclasses.field(default_factory=dict)
     estimate: np.ndarray = None
     diagnosis: np.ndarray = None
+    essential_spectrum_bound: np.ndarray = None
+    rightmost_attained: np.ndarray = None
+    certificate_line: np.ndarray = None
 
     def __post_init__(self):
         verified = np.asarray(self.verified, dtype=bool)
@@ -72,6 +91,60 @@ class DominantMap(CertifiedPoints):
             diag = np.full(verified.shape, "", dtype=object)
             diag[~verified] = "not-verified"
             object.__setattr__(self, "diagnosis", diag)
+        if self.essential_spectrum_bound is not None:
+            cd = np.broadcast_to(np.asarray(self.essential_spectrum_bound, dtype=np.float64), verified.shape).copy()
+            object.__setattr__(self, "essential_spectrum_bound", cd)
+            att = (verified & np.isfinite(self.rightmost) if self.rightmost_attained is None
+                   else np.asarray(self.rightmost_attained, dtype=bool) & verified)
+            object.__setattr__(self, "rightmost_attained", att)
+            line = (np.full(verified.shape, np.nan) if self.certificate_line is None
+                    else np.asarray(self.certificate_line, dtype=np.float64))
+            with np.errstate(invalid="ignore"):
+                line = np.where(verified & ~(cd >= 0), line, np.nan)
+            object.__setattr__(self, "certificate_line", line)
+            # NU is infinite where C_D >= 0 (certified there: nothing else is claimed)
+            with np.errstate(invalid="ignore"):
+                nu = np.where(verified & (cd >= 0), np.inf, self.nu_spectral)
+            object.__setattr__(self, "nu_spectral", nu)
+
+    @property
+    def is_neutral(self) -> bool:
+        return self.essential_spectrum_bound is not None
+
+    @property
+    def nu_infinite(self) -> np.ndarray:
+        """C_D >= 0: infinitely many roots with Re s >= 0 (False everywhere for a retarded map)."""
+        if not self.is_neutral:
+            return np.zeros(np.shape(self.verified), dtype=bool)
+        with np.errstate(invalid="ignore"):
+            return self.essential_spectrum_bound >= 0
+
+    def _abscissa_bound(self):
+        """Re of the rightmost root where attained, else the certificate line (a neutral map)."""
+        with np.errstate(invalid="ignore"):
+            return np.where(self.rightmost_attained, self.rightmost.real, self.certificate_line)
+
+    @property
+    def gamma(self) -> np.ndarray:
+        """Dominant time constant -1/Re(s_dom), seconds: +inf where a certified point is not
+        asymptotically stable (and where C_D >= 0), NaN where unknown. For a neutral map at a point
+        where no root attains the abscissa: the upper bound -1/certificate_line."""
+        if not self.is_neutral:
+            return super().gamma
+        re = self._abscissa_bound()
+        with np.errstate(invalid="ignore", divide="ignore"):
+            g = np.where(re < 0, -1.0 / np.where(re < 0, re, -1.0), np.inf)
+        g = np.where(self.nu_infinite, np.inf, g)
+        return np.where(self.verified, g, np.nan)
+
+    @property
+    def stable(self) -> np.ndarray:
+        """True only where certified and Re(s_dom) < 0 (an unknown point is never stable; for a
+        neutral map also never where C_D >= 0)."""
+        if not self.is_neutral:
+            return super().stable
+        with np.errstate(invalid="ignore"):
+            return self.verified & ~self.nu_infinite & (self._abscissa_bound() < 0)
 
     def best(self):
         """(tau point (m,), rightmost root) of the certified grid point with the smallest Re(s_dom)."""
@@ -122,10 +195,9 @@ def dominant_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: A
     strict: raise :class:`jaxctcr.UncertifiedError` (carrying the map) if any point is unknown
         ("fast" mode certifies nothing, so strict needs "robust" or "certified").
     """
-    from ._neutral import refuse as _refuse_neutral
-    _refuse_neutral(system, "dominant_map")
     check_mode(mode)
     dde = as_linear_dde(system)
+    neutral = bool(dde.is_neutral)
     pts, axes = delay_grid(dde.n_delays, tau1, tau2, fix)
     requested = mode
     # the grid continuation runs on the expanded quasi-polynomial: a state-space system too large
@@ -150,6 +222,13 @@ def dominant_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: A
         }
         rightmost, nu, verified, orders = res.roots[..., 0], res.nu, res.verified, res.order
         estimate, diagnosis = res.candidates[..., 0], res.diagnosis
+        if neutral:
+            neutral_fields = dict(essential_spectrum_bound=res.essential_spectrum_bound,
+                                  rightmost_attained=res.rightmost_attained,
+                                  certificate_line=res.certificate_line)
+            settings["method"] = ("chebyshev-collocation+newton+neutral argument-principle right of the "
+                                  "essential spectrum")
+            settings["neutral"] = True
     else:
         from ._fastgrid import COARSE_ORDER, fast_rightmost_grid
         fg = fast_rightmost_grid(system, pts, mode=mode, mesh=mesh, progress=progress,
@@ -175,16 +254,19 @@ def dominant_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: A
     settings["unknown_reasons"] = reason_summary(diagnosis)
     if requested != mode:
         settings["requested_mode"] = requested
-        if requested != "auto":
+        if requested != "auto" and neutral:
+            settings["note"] = (f"mode {requested!r} (the grid continuation) does not support neutral systems "
+                                "yet; the map ran on the robust path, point by point")
+        elif requested != "auto":
             settings["note"] = (f"mode {requested!r} needs the quasi-polynomial expansion, beyond "
                                 f"{max_expansion_states()} states; the map ran on the robust matrix path")
-    if mode == "robust" and _matrix.uses_matrix_path(dde):
+    if mode == "robust" and not neutral and _matrix.uses_matrix_path(dde):
         settings["characteristic"] = "det Delta(s) by LU (matrix path)"
     dmap = DominantMap(system=system, tau1=np.asarray(tau1, dtype=np.float64).reshape(-1),
                        tau2=np.asarray(tau2, dtype=np.float64).reshape(-1),
                        rightmost=rightmost, nu_spectral=nu, verified=verified,
                        order=orders, axes=axes, fixed=dict(fix or {}), settings=settings,
-                       estimate=estimate, diagnosis=diagnosis)
+                       estimate=estimate, diagnosis=diagnosis, **(neutral_fields if neutral else {}))
     if dmap.n_unknown:
         if strict:
             raise_if_uncertified(dmap, dmap.verified, dmap.diagnosis, f"{mode} map")

@@ -115,7 +115,9 @@ def _empty_arrays(system, axes, fix):
     empty = DominantMap(system=system, tau1=np.zeros(1), tau2=np.zeros(1),
                         rightmost=np.full((1, 1), np.nan + 0j), nu_spectral=np.full((1, 1), np.nan),
                         verified=np.zeros((1, 1), bool), order=np.zeros((1, 1), np.int32),
-                        axes=axes, fixed=dict(fix or {}), settings={})
+                        axes=axes, fixed=dict(fix or {}), settings={},
+                        **({"essential_spectrum_bound": np.full((1, 1), np.nan)}
+                           if as_linear_dde(system).is_neutral else {}))
     return map_arrays(empty)
 
 
@@ -306,8 +308,6 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
     written; the result is the same as in one process, bit for bit. Returns the map on process 0,
     None on the others.
     """
-    from ._neutral import refuse as _refuse_neutral
-    _refuse_neutral(system, "run_tiled_map")
     out = os.fspath(out)
     if resume and restart:
         raise ValueError("resume and restart exclude each other: continue the checkpoint or discard it")

@@ -117,7 +117,7 @@ def _check_map_request(system, tau1, tau2, fix, tile_rows, args, limits):
     delay_grid(system.n_delays, tau1[:1], tau2[:1], fix)       # two free delays, or the reason why not
     n = system_size(system)
     est = map_estimate(n, tau1.size, tau2.size, tile_rows, _map_path(system, tau1, tau2, args), args.order,
-                       not args.no_regions)
+                       not args.no_regions and not _neutral_system(system))
     check_memory(est["memory"], limits, f"the map ({est['points']} points, tiles of {est['tile_points']} "
                  f"points at collocation order {est['order']})",
                  "use a coarser grid, fewer --tile-rows or a lower --order")
@@ -356,10 +356,20 @@ def _map_path(system, tau1, tau2, args):
     return resolve_mode(args.mode, system, tau1.size * tau2.size)
 
 
+def _neutral_system(system) -> bool:
+    from ._grid import is_neutral_system
+    return is_neutral_system(system)
+
+
 def _map_regions(system, tau1, tau2, fix, args):
     """The CTCR regions of the map's grid, computed BEFORE the sweep so that a window they cannot
     handle is refused before any tile runs (None with --no-regions)."""
     if args.no_regions:
+        return None
+    if _neutral_system(system):
+        print("jaxctcr map: the CTCR regions (nu, stable, curves/) are skipped: CTCR for neutral systems is not "
+              "implemented yet; the map holds the certified spectral results (nu_spectral, gamma) and the "
+              "essential spectrum bound per point (essential_spectrum_bound)", file=sys.stderr)
         return None
     import warnings
 
@@ -494,6 +504,15 @@ def _run_map(args):
             "mode": dmap.settings.get("mode", path),
             **({"requested_mode": args.mode} if args.mode != dmap.settings.get("mode", path) else {}),
             "recomputed_points": int(dmap.settings.get("recomputed_points", 0)), **summary}
+    if getattr(dmap, "is_neutral", False):
+        cd = dmap.essential_spectrum_bound
+        fin = cd[np.isfinite(cd)]
+        info["neutral"] = {
+            "essential_spectrum_bound": [float(fin.min()), float(fin.max())] if fin.size else None,
+            "nu_infinite_points": int(np.count_nonzero(dmap.nu_infinite & dmap.verified)),
+            "rightmost_not_attained_points": int(np.count_nonzero(dmap.verified & ~dmap.nu_infinite
+                                                                  & ~dmap.rightmost_attained)),
+            "ctcr_regions": "skipped (CTCR for neutral systems is not implemented yet)"}
     if args.json:
         _print_json(info)
     else:
