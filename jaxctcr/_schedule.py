@@ -127,13 +127,18 @@ def decay_gradient(system: DelaySystem | QuasiPolynomial, tau: ArrayLike, count:
     By implicit differentiation of CE(s; tau) = 0 at s = s_dom: ds/dtau_j = -(dCE/dtau_j)/(dCE/ds),
     dCE/dtau_j from JAX autodiff of the characteristic function (eq. (20)), dCE/ds in closed form.
     ``tie`` (relative) decides when two roots share the rightmost real part.
+
+    A neutral system: the certified roots right of its essential spectrum bound C_D; refused
+    (NeutralSystemError, with the reason) where C_D >= 0, where no root attains the spectral
+    abscissa, or where the roots could not be certified: Re s_dom has no gradient there.
     """
-    from ._neutral import refuse as _refuse_neutral
-    _refuse_neutral(system, "decay_gradient")
     m = as_linear_dde(system).n_delays
     t = check_taus(tau, m, "tau")
     if t.ndim != 1:
         raise ValueError(f"tau must be one delay point of shape ({m},); got shape {t.shape}")
+    if as_linear_dde(system).is_neutral:
+        from . import _neutral
+        return _neutral.decay_gradient(system, t, count, tie)
     eng = _Engine(system, count)
     roots, _ = eng.roots(t[None])
     S = eng.sensitivities(t[None], roots)[0]

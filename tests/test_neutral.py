@@ -266,7 +266,7 @@ def test_cli_roots_essential_spectrum_bound(tmp_path):
 
 
 @pytest.mark.parametrize("fn,args", [
-    ("crossing_set", ()), ("stability_map", ([0.1, 0.2], [0.1, 0.2])), ("dominant_map", ([0.1, 0.2], [0.1, 0.2])),
+    ("crossing_set", ()), ("stability_map", ([0.1, 0.2], [0.1, 0.2])), ("schedule", ([0.1, 0.1], [(0.1, 0.5), (0.1, 0.5)])),
     ("stability_intervals", ((0.0, 1.0),)), ("omega_bound", ())])
 def test_retarded_only_computations_refuse_neutral_systems(fn, args):
     sys2 = DelaySystem([[-1.0]], [[[0.2]], [[0.1]]], neutral=[[[0.3]], [[0.1]]])

@@ -171,3 +171,37 @@ def test_cli_map_neutral_skips_ctcr(tmp_path):
         assert "stable" not in fh and "curves" not in fh
         np.testing.assert_allclose(fh["essential_spectrum_bound"][()][:, 0], np.log(C) / np.array([0.5, 3.0]))
     assert (tmp_path / "n.png").stat().st_size > 0
+
+
+def _newton_root(a, b, c, t1, t2, s):
+    for _ in range(50):
+        s = s - _ce(a, b, c, t1, t2, s) / _ce_ds(a, b, c, t1, t2, s)
+    assert abs(_ce(a, b, c, t1, t2, s)) < 1e-12
+    return s
+
+
+@pytest.mark.parametrize("tau", [(0.5, 1.2), (1.0, 2.5)])
+def test_decay_gradient_against_numpy_finite_differences(tau):
+    g = jaxctcr.decay_gradient(system(A, B, C), tau)
+    s0 = _newton_root(A, B, C, *tau, g.rightmost)
+    assert abs(s0 - g.rightmost) < 1e-10
+    # s_dom is the rightmost root right of Re s = C_D + margin (numpy roots right of C_D + 1e-3)
+    ref = numpy_roots(A, B, C, *tau, math.log(C) / tau[0] + 1e-3)
+    assert abs(ref[0] - g.rightmost) < 1e-9
+    h = 1e-6
+    fd = []
+    for j in range(2):
+        tp, tm = list(tau), list(tau)
+        tp[j] += h
+        tm[j] -= h
+        fd.append((_newton_root(A, B, C, *tp, s0) - _newton_root(A, B, C, *tm, s0)) / (2 * h))
+    np.testing.assert_allclose(g.sensitivities[0], fd, rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(g.gradient, np.real(fd), rtol=1e-6, atol=1e-8)
+
+
+def test_decay_gradient_refused_where_no_rightmost_root():
+    with pytest.raises(jaxctcr.NeutralSystemError, match="C_D = .* >= 0"):
+        jaxctcr.decay_gradient(system(A, B, -1.5), (1.0, 1.0))
+    # tau1 = 3: no root right of the certificate line (the map test checks this against numpy)
+    with pytest.raises(jaxctcr.NeutralSystemError, match="attained by no root"):
+        jaxctcr.decay_gradient(system(A, B, C), (3.0, 1.2))
