@@ -8,8 +8,9 @@ traced kernel curves of the same system), dense random two-delay systems and the
 Prints per size and path: the crossing set + kernel curves + offspring in the window (curves),
 the NU map (map), the number of curve points, and that the two paths' NU maps are identical where
 both ran; then the fitted growth exponent (slope of log cost against log n) of the matrix path.
-Timings are whole calls in one warm process (the first size includes compilation: it is run
-twice and the second figure kept).
+Timings are whole calls in one warm process (both paths are compiled first on another system of
+the first size; the curve caches are cleared before every timed call; the map reuses the curves
+traced by the crossing_curves call just before it, as a user's session would).
 """
 
 from __future__ import annotations
@@ -25,14 +26,19 @@ from jaxctcr import DelaySystem
 
 
 def dense(n, seed=0):
-    """Stable at zero delay, loses stability inside the window (so curves cross it)."""
+    """x' = A0 x + A1 x(t - tau1) + A2 x(t - tau2) with A0 = -0.5 I + E0, A_j = -I + E_j, E dense
+    N(0, 0.3^2/n): stable at zero delay (eigenvalues near -2.5), losing stability inside the window
+    (each mode is near x' = -0.5 x - x(t - tau1) - x(t - tau2), which has crossing curves)."""
     rng = np.random.default_rng(seed)
-    A0 = rng.normal(size=(n, n)) / np.sqrt(n)
-    A0 -= np.eye(n) * (np.abs(np.linalg.eigvals(A0)).max() + 0.5)
-    return DelaySystem(A0, 0.6 / np.sqrt(n) * rng.normal(size=(2, n, n)) + 0.3 * np.eye(n) * np.array([[[-1]], [[-1]]]))
+    E = 0.3 / np.sqrt(n) * rng.normal(size=(3, n, n))
+    return DelaySystem(-0.5 * np.eye(n) + E[0], np.stack([-np.eye(n) + E[1], -np.eye(n) + E[2]]))
 
 
 def run(system, window, grid, method):
+    from jaxctcr import _crossing
+
+    _crossing._LOOP_CACHE.clear()          # every timed call traces its curves itself
+    _crossing._SET_CACHE.clear()
     t0 = time.perf_counter()
     c = jaxctcr.crossing_curves(system, window, method=method)
     t1 = time.perf_counter()
@@ -56,8 +62,9 @@ def main():
     first = True
     for n in args.sizes:
         sysm = dense(n)
-        if first:
-            run(sysm, win, 5, "matrix")          # compile once
+        if first:                                # compile once, on another system
+            run(dense(n, seed=99), win, 5, "matrix")
+            run(DelaySystem(dense(n, seed=99).A0, dense(n, seed=99).delayed), win, 5, "general")
             first = False
         tc, tm, pts, nu_m = run(sysm, win, args.grid, "matrix")
         check = ""
