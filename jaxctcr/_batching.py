@@ -25,6 +25,16 @@ def bucket(n: int, sizes: tuple[int, ...], *, cap: bool = False) -> int:
     return sizes[-1] if cap else -(-n // sizes[-1]) * sizes[-1]
 
 
+def pow2_bucket(n: int, cap: int | None = None) -> int:
+    """The static batch size for n points on a power-of-two ladder: the smallest power of two >= n and
+    >= 8; with ``cap``, at most max(cap, 8), but never below n (callers that chunk by ``cap`` pass
+    at most ``cap`` points)."""
+    b = 8
+    while b < n:
+        b *= 2
+    return b if cap is None else max(min(b, max(cap, 8)), n)
+
+
 def pad_rows(arr, size: int) -> np.ndarray:
     """``arr`` padded along axis 0 to ``size`` rows by repeating its last row (a no-op at size or
     above it); callers cut the results back to the real rows."""

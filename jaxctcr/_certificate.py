@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._batching import Runner
+from ._batching import Runner, pad_rows, pow2_bucket
 from ._charfun import QPArrays, characteristic, qp_arrays, with_x64
 from ._realce import _ce_ds, _hpoly
 from . import _matrix
@@ -326,20 +326,10 @@ def count_right_roots(system, taus, sigma=0.0, *, max_passes: int = AP_MAX_PASSE
 # A second, sampled count (independent of the walk; tests and cross-checks)
 # --------------------------------------------------------------------------------------------
 
-def _pow2_bucket(k: int, cap: int) -> int:
-    """Static batch size for k points: the next power of two (>= 8, <= max(cap, k))."""
-    b = 8
-    while b < k:
-        b *= 2
-    return max(min(b, max(cap, 8)), k)
-
-
-def _pad_rows(arr, size):
-    """Pad along axis 0 to `size` rows by repeating the first row."""
-    arr = np.asarray(arr)
-    if arr.shape[0] == size:
-        return arr
-    return np.concatenate([arr, np.repeat(arr[:1], size - arr.shape[0], axis=0)], axis=0)
+#: The former names of the shared padding helpers (:mod:`jaxctcr._batching`), still imported by
+#: :mod:`jaxctcr._roots` and :mod:`jaxctcr._neutral`.
+_pow2_bucket = pow2_bucket
+_pad_rows = pad_rows
 
 
 def _count_right_single(qp: QPArrays, p0_roots, tau, sigma, samples: int):
@@ -383,9 +373,9 @@ def _sampled_counts(qp, roots0, flat, sig, samples: int = 2048, refinements: int
     for _ in range(refinements + 1):
         if todo.size == 0:
             break
-        b = _pow2_bucket(todo.size, 4096)
-        z, ok = _count_right_batch(qp, roots0, jnp.asarray(_pad_rows(flat[todo], b)),
-                                   jnp.asarray(_pad_rows(sig[todo], b)), m)
+        b = pow2_bucket(todo.size, 4096)
+        z, ok = _count_right_batch(qp, roots0, jnp.asarray(pad_rows(flat[todo], b)),
+                                   jnp.asarray(pad_rows(sig[todo], b)), m)
         z, ok = np.asarray(z)[:todo.size], np.asarray(ok)[:todo.size]
         out[todo[ok]] = np.round(z[ok]).astype(np.int64)
         todo = todo[~ok]

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._batching import bucket, pad_rows
 from ._pencil import PencilArrays, pencil_ce, unit_margin
 
 if TYPE_CHECKING:
@@ -177,10 +178,7 @@ BUCKETS = (256, 2048, 16384)
 
 
 def _bucket(n: int) -> int:
-    for b in BUCKETS:
-        if n <= b:
-            return b
-    return BUCKETS[-1]
+    return bucket(n, BUCKETS, cap=True)
 
 
 def _padded(fn, n, consts, batched):
@@ -194,13 +192,7 @@ def _padded(fn, n, consts, batched):
         c1 = min(n, c0 + big)
         k = c1 - c0
         N = _bucket(k)
-        padded = []
-        for b in batched:
-            b = np.asarray(b)[c0:c1]
-            if N > k:
-                b = np.concatenate([b, np.repeat(b[-1:], N - k, axis=0)], axis=0)
-            padded.append(jnp.asarray(b))
-        out = fn(*consts, *padded)
+        out = fn(*consts, *(jnp.asarray(pad_rows(np.asarray(b)[c0:c1], N)) for b in batched))
         outs.append(tuple(np.asarray(o)[:k] for o in out) if isinstance(out, tuple) else np.asarray(out)[:k])
     if len(outs) == 1:
         return outs[0]

@@ -182,7 +182,9 @@ def eig_bytes(n: int, order: int, batch: int) -> float:
 
 
 def eig_batch(points: int, chunk: int = EIG_CHUNK) -> int:
-    """The padded LAPACK batch for `points` points (jaxctcr._roots._bucket)."""
+    """The padded LAPACK batch for `points` points: ``jaxctcr._batching.pow2_bucket(min(points, chunk),
+    chunk)``, the chunks of :func:`jaxctcr._roots.rightmost_roots`; written out here because this
+    module imports no JAX (the limits are checked before it loads)."""
     k = max(1, min(int(points), chunk))
     b = 8
     while b < k:

@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._batching import pad_rows, pow2_bucket
 from ._charfun import require_f64
 
 #: State-space systems with at least this many states use the matrix path (below it the
@@ -229,20 +230,6 @@ def scan_batch(M, taus, sigmas, omegas):
         taus, sigmas, omegas)
 
 
-def _pad(a, size):
-    a = np.asarray(a)
-    if a.shape[0] == size:
-        return a
-    return np.concatenate([a, np.repeat(a[:1], size - a.shape[0], axis=0)], axis=0)
-
-
-def _bucket(k: int) -> int:
-    b = 8
-    while b < k:
-        b *= 2
-    return b
-
-
 def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES, chunk: int = 256):
     """Rigorous counts of the roots with Re s > sigma at points taus (P, m); -1 where the walk
     failed, -2 where it did not finish in max_passes x AP_STEPS steps. Returns (counts int64, steps)."""
@@ -254,9 +241,9 @@ def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES
     used = 0
     for start in range(0, ok_in.size, chunk):
         idx = ok_in[start:start + chunk]
-        B = min(_bucket(idx.size), max(chunk, 8)) if idx.size <= chunk else idx.size
-        t_ = jnp.asarray(_pad(taus[idx], B))
-        s_ = jnp.asarray(_pad(sigma[idx], B))
+        B = pow2_bucket(idx.size, chunk)
+        t_ = jnp.asarray(pad_rows(taus[idx], B))
+        s_ = jnp.asarray(pad_rows(sigma[idx], B))
         om, st = _start_batch(M, t_, s_)
         for p in range(max_passes):
             st = _steps_batch(M, t_, s_, om, st, AP_STEPS)
@@ -327,6 +314,6 @@ def tendency_batch(M: MatrixArrays, omega, taus):
     omega = np.asarray(omega, dtype=np.float64)
     taus = np.asarray(taus, dtype=np.float64)
     P = omega.size
-    B = _bucket(P)
-    out = _tendency_jit(M, jnp.asarray(_pad(omega, B)), jnp.asarray(_pad(taus, B)))
+    B = pow2_bucket(P)
+    out = _tendency_jit(M, jnp.asarray(pad_rows(omega, B)), jnp.asarray(pad_rows(taus, B)))
     return tuple(np.asarray(o)[:P] for o in out)

@@ -38,11 +38,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._certificate import (_dominance_radius, _p0_roots, _pad_rows, _pow2_bucket, _sampled_counts,  # noqa: F401
+from ._batching import pad_rows, pow2_bucket
+from ._certificate import (_dominance_radius, _p0_roots, _sampled_counts,  # noqa: F401
                            _walk_counts, count_right_roots)
+# the padding helpers under their former names, imported from here by _neutral
+from ._certificate import _pad_rows, _pow2_bucket  # noqa: F401
 from ._charfun import QPArrays, characteristic_and_ds, newton_polish, qp_arrays, with_x64
 from . import _matrix
 from ._errors import raise_if_uncertified, reason_summary
+from ._progress import progress_bar
 from ._spectral import rightmost_eigenvalues
 from ._system import as_linear_dde, check_taus
 
@@ -264,8 +268,8 @@ class _QPBackend:
     def radius(self, taus, sigma):
         taus = np.asarray(taus, dtype=np.float64)
         sigma = np.asarray(sigma, dtype=np.float64)
-        b = _pow2_bucket(taus.shape[0], 4096)
-        R = np.asarray(_radius_batch(self.qp, jnp.asarray(_pad_rows(taus, b)), jnp.asarray(_pad_rows(sigma, b))))
+        b = pow2_bucket(taus.shape[0], 4096)
+        R = np.asarray(_radius_batch(self.qp, jnp.asarray(pad_rows(taus, b)), jnp.asarray(pad_rows(sigma, b))))
         R = R[:taus.shape[0]]
         p0 = np.roots(np.trim_zeros(self.qp_np.coeffs[0], "f"))
         return np.maximum(1.05 * R, 1.05 * np.max(np.abs(p0.imag), initial=0.0) + 1.0)
@@ -393,9 +397,9 @@ def _hunt(be, taus, roots, mult, lines):
     wmax = be.radius(taus, sig)
     u = np.linspace(0.0, 1.0, HUNT_SAMPLES)
     omegas = wmax[:, None] * u[None, :]
-    b = _pow2_bucket(F, 256)
-    vals = np.asarray(be.scan(jnp.asarray(_pad_rows(taus, b)), jnp.asarray(_pad_rows(sig, b)),
-                              jnp.asarray(_pad_rows(omegas, b))))[:F]
+    b = pow2_bucket(F, 256)
+    vals = np.asarray(be.scan(jnp.asarray(pad_rows(taus, b)), jnp.asarray(pad_rows(sig, b)),
+                              jnp.asarray(pad_rows(omegas, b))))[:F]
     vals = np.where(np.isfinite(vals), vals, np.inf)
     interior = np.ones_like(vals, dtype=bool)
     interior[:, 1:] &= vals[:, 1:] <= vals[:, :-1]
@@ -405,7 +409,7 @@ def _hunt(be, taus, roots, mult, lines):
     starts = sig[:, None] + 1j * np.take_along_axis(omegas, pick, axis=1)
     starts = np.where(np.isfinite(np.take_along_axis(score, pick, axis=1)) & ok_hi[:, None], starts, 0.0)
     s, resid, dmeas = (np.asarray(v)[:F] for v in be.polish(
-        jnp.asarray(_pad_rows(starts, b)), jnp.asarray(_pad_rows(taus, b)), 60))
+        jnp.asarray(pad_rows(starts, b)), jnp.asarray(pad_rows(taus, b)), 60))
     s = np.where(ok_hi[:, None], s, np.nan)
     return s, resid, dmeas
 
@@ -562,11 +566,7 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
 
     todo = np.arange(P)
     n_chunks = max(1, -(-P // chunk))
-    show = progress if progress is not None else n_chunks > 20
-    bar = None
-    if show:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=P, desc="rightmost roots", unit="pt", unit_scale=True)
+    bar = progress_bar(progress, n_chunks > 20, total=P, desc="rightmost roots", unit="pt", unit_scale=True)
     try:
         for level, N in enumerate(ladder):
             if todo.size == 0:
@@ -576,7 +576,7 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
             failed = []
             for start in range(0, todo.size, chunk):
                 idx = todo[start:start + chunk]
-                pts = jnp.asarray(_pad_rows(flat[idx], _pow2_bucket(idx.size, chunk)))
+                pts = jnp.asarray(pad_rows(flat[idx], pow2_bucket(idx.size, chunk)))
                 ev = rightmost_eigenvalues(A0, A, E, pts, N, n_cand)
                 s, resid, dmeas = (np.asarray(v)[:idx.size] for v in be.polish(ev, pts))
                 roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)
@@ -605,12 +605,10 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
                 res_nu[sel] = np.where(ok, nu[accept], np.nan)
                 res_line[sel] = np.where(ok, lines[accept], np.nan)
                 failed.append(idx[~accept])
-                if bar is not None:
-                    bar.update(int(accept.sum()))
+                bar.update(int(accept.sum()))
             todo = np.concatenate(failed) if failed else np.array([], dtype=np.int64)
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     res_roots = np.where(res_ver[:, None] | (not verify), res_cand, np.nan + 0j)
     shape = lambda a, extra=(): a.reshape(batch + extra)  # noqa: E731
     result = RightmostRoots(

@@ -22,6 +22,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ._errors import JaxctcrError, JaxctcrWarning
+from ._tolerances import whole_multiple
 
 
 class SystemError_(JaxctcrError, ValueError):
@@ -514,8 +515,8 @@ def whole_steps(taus, step: float, what: str = "samples", name: str = "taus") ->
     """Delays (seconds, already checked) as whole numbers of ``step``; refuses off-grid delays with
     the two neighbouring grid values in the message."""
     taus = np.asarray(taus, dtype=np.float64)
-    d = np.rint(taus / step)
-    bad = np.abs(taus / step - d) > 1e-6 * np.maximum(1.0, d)
+    d, ok = whole_multiple(taus, step)
+    bad = ~np.asarray(ok)
     if np.any(bad):
         t = float(taus[bad].flat[0])
         lo, hi = np.floor(t / step) * step, np.ceil(t / step) * step
@@ -523,7 +524,7 @@ def whole_steps(taus, step: float, what: str = "samples", name: str = "taus") ->
             f"{name} contains {t:.6g} s, which is not a whole number of {what} ({step * 1e3:g} ms): "
             f"delays are held in whole-{what.rstrip('s')} ring buffers; round it to {lo:.6g} or {hi:.6g} s"
         )
-    return d.astype(np.int64)
+    return np.asarray(d, dtype=np.int64)
 
 
 def parse_grid(text: str, name: str = "grid") -> np.ndarray:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxctcr._batching import bucket, pad_rows
+from jaxctcr._batching import bucket, pad_rows, pow2_bucket
 
 
 def test_bucket_picks_the_first_size_that_holds_the_points():
@@ -20,3 +20,27 @@ def test_pad_rows_repeats_the_last_row_and_leaves_full_batches_alone():
     assert p.shape == (5, 2) and (p[:3] == a).all() and (p[3:] == a[-1]).all()
     assert pad_rows(a, 3) is a and pad_rows(a, 2) is a
     assert pad_rows(np.array([1.0, 2.0]), 4).tolist() == [1.0, 2.0, 2.0, 2.0]
+
+
+def test_pow2_bucket_is_the_ladder_of_the_certificate_roots_and_matrix_paths():
+    from jaxctcr._limits import eig_batch
+
+    assert [pow2_bucket(n) for n in (0, 1, 8, 9, 100, 5000)] == [8, 8, 8, 16, 128, 8192]
+    assert [pow2_bucket(n, 256) for n in (1, 9, 200, 256)] == [8, 16, 256, 256]
+    assert pow2_bucket(300, 256) == 300 and pow2_bucket(3, 2) == 8         # never below n; cap >= 8
+    for points in (1, 7, 100, 1000, 5000):                                   # _limits' own copy agrees
+        assert eig_batch(points, 1024) == pow2_bucket(min(points, 1024), 1024)
+
+
+def test_the_crossing_kernels_pad_with_the_shared_helpers():
+    from jaxctcr._cross_kernels import BUCKETS, _bucket, _padded
+
+    assert [_bucket(n) for n in (1, 256, 257, 20000)] == [256, 256, 2048, 16384]
+    calls = []
+
+    def fn(c, x):
+        calls.append(x.shape[0])
+        return x * c
+
+    out = _padded(fn, 20000, (2.0,), (np.arange(20000.0),))
+    assert calls == [16384, 16384] and (out == 2.0 * np.arange(20000.0)).all()

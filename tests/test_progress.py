@@ -20,3 +20,13 @@ def test_a_bar_not_shown_is_a_silent_stand_in_and_a_shown_one_is_tqdm():
     with progress_bar(True, False, total=3, desc="x", file=out) as bar:
         bar.update(3)
     assert type(bar).__module__.startswith("tqdm") and "3/3" in out.getvalue()
+
+
+def test_rightmost_roots_asks_the_helper(monkeypatch, rig):
+    import jaxctcr._roots as roots
+
+    seen = []
+    monkeypatch.setattr(roots, "progress_bar",
+                        lambda p, large, **k: seen.append((p, large, k["total"])) or progress_bar(False, False))
+    roots.rightmost_roots(rig, [[0.01, 0.02], [0.02, 0.01]], 1, progress=True)
+    assert seen == [(True, False, 2)]                       # 1 chunk: large only past 20 chunks
