@@ -35,10 +35,10 @@ def dense(n, seed=0):
 
 
 def run(system, window, grid, method):
-    from jaxctcr import _crossing
+    from jaxctcr import _cross_loops, _cross_set
 
-    _crossing._LOOP_CACHE.clear()          # every timed call traces its curves itself
-    _crossing._SET_CACHE.clear()
+    _cross_loops._LOOP_CACHE.clear()       # every timed call traces its curves itself
+    _cross_set._SET_CACHE.clear()
     t0 = time.perf_counter()
     c = jaxctcr.crossing_curves(system, window, method=method)
     t1 = time.perf_counter()
