@@ -132,7 +132,7 @@ def omega_bound(system) -> float:
     |omega| <= ||A0||_2 + sum_j ||A_j||_2. The smaller bound is returned (with a 1e-9 relative margin).
     A system on the matrix CTCR path gets the state-space bound alone (no expansion).
     """
-    from ._neutral import refuse as _refuse_neutral
+    from ._system import refuse_neutral as _refuse_neutral
     _refuse_neutral(system, "omega_bound")
     if uses_matrix_ctcr(system):
         return float(state_space_omega_bound(as_linear_dde(system)) * (1 + 1e-9) + 1e-12)

@@ -110,7 +110,7 @@ def crossing_set(system, *, n_omega: int = N_OMEGA, method: str = "auto") -> Cro
     system with three or more delays, whose set is sampled on a torus grid (resolution about
     omega_max / 512).
     """
-    from ._neutral import refuse as _refuse_neutral
+    from ._system import refuse_neutral as _refuse_neutral
     _refuse_neutral(system, "crossing_set")
     absent = absent_delays(system)
     m = n_delays_of(system)
@@ -171,7 +171,7 @@ def crossing_curves(system, window, *, fix: Mapping[int, float] | None = None, n
     Returns a :class:`CrossingCurves`: the crossing set, the curve pieces in the window with omega,
     tau, RT_j = sgn Re(ds/dtau_j) per point and delay, and the kernel / degenerate flags.
     """
-    from ._neutral import refuse as _refuse_neutral
+    from ._system import refuse_neutral as _refuse_neutral
     _refuse_neutral(system, "crossing_curves")
     if method not in ("auto", "closed-form", "general", "matrix"):
         raise ValueError(f"method must be 'auto', 'closed-form', 'general' or 'matrix'; got {method!r}")

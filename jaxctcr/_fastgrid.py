@@ -399,7 +399,7 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
         coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests) (default None).
         coarse_order: collocation order N of the coarse eig (default 16).
     """
-    from ._neutral import refuse as _refuse_neutral
+    from ._system import refuse_neutral as _refuse_neutral
     _refuse_neutral(system, "fast_rightmost_grid")
     if mode not in ("fast", "certified"):
         raise ValueError(f"mode must be 'fast' or 'certified' here; got {mode!r}")

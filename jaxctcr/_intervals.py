@@ -146,7 +146,7 @@ def stability_intervals(system: DelaySystem | QuasiPolynomial, window: ArrayLike
     Returns a :class:`StabilityIntervals` (edges, NU per interval, switches with omega and RT,
     the delay margin, stable intervals, ``plot()``).
     """
-    from ._neutral import refuse as _refuse_neutral
+    from ._system import refuse_neutral as _refuse_neutral
     _refuse_neutral(system, "stability_intervals")
     qp = to_quasi_polynomial(system)
     m = qp.n_delays

@@ -58,6 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._system import NeutralSystemError, QuasiPolynomial, as_linear_dde, check_taus, to_quasi_polynomial
+from ._system import is_neutral, refuse_neutral as refuse  # noqa: F401  (re-exported; they live low in the graph)
 
 #: Distance of the lowest certificate line right of C_D, in units of 1/h_max (and at most |C_D|/2).
 NEUTRAL_MARGIN = 0.05
@@ -65,12 +66,6 @@ NEUTRAL_MARGIN = 0.05
 THETA_GRID = {1: 512, 2: 48}
 #: Evaluations allowed for the rigorous lower bound mu of |D| on Re s >= sigma (per point).
 MU_BUDGET = 2_000_000
-
-
-def is_neutral(system) -> bool:
-    if isinstance(system, QuasiPolynomial):
-        return system.is_neutral
-    return bool(getattr(system, "is_neutral", False))
 
 
 def difference_operator(system):
@@ -735,57 +730,3 @@ def rightmost_roots(system, taus, count, *, order=None, candidates=None, verify=
     return result
 
 
-def refuse(system, what: str) -> None:
-    """Raise NeutralSystemError for a neutral system in a retarded-only computation (cheap: no
-    determinant expansion)."""
-    if is_neutral(system):
-        raise NeutralSystemError(
-            f"{what} does not support neutral systems yet: its bounds and continuation assume delayed terms of "
-            "lower degree. For a neutral system use rightmost_roots (certified roots right of the essential "
-            "spectrum, NU, C_D), count_right_roots and essential_spectrum_bound")
-
-
-def decay_gradient(system, tau, count: int, tie: float):
-    """:func:`jaxctcr.decay_gradient` for a neutral system (called by it): the certified rightmost
-    roots right of C_D (:func:`rightmost_roots`) and their delay sensitivities ds/dtau_j =
-    -(dCE/dtau_j)/(dCE/ds) of the neutral characteristic function. Refused (NeutralSystemError,
-    naming the reason) where Re s_dom has no gradient: C_D >= 0 (infinitely many roots with
-    Re s >= 0, no rightmost root), no root attains the spectral abscissa (it may be the supremum
-    C_D), or the point could not be certified."""
-    from ._charfun import qp_arrays, x64
-    from ._sched_engine import _sensitivity_batch
-    from ._schedule import DecayGradient
-
-    t = np.asarray(tau, dtype=np.float64)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        res = rightmost_roots(system, t[None], count)
-    where = f"decay_gradient at tau = {t.tolist()} s"
-    cd = float(res.essential_spectrum_bound[0])
-    if res.nu_infinite[0]:
-        raise NeutralSystemError(
-            f"{where}: the essential spectrum bound C_D = {cd:.6g} >= 0, so infinitely many roots have Re s >= 0 "
-            "and there is no rightmost root to differentiate; choose delays where the difference operator is "
-            "strongly stable (C_D < 0, see essential_spectrum_bound)")
-    if not res.verified[0]:
-        raise NeutralSystemError(
-            f"{where}: the rightmost roots could not be certified ({res.diagnosis[0]}); a gradient of an "
-            "uncertified root is not reported. Try a higher order via rightmost_roots(order=...) to see why")
-    if not res.rightmost_attained[0]:
-        line = float(res.certificate_line[0])
-        raise NeutralSystemError(
-            f"{where}: no root lies right of the certificate line Re s = {line:.6g} (C_D = {cd:.6g}): the spectral "
-            "abscissa lies in [C_D, line] and may be the supremum C_D, attained by no root, so Re s_dom has no "
-            "gradient here; the essential spectrum bound C_D(tau) is what limits the decay at this point")
-    r = np.asarray(res.roots[0])
-    good = np.isfinite(r)
-    with x64():
-        qpa = qp_arrays(system)
-        S = np.array(_sensitivity_batch(qpa, jnp.asarray(np.where(good, r, 0.0)[None]), jnp.asarray(t[None])))[0]
-    S[~good] = np.nan
-    s_dom = complex(r[0])
-    second = r[1].real if r.size > 1 and np.isfinite(r[1]) else -np.inf
-    nonsmooth = bool(second >= s_dom.real - tie * max(1.0, abs(s_dom.real)))
-    grad = S[0].real
-    multiple = bool(res.multiple[0, 0]) or not bool(np.all(np.isfinite(grad)))
-    return DecayGradient(s_dom, grad, r, S, nonsmooth, multiple)

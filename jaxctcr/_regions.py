@@ -221,7 +221,7 @@ def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None,
             (:func:`jaxctcr.count_right_roots`); a disagreement raises :class:`StabilityMapError`.
         n_omega, ndiv, method: as in :func:`jaxctcr.crossing_curves`.
     """
-    from ._neutral import refuse as _refuse_neutral
+    from ._system import refuse_neutral as _refuse_neutral
     _refuse_neutral(system, "stability_map")
     m = n_delays_of(system)
     fix = check_fix(fix, m)

@@ -137,8 +137,7 @@ def decay_gradient(system: DelaySystem | QuasiPolynomial, tau: ArrayLike, count:
     if t.ndim != 1:
         raise ValueError(f"tau must be one delay point of shape ({m},); got shape {t.shape}")
     if as_linear_dde(system).is_neutral:
-        from . import _neutral
-        return _neutral.decay_gradient(system, t, count, tie)
+        return _neutral_decay_gradient(system, t, count, tie)
     eng = _Engine(system, count)
     roots, _ = eng.roots(t[None])
     S = eng.sensitivities(t[None], roots)[0]
@@ -596,7 +595,7 @@ def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window:
     when no grid point near the optimum keeps stability, SampledModelUnavailable for
     model="sampled" without the sampled-data model.
     """
-    from ._neutral import refuse as _refuse_neutral
+    from ._system import refuse_neutral as _refuse_neutral
     _refuse_neutral(system, "schedule")
     m, inh, win, delta, step = _check_inputs(system, inherent, window, objective, uncertainty, step, model)
     if not (isinstance(grid, (int, np.integer)) and grid >= 3):
@@ -861,3 +860,55 @@ def _sampled_selection(eng, system, sampled_fn, objective, tau_c, step, lower, u
             f"{np.round(tau_c * 1e3, 4).tolist()} ms ({partial['continuous_value']:.4f}) snaps to "
             f"{np.round(snap_c[kc] * 1e3, 4).tolist()} ms, where the digital loop decays at {cont_rate[kc]:.4f} 1/s")
     return tau, value, worst, float(ratef[k]), s_worst, bc, note
+
+
+def _neutral_decay_gradient(system, tau, count: int, tie: float):
+    """:func:`jaxctcr.decay_gradient` for a neutral system (called by it; here, not in _neutral, so that
+    _neutral never imports the scheduler): the certified rightmost
+    roots right of C_D (:func:`rightmost_roots`) and their delay sensitivities ds/dtau_j =
+    -(dCE/dtau_j)/(dCE/ds) of the neutral characteristic function. Refused (NeutralSystemError,
+    naming the reason) where Re s_dom has no gradient: C_D >= 0 (infinitely many roots with
+    Re s >= 0, no rightmost root), no root attains the spectral abscissa (it may be the supremum
+    C_D), or the point could not be certified."""
+    import warnings
+
+    import jax.numpy as jnp
+
+    from ._charfun import qp_arrays, x64
+    from ._neutral import rightmost_roots
+    from ._sched_engine import _sensitivity_batch
+    from ._system import NeutralSystemError
+
+    t = np.asarray(tau, dtype=np.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        res = rightmost_roots(system, t[None], count)
+    where = f"decay_gradient at tau = {t.tolist()} s"
+    cd = float(res.essential_spectrum_bound[0])
+    if res.nu_infinite[0]:
+        raise NeutralSystemError(
+            f"{where}: the essential spectrum bound C_D = {cd:.6g} >= 0, so infinitely many roots have Re s >= 0 "
+            "and there is no rightmost root to differentiate; choose delays where the difference operator is "
+            "strongly stable (C_D < 0, see essential_spectrum_bound)")
+    if not res.verified[0]:
+        raise NeutralSystemError(
+            f"{where}: the rightmost roots could not be certified ({res.diagnosis[0]}); a gradient of an "
+            "uncertified root is not reported. Try a higher order via rightmost_roots(order=...) to see why")
+    if not res.rightmost_attained[0]:
+        line = float(res.certificate_line[0])
+        raise NeutralSystemError(
+            f"{where}: no root lies right of the certificate line Re s = {line:.6g} (C_D = {cd:.6g}): the spectral "
+            "abscissa lies in [C_D, line] and may be the supremum C_D, attained by no root, so Re s_dom has no "
+            "gradient here; the essential spectrum bound C_D(tau) is what limits the decay at this point")
+    r = np.asarray(res.roots[0])
+    good = np.isfinite(r)
+    with x64():
+        qpa = qp_arrays(system)
+        S = np.array(_sensitivity_batch(qpa, jnp.asarray(np.where(good, r, 0.0)[None]), jnp.asarray(t[None])))[0]
+    S[~good] = np.nan
+    s_dom = complex(r[0])
+    second = r[1].real if r.size > 1 and np.isfinite(r[1]) else -np.inf
+    nonsmooth = bool(second >= s_dom.real - tie * max(1.0, abs(s_dom.real)))
+    grad = S[0].real
+    multiple = bool(res.multiple[0, 0]) or not bool(np.all(np.isfinite(grad)))
+    return DecayGradient(s_dom, grad, r, S, nonsmooth, multiple)

@@ -831,3 +831,22 @@ def load_system(spec: str | os.PathLike) -> System:
     except UnicodeDecodeError:
         raise SystemFileError(f"{path}: not a UTF-8 text file; a system file is JSON") from None
     return parse_system_text(text, source=path)
+
+
+# Neutral-system guards: here, at the bottom of the import graph, so that every retarded-only
+# computation can refuse a neutral system without importing jaxctcr._neutral (no cycle).
+
+def is_neutral(system) -> bool:
+    if isinstance(system, QuasiPolynomial):
+        return system.is_neutral
+    return bool(getattr(system, "is_neutral", False))
+
+
+def refuse_neutral(system, what: str) -> None:
+    """Raise NeutralSystemError for a neutral system in a retarded-only computation (cheap: no
+    determinant expansion)."""
+    if is_neutral(system):
+        raise NeutralSystemError(
+            f"{what} does not support neutral systems yet: its bounds and continuation assume delayed terms of "
+            "lower degree. For a neutral system use rightmost_roots (certified roots right of the essential "
+            "spectrum, NU, C_D), count_right_roots and essential_spectrum_bound")
