@@ -16,7 +16,7 @@ import numpy as np
 from ._charfun import qp_arrays
 from ._cross_kernels import _scatter, _seed_grid
 from ._errors import JaxctcrError
-from ._pencil import absent_matrix_delays, reduce_matrix, state_space_omega_bound
+from ._pencil import absent_matrix_delays, full_taus, reduce_matrix, state_space_omega_bound
 from ._system import DelaySystem, QuasiPolynomial, as_linear_dde, max_expansion_states, to_quasi_polynomial
 
 
@@ -223,13 +223,7 @@ class Reduced:
 
     def full_taus(self, omega, phi) -> np.ndarray:
         """Delay points (P, m), seconds, from kernel coordinates (omega (P,), phi (P, mf))."""
-        omega = np.asarray(omega, dtype=np.float64)
-        out = np.zeros(omega.shape + (self.m,))
-        for i, j in enumerate(self.free):
-            out[..., j] = np.asarray(phi)[..., i] / omega
-        for j, v in self.fix.items():
-            out[..., j - 1] = v
-        return out
+        return full_taus(omega, phi, self.free, self.fix, self.m)
 
 
 def reduce_system(system, fix: Mapping[int, float] | None = None, free: Sequence[int] | None = None,

@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from fractions import Fraction
 
 import jax
@@ -613,8 +612,8 @@ class NeutralRightmostRoots:
 def rightmost_roots(system, taus, count, *, order=None, candidates=None, verify=True, chunk=1024,
                     progress=None, strict=False):
     """:func:`jaxctcr.rightmost_roots` for a neutral system (called by it; same arguments)."""
-    from ._errors import raise_if_uncertified, reason_summary
-    from ._roots import ORDER_LADDER, _fold_and_dedupe, _pad_rows, _polish_batch, _pow2_bucket, _weights
+    from ._roots import (ORDER_LADDER, _fold_and_dedupe, _pad_rows, _polish_batch, _pow2_bucket, _weights,
+                         report_uncertified)
     from ._charfun import qp_arrays
     from ._spectral import rightmost_eigenvalues
 
@@ -719,14 +718,8 @@ def rightmost_roots(system, taus, count, *, order=None, candidates=None, verify=
         certificate_line=shape(lines), candidates=shape(cand_out, (count,)), diagnosis=shape(diag),
         essential_spectrum_bound=shape(C), essential_spectrum_nominal=shape(Cn), nu_infinite=shape(nu_inf),
         rightmost_attained=shape(attained), chain_side=shape(side))
-    if verify and not ver.all():
-        if strict:
-            raise_if_uncertified(result, ver, diag, "rightmost-root computation")
-        reasons = ", ".join(f"{k}: {v}" for k, v in sorted(reason_summary(diag).items()))
-        warnings.warn(
-            f"{int((~ver).sum())} of {P} delay points could not be certified up to order N = {ladder[-1]} "
-            f"({reasons}); they are marked unknown (NaN roots, nu and gamma; see .diagnosis). strict=True "
-            "makes this an error", RuntimeWarning, stacklevel=3)
+    if verify:
+        report_uncertified(result, ver, diag, ladder[-1], strict, stacklevel=3)
     return result
 
 

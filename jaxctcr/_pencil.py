@@ -148,13 +148,7 @@ class MatrixReduced:
         return matrix_arrays(self.dde)
 
     def full_taus(self, omega, phi) -> np.ndarray:
-        omega = np.asarray(omega, dtype=np.float64)
-        out = np.zeros(omega.shape + (self.m,))
-        for i, j in enumerate(self.free):
-            out[..., j] = np.asarray(phi)[..., i] / omega
-        for j, v in self.fix.items():
-            out[..., j - 1] = v
-        return out
+        return full_taus(omega, phi, self.free, self.fix, self.m)
 
     def zero_root(self) -> bool:
         """s = 0 is a root for every delay: A0 + sum_l A_l singular (relative to its norm)."""
@@ -216,6 +210,19 @@ class MatrixReduced:
     def points_1d_roots(self, w) -> np.ndarray:
         """One free delay: z at each crossing frequency (B, r)."""
         return self.last_roots(np.asarray(w, dtype=np.float64), np.zeros((np.size(w), 0)))
+
+
+def full_taus(omega, phi, free, fix, m) -> np.ndarray:
+    """Delay points (P, m), seconds, from kernel coordinates (omega (P,), phi (P, mf)): tau_j =
+    phi_j / omega for the free delays, the fixed ones ({J: s}, 1-based) as given. Shared by both
+    reduced problems (:class:`jaxctcr._cross_problem.Reduced` and :class:`MatrixReduced`)."""
+    omega = np.asarray(omega, dtype=np.float64)
+    out = np.zeros(omega.shape + (m,))
+    for i, j in enumerate(free):
+        out[..., j] = np.asarray(phi)[..., i] / omega
+    for j, v in fix.items():
+        out[..., j - 1] = v
+    return out
 
 
 def _solve(M, R):

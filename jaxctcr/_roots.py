@@ -616,12 +616,21 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
         multiple=shape(res_mult, (count,)), residual=shape(res_resid, (count,)),
         order=shape(res_order), certificate_line=shape(res_line),
         candidates=shape(res_cand, (count,)), diagnosis=shape(res_diag))
-    if verify and not res_ver.all():
-        if strict:
-            raise_if_uncertified(result, res_ver, res_diag, "rightmost-root computation")
-        reasons = ", ".join(f"{k}: {v}" for k, v in sorted(reason_summary(res_diag).items()))
-        warnings.warn(
-            f"{int((~res_ver).sum())} of {P} delay points could not be certified up to order "
-            f"N = {ladder[-1]} ({reasons}); they are marked unknown (NaN roots, nu and gamma; "
-            "see RightmostRoots.diagnosis). strict=True makes this an error", RuntimeWarning, stacklevel=2)
+    if verify:
+        report_uncertified(result, res_ver, res_diag, ladder[-1], strict, stacklevel=2)
     return result
+
+
+def report_uncertified(result, verified, diagnosis, top_order: int, strict: bool, stacklevel: int = 3) -> None:
+    """Uncertified points of a rightmost-root result: UncertifiedError under ``strict``, else one
+    warning naming the reasons (shared by the retarded and the neutral drivers)."""
+    if verified.all():
+        return
+    if strict:
+        raise_if_uncertified(result, verified, diagnosis, "rightmost-root computation")
+    reasons = ", ".join(f"{k}: {v}" for k, v in sorted(reason_summary(diagnosis).items()))
+    warnings.warn(
+        f"{int((~verified).sum())} of {verified.size} delay points could not be certified up to order "
+        f"N = {top_order} ({reasons}); they are marked unknown (NaN roots, nu and gamma; "
+        f"see {type(result).__name__}.diagnosis). strict=True makes this an error", RuntimeWarning,
+        stacklevel=stacklevel + 1)
