@@ -375,19 +375,26 @@ class CachedKernel:
         return self._plain
 
     def __call__(self, *args):
+        """Arguments are arrays or pytrees of arrays (tuples, NamedTuples such as
+        :class:`jaxctcr._pencil.PencilArrays`): the export takes their leaves, and the tree's
+        structure (its node types' names included) is part of the key."""
         import jax
 
         if not self.exportable or jax.config.jax_default_device is not None:
             return self.plain()(*args)          # (a default device: the export is for the backend's)
-        sig = tuple((tuple(getattr(a, "shape", ())), str(getattr(a, "dtype", type(a).__name__))) for a in args)
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        flat = tree == jax.tree_util.tree_structure(tuple(range(len(leaves))))
+        sig = tuple((tuple(getattr(a, "shape", ())), str(getattr(a, "dtype", type(a).__name__))) for a in leaves)
+        if not flat:
+            sig = (("tree", str(tree)),) + sig
         if sig not in self._calls:
-            self._calls[sig] = self._build(args, sig)
+            self._calls[sig] = self._build(leaves, sig, None if flat else tree)
         call = self._calls[sig]
         if call is None:
             return self.plain()(*args)
-        return call(*args)
+        return call(*leaves)
 
-    def _build(self, args, sig):
+    def _build(self, leaves, sig, tree=None):
         import jax
 
         folder = export_dir()
@@ -403,9 +410,14 @@ class CachedKernel:
             try:
                 from jax import export as jex
 
+                if tree is None:
+                    target = self.plain()
+                else:                              # the kernel on the leaves of its pytree arguments
+                    part = self._partial
+                    target = jax.jit(lambda *lv: part(*jax.tree_util.tree_unflatten(tree, lv)))
                 specs = [jax.ShapeDtypeStruct(np_shape, dt) for np_shape, dt in
-                         ((tuple(getattr(a, "shape", ())), getattr(a, "dtype", None)) for a in args)]
-                exp = jex.export(self.plain())(*specs)
+                         ((tuple(getattr(a, "shape", ())), getattr(a, "dtype", None)) for a in leaves)]
+                exp = jex.export(target)(*specs)
                 payload = _exported_payload(exp)
             except Exception:                      # not exportable: plain jit
                 return None

@@ -16,7 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._batching import bucket, pad_rows
+from ._batching import bucket, pad_rows, to_device
+from ._cache import CachedKernel
 from ._pencil import PencilArrays, pencil_ce, unit_margin
 
 if TYPE_CHECKING:
@@ -164,12 +165,34 @@ def _residual_point(arrs, x, wscale):
     return jnp.abs(v) / scale, jnp.sqrt(jnp.maximum(lmin, 0.0)) / scale
 
 
-# jitted, vmapped entry points (arrays as arguments: one compilation per shape)
-_residual_batch = jax.jit(jax.vmap(_residual_point, in_axes=(None, 0, None)))
-_project_batch = jax.jit(jax.vmap(_project_point, in_axes=(None, 0, None)))
-_project_face_batch = jax.jit(jax.vmap(_project_on_face, in_axes=(None, 0, None, 0, 0)))
-_affine_margin_batch = jax.jit(jax.vmap(_affine_margin, in_axes=(None, None, 0)))
-_affine_kernel2_batch = jax.jit(jax.vmap(_affine_kernel2, in_axes=(None, None, 0)))
+# jitted, vmapped entry points (arrays as arguments: one compilation per shape), traced and
+# lowered once per argument signature across processes (:class:`jaxctcr._cache.CachedKernel`)
+
+def _residual_arrays(arrs, X, wscale):
+    return jax.vmap(_residual_point, in_axes=(None, 0, None))(arrs, X, wscale)
+
+
+def _project_arrays(arrs, X, wscale):
+    return jax.vmap(_project_point, in_axes=(None, 0, None))(arrs, X, wscale)
+
+
+def _project_face_arrays(arrs, X, wscale, face, bound):
+    return jax.vmap(_project_on_face, in_axes=(None, 0, None, 0, 0))(arrs, X, wscale, face, bound)
+
+
+def _affine_margin_arrays(arrs, G, w):
+    return jax.vmap(_affine_margin, in_axes=(None, None, 0))(arrs, G, w)
+
+
+def _affine_kernel2_arrays(arrs, G, w):
+    return jax.vmap(_affine_kernel2, in_axes=(None, None, 0))(arrs, G, w)
+
+
+_residual_batch = CachedKernel(_residual_arrays)
+_project_batch = CachedKernel(_project_arrays)
+_project_face_batch = CachedKernel(_project_face_arrays)
+_affine_margin_batch = CachedKernel(_affine_margin_arrays)
+_affine_kernel2_batch = CachedKernel(_affine_kernel2_arrays)
 
 
 #: Static batch sizes of the vmapped kernels (few shapes, so few compilations); larger batches are
@@ -192,7 +215,7 @@ def _padded(fn, n, consts, batched):
         c1 = min(n, c0 + big)
         k = c1 - c0
         N = _bucket(k)
-        out = fn(*consts, *(jnp.asarray(pad_rows(np.asarray(b)[c0:c1], N)) for b in batched))
+        out = fn(*consts, *(to_device(pad_rows(np.asarray(b)[c0:c1], N)) for b in batched))
         outs.append(tuple(np.asarray(o)[:k] for o in out) if isinstance(out, tuple) else np.asarray(out)[:k])
     if len(outs) == 1:
         return outs[0]
@@ -283,7 +306,12 @@ def _seed_grid_fn(arrs, S, w, th1):
     return _z_last_roots(arrs, S, w, (th1,))
 
 
-_seed_grid = jax.jit(jax.vmap(jax.vmap(_seed_grid_fn, in_axes=(None, None, None, 0)), in_axes=(None, None, 0, None)))
+def _seed_grid_arrays(arrs, S, w, th1):
+    return jax.vmap(jax.vmap(_seed_grid_fn, in_axes=(None, None, None, 0)), in_axes=(None, None, 0, None))(
+        arrs, S, w, th1)
+
+
+_seed_grid = CachedKernel(_seed_grid_arrays)
 
 
 def _affine_margin1(arrs, G, w):
@@ -299,44 +327,58 @@ def _tools_fun(kind):
             "pencil1": unit_margin}[kind]
 
 
+def _margin_fun(params, w, kind):
+    return _tools_fun(kind)(*params, w)
+
+
+def _bisect_point(params, a, b, kind):
+    fa = _margin_fun(params, a, kind)
+
+    def body(_, ab):
+        a, b, fa = ab
+        mid = 0.5 * (a + b)
+        fm = _margin_fun(params, mid, kind)
+        same = (fm >= 0) == (fa >= 0)
+        return jnp.where(same, mid, a), jnp.where(same, b, mid), jnp.where(same, fm, fa)
+
+    a, b, _ = jax.lax.fori_loop(0, 64, body, (a, b, fa))
+    return 0.5 * (a + b)
+
+
+def _golden_point(params, a, b, sign, kind):
+    gr = (math.sqrt(5.0) - 1.0) / 2.0
+
+    def body(_, st):
+        a, b = st
+        c = b - gr * (b - a)
+        d = a + gr * (b - a)
+        left = sign * _margin_fun(params, c, kind) > sign * _margin_fun(params, d, kind)
+        return jnp.where(left, a, c), jnp.where(left, d, b)
+
+    a, b = jax.lax.fori_loop(0, 80, body, (a, b))
+    x = 0.5 * (a + b)
+    return x, _margin_fun(params, x, kind)
+
+
+def _bisect_arrays(params, a, b, *, kind):
+    return jax.vmap(lambda lo, hi: _bisect_point(params, lo, hi, kind))(a, b)
+
+
+def _golden_arrays(params, a, b, sign, *, kind):
+    return jax.vmap(lambda lo, hi, sg: _golden_point(params, lo, hi, sg, kind))(a, b, sign)
+
+
+def _margin_arrays(params, w, *, kind):
+    return jax.vmap(lambda x: _margin_fun(params, x, kind))(w)
+
+
 @functools.lru_cache(maxsize=None)
 def _root_tools(kind: str):
-    """Jitted vmapped (bisection, golden-section extremum, evaluation) of a scalar margin f(params, w)."""
-    f = _tools_fun(kind)
-
-    def fun(params, w):
-        return f(*params, w)
-
-    def bisect(params, a, b):
-        fa = fun(params, a)
-
-        def body(_, ab):
-            a, b, fa = ab
-            mid = 0.5 * (a + b)
-            fm = fun(params, mid)
-            same = (fm >= 0) == (fa >= 0)
-            return jnp.where(same, mid, a), jnp.where(same, b, mid), jnp.where(same, fm, fa)
-
-        a, b, _ = jax.lax.fori_loop(0, 64, body, (a, b, fa))
-        return 0.5 * (a + b)
-
-    def golden(params, a, b, sign):
-        gr = (math.sqrt(5.0) - 1.0) / 2.0
-
-        def body(_, st):
-            a, b = st
-            c = b - gr * (b - a)
-            d = a + gr * (b - a)
-            left = sign * fun(params, c) > sign * fun(params, d)
-            return jnp.where(left, a, c), jnp.where(left, d, b)
-
-        a, b = jax.lax.fori_loop(0, 80, body, (a, b))
-        x = 0.5 * (a + b)
-        return x, fun(params, x)
-
-    return (jax.jit(jax.vmap(bisect, in_axes=(None, 0, 0))),
-            jax.jit(jax.vmap(golden, in_axes=(None, 0, 0, 0))),
-            jax.jit(jax.vmap(fun, in_axes=(None, 0))))
+    """Jitted vmapped (bisection, golden-section extremum, evaluation) of a scalar margin f(params, w)
+    (exported once per signature: :class:`jaxctcr._cache.CachedKernel`)."""
+    static = (("kind", str(kind)),)
+    return (CachedKernel(_bisect_arrays, static), CachedKernel(_golden_arrays, static),
+            CachedKernel(_margin_arrays, static))
 
 
 # --------------------------------------------------------------------------------------------
@@ -360,4 +402,8 @@ def _fold_point(arrs, x):
     return y, jnp.abs(v) / jnp.maximum(scale, 1e-300)
 
 
-_fold_batch = jax.jit(jax.vmap(_fold_point, in_axes=(None, 0)))
+def _fold_arrays(arrs, X):
+    return jax.vmap(_fold_point, in_axes=(None, 0))(arrs, X)
+
+
+_fold_batch = CachedKernel(_fold_arrays)

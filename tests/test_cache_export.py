@@ -173,3 +173,34 @@ def test_two_processes_sharing_the_folder(tmp_path):
     assert third.returncode == 0, third.stderr[-3000:]
     assert json.loads([ln for ln in third.stdout.splitlines() if ln.startswith("RESULT ")][-1][7:]) == results[0]
     assert sorted(os.listdir(folder)) == files       # loaded, nothing rebuilt
+
+
+def test_pytree_arguments_are_exported_and_the_tree_is_in_the_key(folder, monkeypatch):
+    """The CTCR kernels take a NamedTuple of arrays (PencilArrays) or a tuple (Reduced.arrays()):
+    the export runs on the leaves, the result equals plain jit, a new kernel object loads the file,
+    and the same leaves under another tree structure are another file."""
+    from jaxctcr import _cross_kernels as K
+    from jaxctcr._pencil import PencilArrays
+
+    rng = np.random.default_rng(5)
+    with x64():
+        n = 3
+        P = PencilArrays(jnp.asarray(rng.normal(size=(n, n)) - 2 * np.eye(n)), jnp.asarray(rng.normal(size=(2, n, n))),
+                         jnp.asarray([[1.0, 0.0], [0.0, 1.0]]), jnp.zeros(2), jnp.asarray(3.0), jnp.asarray([1.5, 1.5]))
+        X = jnp.asarray(np.column_stack([rng.uniform(0.5, 3, 8), rng.uniform(0, 6, (8, 2))]))
+        ws = jnp.asarray(2.0)
+        ref = jax.jit(K._residual_arrays)(P, X, ws)
+        got = _cache.CachedKernel(K._residual_arrays)(P, X, ws)
+        assert _same(got, ref)
+        files = _files(folder)
+        assert len(files) == 1 and files[0].startswith("_residual_arrays-")
+        _no_export(monkeypatch)
+        assert _same(_cache.CachedKernel(K._residual_arrays)(P, X, ws), ref) and _files(folder) == files
+        monkeypatch.undo()
+        monkeypatch.setattr(_cache, "export_dir", lambda: str(folder))
+        # the same leaves as a plain tuple: the quasi-polynomial dispatch of _ce, another key
+        coeffs = jnp.asarray([[1.0, 2.0, 1.0], [0.0, 0.5, 0.2], [0.0, 0.0, 0.3]])
+        arrs = (coeffs, jnp.asarray([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]), jnp.zeros(3))
+        ref2 = jax.jit(K._residual_arrays)(arrs, X, ws)
+        assert _same(_cache.CachedKernel(K._residual_arrays)(arrs, X, ws), ref2)
+        assert len(_files(folder)) == 2
