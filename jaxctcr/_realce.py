@@ -110,6 +110,43 @@ def _ce_ds_line(coeffs, h, mags, scale_poly, x, y):
     return fr, fi, gr, gi, _hpoly(scale_poly, jnp.sqrt(x * x + y * y))
 
 
+def _horner_real2(row, x, y):
+    """:func:`_horner_real` with the second derivative: (pr, pi, dr, di, d2r, d2i), p'' = 2 * the
+    third accumulator of the Horner scheme."""
+    pr = jnp.zeros_like(x)
+    pi = jnp.zeros_like(x)
+    dr = jnp.zeros_like(x)
+    di = jnp.zeros_like(x)
+    er = jnp.zeros_like(x)
+    ei = jnp.zeros_like(x)
+    for c in row:
+        er, ei = er * x - ei * y + dr, er * y + ei * x + di
+        dr, di = dr * x - di * y + pr, dr * y + di * x + pi
+        pr, pi = pr * x - pi * y + c, pr * y + pi * x
+    return pr, pi, dr, di, 2.0 * er, 2.0 * ei
+
+
+def _ce_ds2_line(coeffs, h, mags, scale_poly, x, y):
+    """:func:`_ce_ds_line` with the second derivative: (fr, fi, gr, gi, g2r, g2i, scale), where
+    d^2 CE / ds^2 = sum_k (p_k'' - 2 h_k p_k' + h_k^2 p_k) e^{-s h_k}."""
+    K, n1 = coeffs.shape
+    fr = fi = gr = gi = qr = qi = None
+    for k in range(K):
+        pr, pi, dr, di, er, ei = _horner_real2([coeffs[k, i] for i in range(n1)], x, y)
+        if k == 0:
+            fr, fi, gr, gi, qr, qi = pr, pi, dr, di, er, ei
+            continue
+        sn, cs = _sincos(y * h[k])
+        cr, ci = mags[k] * cs, -mags[k] * sn
+        hk = h[k]
+        ur, ui = dr - hk * pr, di - hk * pi
+        vr, vi = er - 2.0 * hk * dr + hk * hk * pr, ei - 2.0 * hk * di + hk * hk * pi
+        fr, fi = fr + pr * cr - pi * ci, fi + pr * ci + pi * cr
+        gr, gi = gr + ur * cr - ui * ci, gi + ur * ci + ui * cr
+        qr, qi = qr + vr * cr - vi * ci, qi + vr * ci + vi * cr
+    return fr, fi, gr, gi, qr, qi, _hpoly(scale_poly, jnp.sqrt(x * x + y * y))
+
+
 def _hpoly(c, r):
     """Horner evaluation of a real polynomial (coefficients c, highest first) at real r."""
     v = jnp.zeros_like(r)

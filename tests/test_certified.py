@@ -252,3 +252,52 @@ def test_stability_intervals_closed_forms():
         jaxctcr.stability_intervals(TWO, (0.0, 1.0))
     with pytest.raises(jaxctcr.WindowError):
         jaxctcr.stability_intervals(qp, (1.0, 0.5))
+
+
+def _lambert_counts(a, tau, sigmas, branches=400):
+    """Roots of s + a e^{-s tau}: s_k = W_k(-a tau) / tau for every branch k (Lambert W, scipy):
+    the number with Re s > sigma for each sigma (the branches' real parts decrease with |k|)."""
+    import scipy.special
+
+    re = np.array([scipy.special.lambertw(-a * tau, k).real / tau for k in range(-branches, branches + 1)])
+    return np.array([int(np.sum(re > sg)) for sg in sigmas]), np.sort(re)[::-1]
+
+
+@pytest.mark.parametrize("a,tau", [(1.0, 0.5), (1.0, 2.0), (3.0, 1.3), (-0.5, 0.8), (20.0, 0.05)])
+def test_walk_counts_equal_lambert_w_near_every_root(a, tau):
+    """The adaptive walk's counts (both step rules of the module docstring, the chord's crossing
+    test) against the exact count from the Lambert W branches, on lines 1e-3 above and below each
+    of the 12 rightmost root real parts (hard lines: a root almost on them, many short steps) and
+    between them."""
+    _, re = _lambert_counts(a, tau, [0.0])
+    tops = np.unique(np.round(re, 9))[::-1][:12]       # distinct real parts (a pair shares one)
+    sig = np.concatenate([tops + 1e-3, tops - 1e-3, 0.5 * (tops[:-1] + tops[1:])])
+    want, _ = _lambert_counts(a, tau, sig)
+    qp = QuasiPolynomial([[0], [1]], [[1.0, 0.0], [a]])
+    with x64():
+        got, _ = C._walk_counts(qp, np.full((sig.size, 1), tau), sig)
+    assert np.array_equal(got, want), (got, want)
+
+
+def test_second_derivative_of_the_line_kernel_against_numpy():
+    """_realce._ce_ds2_line's CE, CE', CE'' against numpy (np.polyder, complex exponentials) for a
+    random three-term quasi-polynomial of degree 4 at points on a line."""
+    from jaxctcr._realce import _ce_ds2_line
+
+    rng = np.random.default_rng(11)
+    c = rng.normal(size=(3, 5))
+    c[1:, 0] = 0.0
+    h = np.array([0.0, 0.37, 1.21])
+    x, ys = -0.4, np.linspace(-3.0, 25.0, 57)
+    s = x + 1j * ys
+    want = [sum(np.polyval(np.polyder(np.poly1d(c[k]), 0).c, s) * np.exp(-s * h[k]) for k in range(3))]
+    d = [np.poly1d(c[k]) for k in range(3)]
+    f1 = sum((np.polyval(d[k].deriv(1).c, s) - h[k] * np.polyval(d[k].c, s)) * np.exp(-s * h[k]) for k in range(3))
+    f2 = sum((np.polyval(d[k].deriv(2).c, s) - 2 * h[k] * np.polyval(d[k].deriv(1).c, s)
+              + h[k] ** 2 * np.polyval(d[k].c, s)) * np.exp(-s * h[k]) for k in range(3))
+    with x64():
+        mags = np.exp(-x * h)
+        fr, fi, gr, gi, qr, qi, _ = _ce_ds2_line(c, h, mags, np.abs(c).sum(axis=0), np.full(ys.size, x), ys)
+    for got, ref in ((np.asarray(fr) + 1j * np.asarray(fi), want[0]), (np.asarray(gr) + 1j * np.asarray(gi), f1),
+                     (np.asarray(qr) + 1j * np.asarray(qi), f2)):
+        np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-11 * np.abs(ref).max())
