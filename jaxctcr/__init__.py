@@ -54,8 +54,9 @@ _EXPORTS = {
         "sampled_spectral_radius", "sampled_map", "SampledStability", "compare_with_continuous",
         "SampledComparison", "sampled_characteristic_polynomial", "zoh_discretise"), "_sampled"),
     **dict.fromkeys((
-        "ResultFileError", "write_map", "read_map", "read_system", "describe_file", "write_stability",
+        "ResultFileError", "write_map", "read_map", "read_system", "write_stability",
         "read_stability"), "_io"),
+    "describe_file": "_describe",
     **dict.fromkeys(("run_tiled_map", "PartialFileError", "CheckpointWarning"), "_sweep"),
     **dict.fromkeys(("FilePolicyError", "OutputLockedError"), "_files"),
     "LimitError": "_limits",

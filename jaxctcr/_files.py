@@ -22,6 +22,7 @@ import os
 import re
 import socket
 import sys
+import tempfile
 import threading
 import time
 
@@ -307,10 +308,33 @@ def check_distinct(paths: dict) -> None:
         seen[key] = flag
 
 
+def default_file_mode() -> int:
+    """0666 less the process umask: the mode open() would give a new file (mkstemp gives 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """A temporary file name next to ``path`` (same folder, so the rename is atomic); on success
+    it gets the umask's mode (mkstemp makes 0600) and is renamed onto ``path``; on failure removed."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=folder)
+    os.close(fd)
+    try:
+        yield tmp
+        os.chmod(tmp, default_file_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        raise
+
+
 def save_figure(fig, path, fmt: str, **kwargs) -> None:
     """fig.savefig to a temporary file next to ``path``, renamed into place on success only."""
-    from ._io import atomic_path
-
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format=fmt, **kwargs)
 

@@ -36,12 +36,12 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ._errors import REASON_CODES, JaxctcrError, reason_codes
+from ._files import atomic_path, default_file_mode  # noqa: F401  (atomic writes live with the file policy)
 
 from ._system import system_from_json
 
@@ -60,31 +60,6 @@ class ResultFileError(JaxctcrError, ValueError):
 #: The map's 2-D datasets: deflate (gzip, readable by any HDF5 tool) at level 1 after the byte
 #: shuffle filter: on a 10^6-point map ~2x faster to write than level 4 without it, and smaller.
 H5_COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
-
-
-def default_file_mode() -> int:
-    """0666 less the process umask: the mode open() would give a new file (mkstemp gives 0600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-@contextlib.contextmanager
-def atomic_path(path):
-    """A temporary file name next to ``path`` (same folder, so the rename is atomic); on success
-    it gets the umask's mode (mkstemp makes 0600) and is renamed onto ``path``; on failure removed."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=os.path.basename(path) + ".", suffix=".tmp", dir=folder)
-    os.close(fd)
-    try:
-        yield tmp
-        os.chmod(tmp, default_file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.remove(tmp)
-        raise
 
 
 @contextlib.contextmanager
@@ -310,121 +285,6 @@ def read_map(path: str | os.PathLike) -> DominantMap:
 # --------------------------------------------------------------------------------------------
 # jaxctcr info: a summary of any result file
 # --------------------------------------------------------------------------------------------
-
-def _system_summary(text):
-    try:
-        data = json.loads(text)
-    except (TypeError, json.JSONDecodeError):
-        return {"kind": "unreadable"}
-    if data.get("kind") == "state-space":
-        A0 = data.get("A0") or []
-        return {"kind": "state-space", "states": len(A0), "delays": len(data.get("delayed") or [])}
-    if data.get("kind") == "quasi-polynomial":
-        terms = data.get("terms") or [{}]
-        return {"kind": "quasi-polynomial", "terms": len(terms),
-                "delays": len(terms[0].get("exponents", []))}
-    return {"kind": str(data.get("kind"))}
-
-
-def _attr(v):
-    if isinstance(v, bytes):
-        v = v.decode()
-    if isinstance(v, str):
-        try:
-            return json.loads(v)
-        except json.JSONDecodeError:
-            return v
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, np.generic):
-        return v.item()
-    return v
-
-
-def describe_file(path: str | os.PathLike) -> dict:
-    """A JSON-able summary of a jaxctcr result file (map, sweep checkpoint, simulation, ...)."""
-    path = os.fspath(path)
-    with _open(path) as fh:
-        attrs = {k: _attr(v) for k, v in fh.attrs.items()}
-        if "jaxctcr_version" not in attrs and "sweep_signature" not in attrs:
-            raise ResultFileError(f"{path}: no jaxctcr_version attribute; not a jaxctcr result file")
-        kind = attrs.get("kind", "unknown")
-        info = {"file": path, "kind": kind, "jaxctcr_version": attrs.get("jaxctcr_version")}
-        if "system" in attrs:
-            info["system"] = _system_summary(fh.attrs["system"])
-        progress = checkpoint_progress(fh)
-        info["complete"] = progress is None
-        if progress is not None:
-            from ._files import lock_holder
-            from ._sweep import checkpoint_status
-
-            info["checkpoint"] = checkpoint_status(fh, path)
-            holder = lock_holder(path[:-len(".partial")] if path.endswith(".partial") else path)
-            if holder:
-                info["checkpoint"]["running"] = holder
-        if kind == "map" and "tau1" in fh and "rightmost_re" in fh and progress is not None:
-            t1, t2 = fh["tau1"][()], fh["tau2"][()]
-            info["grid"] = {"tau1": [float(t1.min()), float(t1.max()), int(t1.size)],
-                            "tau2": [float(t2.min()), float(t2.max()), int(t2.size)],
-                            "axes": attrs.get("axes"), "fixed": attrs.get("fixed")}
-            info["datasets"] = sorted(fh.keys())
-        elif kind == "map" and "tau1" in fh and "rightmost_re" in fh:
-            t1, t2 = fh["tau1"][()], fh["tau2"][()]
-            re = fh["rightmost_re"][()]
-            im = fh["rightmost_im"][()]
-            info["grid"] = {"tau1": [float(t1.min()), float(t1.max()), int(t1.size)],
-                            "tau2": [float(t2.min()), float(t2.max()), int(t2.size)],
-                            "axes": attrs.get("axes"), "fixed": attrs.get("fixed")}
-            if int(np.asarray(attrs.get("neutral", 0) or 0)) and "gamma" in fh:
-                # a neutral map: stable where gamma is finite (a point whose abscissa no root attains
-                # may be stable with rightmost NaN; C_D >= 0 is never stable)
-                stable = np.isfinite(fh["gamma"][()])
-                cd = fh["essential_spectrum_bound"][()] if "essential_spectrum_bound" in fh else None
-                if cd is not None and np.isfinite(cd).any():
-                    info["essential_spectrum_bound"] = [float(np.nanmin(cd)), float(np.nanmax(cd))]
-            else:
-                stable = (fh["stable"][()].astype(bool) if "stable" in fh else re < 0)
-            info["stable_fraction"] = float(np.mean(stable))
-            if np.isfinite(re).any():
-                i, j = np.unravel_index(np.nanargmin(re), re.shape)
-                fixed = {int(k): v for k, v in (attrs.get("fixed") or {}).items()}
-                axes = attrs.get("axes") or [1, 2]
-                tau = [0.0] * (len(fixed) + 2)
-                for k, v in fixed.items():
-                    tau[k - 1] = v
-                tau[axes[0] - 1], tau[axes[1] - 1] = float(t1[i]), float(t2[j])
-                info["best"] = {"tau": tau, "rightmost": {"re": float(re[i, j]), "im": float(im[i, j])},
-                                "gamma": float(-1.0 / re[i, j]) if re[i, j] < 0 else float("inf")}
-            info["datasets"] = sorted(fh.keys())
-            if "curves" in fh:
-                info["curves"] = len(fh["curves"])
-        elif kind == "simulation" and "summary" in fh:
-            info["tau"] = fh["taus"][()].tolist() if "taus" in fh else None
-            if "t" in fh:
-                t = fh["t"][()]
-                info["duration"] = float(t[-1] - t[0]) if t.size else 0.0
-            info["summary"] = {k: np.asarray(v[()]).tolist() for k, v in fh["summary"].items()}
-            info["datasets"] = sorted(fh.keys())
-        else:
-            info["datasets"] = sorted(fh.keys())
-        info["settings"] = attrs.get("settings", {k[7:]: v for k, v in attrs.items() if k.startswith("method_")})
-        return info
-
-
-# --------------------------------------------------------------------------------------------
-# CTCR regions and curves (issue 3): /nu, /stable and /curves/ in the same map file
-# --------------------------------------------------------------------------------------------
-#
-#   /nu                 (n1, n2) int32, unstable roots by CTCR (D-subdivision), axis 0 along tau1
-#   /stable             (n1, n2) bool, NU = 0 (and no persistent root at s = 0)
-#   /curves/            attrs: crossing_frequencies (I, 2) rad/s, omega_max, method, window (m, 2) s,
-#                       free (1-based), fixed (JSON), nu0, nu_origin, zero_root
-#                       a neutral system's map also: strongly_stable (0/1), strong_stability (why), gamma0;
-#                       where not strongly stable (nu = -1 everywhere) /curves/not_strongly_stable/ with
-#                       essential_spectrum_bound, essential_spectrum_nominal (n1, n2) 1/s,
-#                       nu_infinite, nu_infinite_nominal (n1, n2) bool
-#   /curves/curve_000/  tau (P, m) s, omega (P) rad/s, rt (P, m) int8, kernel (P) uint8,
-#                       degenerate (P) uint8, re_ds_dtau (P, m) 1/s^2 (Re ds/dtau_j, for the arrows)
 
 def write_stability(fh: h5py.Group, smap: StabilityMap) -> None:
     """Write a :class:`~jaxctcr._regions.StabilityMap` into an open HDF5 file or group.

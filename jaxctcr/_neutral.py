@@ -61,6 +61,7 @@ from ._system import is_neutral, refuse_neutral as refuse  # noqa: F401  (re-exp
 from ._batching import pad_rows as _pad_rows, pow2_bucket as _pow2_bucket
 from ._polish import ORDER_LADDER, _fold_and_dedupe, _polish_batch, _weights, report_uncertified
 from ._results import FieldsJson, roots_json
+from ._walk import AP_PASS_CAP, AP_STEPS, _abs_polys, _walk_batch
 
 #: Distance of the lowest certificate line right of C_D, in units of 1/h_max (and at most |C_D|/2).
 NEUTRAL_MARGIN = 0.05
@@ -439,7 +440,6 @@ def _walk_phase(coeffs, exponents, taus, sigma, omega_max, max_steps):
     w: 0 -> omega_max, per point (the walk of :mod:`jaxctcr._certificate`). Returns (phase change,
     value at the end) with NaN phase where the walk failed or ran out of steps."""
     from ._batching import Runner
-    from ._certificate import AP_PASS_CAP, AP_STEPS, _abs_polys, _walk_batch
 
     coeffs = np.asarray(coeffs, dtype=np.float64)
     exps = np.asarray(exponents, dtype=np.float64)

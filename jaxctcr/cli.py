@@ -868,7 +868,7 @@ def _add_info(sub):
 
 
 def _run_info(args):
-    from ._io import describe_file
+    from ._describe import describe_file
 
     info = describe_file(args.file)
     if args.json:

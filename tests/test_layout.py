@@ -18,10 +18,7 @@ PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "jaxctcr"
 MAX_LINES = 1200
 #: Cycles that exist only through function-level imports (each such import runs after both modules are
 #: loaded, so it works, but the two modules know each other). Known ones, to be removed, not added to.
-KNOWN_FUNCTION_LEVEL_CYCLES = [
-    ["_certificate", "_neutral"],               # count_right_roots dispatches to the neutral walk, which reuses the walk kernels
-    ["_files", "_io", "_sweep"],                # read_map reads a tiled map's ledger
-]
+KNOWN_FUNCTION_LEVEL_CYCLES: list = []          # none left (the last two went in session 4: _walk, _describe)
 
 
 def _is_type_checking(test: ast.expr) -> bool:

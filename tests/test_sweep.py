@@ -40,7 +40,7 @@ def test_killed_map_resumes_to_the_uninterrupted_result(tmp_path, capsys):
     assert rc == -signal.SIGKILL
     part = tmp_path / "m.h5.partial"
     assert part.exists() and not out.exists()      # the final name only ever holds a complete file
-    info = jaxctcr._io.describe_file(part)
+    info = jaxctcr.describe_file(part)
     done = info["checkpoint"]["tiles_done"]
     assert 3 <= done < info["checkpoint"]["tiles"] == 20
     # resume: only the missing tiles are computed
