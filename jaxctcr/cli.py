@@ -337,9 +337,10 @@ def _neutral_system(system) -> bool:
 
 def _map_regions(system, tau1, tau2, fix, args):
     """The CTCR regions of the map's grid, computed BEFORE the sweep so that a window they cannot
-    handle is refused before any tile runs (None with --no-regions)."""
+    handle is refused before any tile runs: (StabilityMap or None with --no-regions or where they
+    are not valid, the neutral strong-stability verdict or None), the verdict for the map's JSON."""
     if args.no_regions:
-        return None
+        return None, None
     import warnings
 
     if _neutral_system(system):
@@ -350,13 +351,14 @@ def _map_regions(system, tau1, tau2, fix, args):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             ss = strong_stability(system, fan(m, free, fix, np.array([np.max(tau1), np.max(tau2)])))
-        args.strong_stability = ss          # read back by the map's JSON (why regions ran or not)
         if not ss.strongly_stable:
             print(f"jaxctcr map: the CTCR regions (nu, stable, curves/) are skipped: the difference operator is "
                   f"{ss.reason}, so a count of NU from zero delay is invalid (infinitely many roots reach Re s >= 0 "
                   "under small delay changes); the map holds the certified spectral results (nu_spectral, gamma) "
                   "and the essential spectrum bound per point (essential_spectrum_bound)", file=sys.stderr)
-            return None
+            return None, ss
+    else:
+        ss = None
 
     from ._crossing import WindowError
     from ._regions import stability_map
@@ -369,7 +371,7 @@ def _map_regions(system, tau1, tau2, fix, args):
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            return stability_map(system, tau1, tau2, fix=fix)
+            return stability_map(system, tau1, tau2, fix=fix), ss
     except (WindowError, MemoryError) as exc:
         msg = "out of memory" if isinstance(exc, MemoryError) else " ".join(str(exc).split())
         raise CLIError(f"the CTCR regions cannot be computed on this grid ({msg}); nothing was computed: "
@@ -444,7 +446,7 @@ def _run_map(args):
     check_disk(os.path.dirname(os.path.abspath(args.out)), est["disk"], "the map's checkpoint and result")
     preflight_checkpoint(system, tau1, tau2, args.out, fix=fix, tile_rows=tile_rows, resume=args.resume,
                          restart=args.restart, **map_kwargs)
-    regions = _map_regions(system, tau1, tau2, fix, args)
+    regions, ss = _map_regions(system, tau1, tau2, fix, args)
     extra_state = {"overlay": None, "summary": {}, "dmap": None}
 
     def extras(fh, dmap):
@@ -482,7 +484,6 @@ def _run_map(args):
     info.update(summary)
     best = info["best"]
     if getattr(dmap, "is_neutral", False):
-        ss = getattr(args, "strong_stability", None)
         info["neutral"]["ctcr_regions"] = (
             f"computed ({ss.reason if ss is not None else 'strongly stable'})" if "ctcr" in summary
             else f"skipped (not valid: {ss.reason})" if ss is not None and not ss.strongly_stable

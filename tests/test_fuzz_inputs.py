@@ -130,7 +130,7 @@ def stubbed(monkeypatch):
                       (jaxctcr._schedule, "schedule"), (jaxctcr._simulate, "simulate"),
                       (jaxctcr._crossing, "crossing_curves")):
         monkeypatch.setattr(mod, name, _reached)
-    monkeypatch.setattr(cli, "_map_regions", lambda *a, **k: None)
+    monkeypatch.setattr(cli, "_map_regions", lambda *a, **k: (None, None))
     return monkeypatch
 
 
