@@ -61,9 +61,17 @@ class QPArrays(NamedTuple):
 
 
 def qp_arrays(system) -> QPArrays:
+    """The quasi-polynomial's kernel arrays (float64), made once per quasi-polynomial object (kept
+    on it: it is immutable) and shared by every layer that evaluates CE."""
     qp = to_quasi_polynomial(system)
-    return QPArrays(jnp.asarray(qp.coeffs, dtype=jnp.float64),
+    cached = qp.__dict__.get("_arrays")
+    if cached is not None:
+        return cached
+    arrs = QPArrays(jnp.asarray(qp.coeffs, dtype=jnp.float64),
                     jnp.asarray(qp.exponents, dtype=jnp.float64))
+    if arrs.coeffs.dtype == jnp.float64:      # (never keep a float32 copy made with x64 off)
+        object.__setattr__(qp, "_arrays", arrs)
+    return arrs
 
 
 def _terms(qp: QPArrays, s, tau):

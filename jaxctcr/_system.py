@@ -444,6 +444,23 @@ class LinearDDE:
 
 
 def as_linear_dde(system: System) -> LinearDDE:
+    """The prepared problem every layer works on: the system as x' = A0 x + sum_l A_l x(t - E_l . tau)
+    (its quasi-polynomial, kernel arrays and bounds are computed on first use and kept on it).
+
+    Normalised once per system object (systems are immutable): every call on the same object
+    returns the same LinearDDE, so what one layer derived (the expansion, the JAX arrays) the next
+    layer reuses; a LinearDDE is returned as it is."""
+    if isinstance(system, LinearDDE):
+        return system
+    cached = system.__dict__.get("_prepared") if isinstance(system, (DelaySystem, QuasiPolynomial)) else None
+    if cached is not None:
+        return cached
+    dde = _linear_dde(system)
+    object.__setattr__(system, "_prepared", dde)
+    return dde
+
+
+def _linear_dde(system: System) -> LinearDDE:
     if isinstance(system, DelaySystem):
         m = system.n_delays
         return LinearDDE(system.A0, np.asarray(system.delayed), np.eye(m, dtype=np.int64), None, system,

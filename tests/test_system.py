@@ -189,3 +189,30 @@ def test_unknown_fields_warn_naming_them(tmp_path):
 def test_system_file_that_is_not_a_file(tmp_path):
     with pytest.raises(SystemFileError, match="not a regular file"):
         jaxctcr.load_system(tmp_path)
+
+
+def test_the_system_is_prepared_once_and_shared_by_every_layer(monkeypatch, tmp_path):
+    """as_linear_dde is the one normalisation: the same LinearDDE for the same system object (a
+    LinearDDE passes through), the expansion and the kernel arrays made once; a certified tiled
+    map with its CTCR regions builds one LinearDDE and expands the determinant once (issue 15:
+    it was re-derived 16 times)."""
+    import jaxctcr
+    from jaxctcr import _charfun, _system
+
+    rig = jaxctcr.cart_pendulum()
+    d = _system.as_linear_dde(rig)
+    assert _system.as_linear_dde(rig) is d and _system.as_linear_dde(d) is d
+    other = jaxctcr.DelaySystem(rig.A0, rig.delayed)
+    assert _system.as_linear_dde(other) is not d
+    with _charfun.x64():
+        assert _charfun.qp_arrays(d.qp) is _charfun.qp_arrays(rig)
+
+    built, expanded = [], []
+    init, expand = _system.LinearDDE.__init__, _system._expand
+    monkeypatch.setattr(_system.LinearDDE, "__init__", lambda self, *a, **k: (built.append(1), init(self, *a, **k))[1])
+    monkeypatch.setattr(_system, "_expand", lambda s: (expanded.append(1), expand(s))[1])
+    fresh = jaxctcr.DelaySystem(rig.A0, rig.delayed)
+    jaxctcr.run_tiled_map(fresh, np.linspace(0, 0.18, 12), np.linspace(0, 0.17, 10), tmp_path / "m.h5",
+                          mode="certified", progress=False)
+    jaxctcr.stability_map(fresh, np.linspace(0, 0.18, 12), np.linspace(0, 0.17, 10))
+    assert len(built) == 1 and len(expanded) == 1
