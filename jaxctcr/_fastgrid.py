@@ -402,6 +402,208 @@ def _coarse_roots(dde, qp, pts, keep: int, order: int, chunk: int = 256):
     return out
 
 
+@dataclasses.dataclass(eq=False)
+class _GridRun:
+    """The working state of one :func:`fast_rightmost_grid` call, staged coarse -> refine ->
+    certify -> recompute: each stage is a method that fills the arrays below; the robust fallback
+    (:meth:`robust_fill`) is shared by all of them."""
+
+    system: object
+    pts: np.ndarray
+    keep: int
+    runner: Runner
+    bar: object
+    robust_chunk: int
+    roots: np.ndarray = None
+    order: np.ndarray = None
+    verified: np.ndarray = None
+    recomputed: np.ndarray = None
+    nu_robust: np.ndarray = None
+    diagnosis: np.ndarray = None
+    lost_total: int = 0
+    n_hard: int = 0
+    timings: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        self.dde = as_linear_dde(self.system)
+        self.qp_np = self.dde.qp
+        self.qp = qp_arrays(self.qp_np)
+        require_f64(self.qp.coeffs)
+        n1, n2, _ = self.pts.shape
+        self.roots = np.full((n1, n2, self.keep), np.nan + 0j)
+        self.order = np.zeros((n1, n2), dtype=np.int64)
+        self.verified = np.zeros((n1, n2), dtype=bool)
+        self.recomputed = np.zeros((n1, n2), dtype=bool)
+        self.nu_robust = np.full((n1, n2), np.nan)
+        self.diagnosis = np.full((n1, n2), "", dtype=object)
+
+    def robust_fill(self, ii, jj):
+        """The certified per-point path at points (ii, jj); returns their certificate lines."""
+        with _eig_device(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)     # counted and reported by the caller
+            res = rightmost_roots(self.system, self.pts[ii, jj], count=self.keep, chunk=self.robust_chunk,
+                                  progress=False)
+        cand, ordr, ok, nu_r, line_r = self.runner.agree(res.candidates, res.order, res.verified, res.nu,
+                                                         res.certificate_line)
+        self.roots[ii, jj] = cand                    # the best guess keeps the continuation going
+        self.order[ii, jj] = ordr
+        self.verified[ii, jj] = ok
+        self.nu_robust[ii, jj] = nu_r
+        self.diagnosis[ii, jj] = res.diagnosis
+        self.recomputed[ii, jj] = True
+        return line_r
+
+    def _eig_at(self, ii, jj, N):
+        """Collocation eig of order N + Newton polish at (ii, jj); lost points go the robust way."""
+        with _eig_device():
+            self.roots[ii, jj] = self.runner.agree(_coarse_roots(self.dde, self.qp, self.pts[ii, jj], self.keep, N))
+        self.order[ii, jj] = N
+        lost = ~np.isfinite(self.roots[ii, jj, 0])
+        self.lost_total += int(lost.sum())
+        if lost.any():
+            self.robust_fill(ii[lost], jj[lost])
+
+    def coarse(self, s1, s2, forced: bool, coarse_order: int):
+        """1. coarse nodes: collocation eig + Newton polish on every (s1, s2)-th point, the strides
+        halved while a coarse step turns e^{-s h_k} by more than COARSE_PHASE at the rightmost
+        root, then the order raised where the collocation must resolve it. Returns the final
+        strides, the coarse node counts and the orders used."""
+        n1, n2, _ = self.pts.shape
+        t0 = time.perf_counter()
+        done = np.zeros((n1, n2), dtype=bool)
+        while True:
+            k1, k2 = _known(n1, s1), _known(n2, s2)
+            ci, cj = (a.ravel() for a in np.meshgrid(k1, k2, indexing="ij"))
+            fresh = ~done[ci, cj]
+            ci, cj = ci[fresh], cj[fresh]
+            self._eig_at(ci, cj, int(coarse_order))
+            done[ci, cj] = True
+            self.bar.update(ci.size)
+            if forced:
+                break
+            # the coarse spacing must resolve the rotation of e^{-s h_k}: halve the stride of an
+            # axis while a coarse step turns it by more than COARSE_PHASE at the rightmost root
+            kk1, kk2 = np.meshgrid(k1, k2, indexing="ij")
+            omega = float(np.nanmax(np.abs(self.roots[kk1, kk2, 0].imag), initial=0.0))
+            ph1 = _phase_step(self.pts[k1, 0, :], self.qp_np.exponents) * omega
+            ph2 = _phase_step(self.pts[0, k2, :], self.qp_np.exponents) * omega
+            grow = False
+            if ph1 > COARSE_PHASE and s1 > 1:
+                s1, grow = s1 // 2, True
+            if ph2 > COARSE_PHASE and s2 > 1:
+                s2, grow = s2 // 2, True
+            if not grow:
+                break
+        n_coarse = (len(k1), len(k2))
+        # the collocation must resolve e^{-s theta} over [-h_max, 0] at the rightmost roots'
+        # frequencies: nodes whose largest term delay needs it are recomputed at a higher order
+        orders_used = [int(coarse_order)]
+        if not forced:
+            kk1, kk2 = (a.ravel() for a in np.meshgrid(k1, k2, indexing="ij"))
+            omega = float(np.nanmax(np.abs(self.roots[kk1, kk2, 0].imag), initial=0.0))
+            hmax = (self.pts[kk1, kk2] @ np.asarray(self.qp_np.exponents, dtype=np.float64).T).max(axis=1)
+            need = omega * hmax / COARSE_RESOLUTION
+            ladder = [N for N in ORDER_LADDER if N > coarse_order and N <= COARSE_MAX_ORDER]
+            for lo_N, N in zip([int(coarse_order)] + ladder[:-1], ladder):
+                sel = need > lo_N
+                if not sel.any():
+                    break
+                self._eig_at(kk1[sel], kk2[sel], N)
+                orders_used.append(N)
+        self.timings["coarse_s"] = time.perf_counter() - t0
+        return s1, s2, n_coarse, orders_used
+
+    def refine(self, s1, s2, it_coarse: int, it_fine: int):
+        """2. hierarchical refinement, axis by axis: the points half-way between known ones by
+        Newton from both neighbours' roots (the cheap pair kernel first, the full one where it
+        does not settle)."""
+        n1, n2, _ = self.pts.shape
+        t0 = time.perf_counter()
+        qp, roots, pts = self.qp, self.roots, self.pts
+        while s1 > 1 or s2 > 1:
+            for axis in (0, 1):
+                s = s1 if axis == 0 else s2
+                if s <= 1:
+                    continue
+                n = n1 if axis == 0 else n2
+                known_old = _known(n, s)
+                new = np.setdiff1d(_known(n, s // 2), known_old)
+                lo, hi = _neighbours(known_old, new)
+                other = _known(n2, s2) if axis == 0 else _known(n1, s1)
+                if axis == 0:
+                    grids = [np.meshgrid(a, other, indexing="ij") for a in (new, lo, hi)]
+                else:
+                    grids = [np.meshgrid(other, a, indexing="ij") for a in (new, lo, hi)]
+                (pi_, pj_), (li, lj), (hi_, hj) = [(a.ravel(), b.ravel()) for a, b in grids]
+                iters = it_fine if s == 2 else it_coarse
+                args = (roots[li, lj], roots[hi_, hj], pts[li, lj], pts[hi_, hj], pts[pi_, pj_])
+                out, easy = self.runner.run(_refine_pair_batch, (qp.coeffs, qp.exponents, np.int32(PAIR_ITERATIONS)),
+                                            args, static=(("keep", self.keep),), bar=self.bar)
+                hard = np.nonzero(~easy)[0]
+                self.n_hard += hard.size
+                if hard.size:
+                    out[hard] = self.runner.run(_refine_batch, (qp.coeffs, qp.exponents, np.int32(iters)),
+                                                tuple(a[hard] for a in args), static=(("keep", self.keep),))
+                roots[pi_, pj_] = out
+                lost = ~np.isfinite(out[:, 0])
+                if lost.any():
+                    self.lost_total += int(lost.sum())
+                    self.robust_fill(pi_[lost], pj_[lost])
+                if axis == 0:
+                    s1 //= 2
+                else:
+                    s2 //= 2
+        self.timings["refine_s"] = time.perf_counter() - t0
+
+    def certify(self, mesh, chunk):
+        """3. certificate. Walk 1 on a line below min(Re s_1, 0): certifies the rightmost root and
+        NU at once when the tracked roots are all the roots right of it. Where it does not, and the
+        point is unstable: walk A below s_1 (the rightmost root) and walk B on Re s = 0 (NU is its
+        count). Returns (certificate lines, NU, the walks' most steps, the points walked twice)
+        over the flattened grid, and the unconfirmed points' flat indices."""
+        t0 = time.perf_counter()
+        total = self.roots.shape[0] * self.roots.shape[1]
+        flat_roots = self.roots.reshape(-1, self.keep)
+        flat_pts = self.pts.reshape(-1, self.pts.shape[-1])
+        line = np.full(total, np.nan)
+        nu = _nu_numpy(flat_roots)
+        todo = np.nonzero(~self.recomputed.reshape(-1))[0]
+        sig0, exp0 = self.runner.run(_line_batch, (), (flat_roots[todo],), static=(("cut_at_zero", True),))
+        # a short budget: a point whose walk is hard is recomputed on the robust path anyway
+        z0, walk_steps = _walk_counts(self.qp_np, flat_pts[todo], sig0, mesh=mesh, chunk=chunk, bar=self.bar,
+                                      max_passes=GRID_AP_PASSES)
+        good = (z0 >= 0) & (z0 == exp0)
+        line_t = np.where(good, sig0, np.nan)
+        nu_t = _nu_numpy(flat_roots[todo])
+        retry = np.nonzero(~good & (flat_roots[todo, 0].real > 0))[0]
+        if retry.size:
+            ir = todo[retry]
+            sig_a, exp_a = self.runner.run(_line_batch, (), (flat_roots[ir],), static=(("cut_at_zero", False),))
+            zz, st2 = _walk_counts(self.qp_np, np.concatenate([flat_pts[ir], flat_pts[ir]]),
+                                   np.concatenate([sig_a, np.zeros(ir.size)]), mesh=mesh, chunk=chunk,
+                                   max_passes=GRID_AP_PASSES)
+            za, zb = zz[:ir.size], zz[ir.size:]
+            ok = (za >= 0) & (za == exp_a) & (zb >= 0) & (zb >= nu_t[retry])
+            good[retry] = ok
+            nu_t[retry] = np.where(ok, zb, nu_t[retry])
+            line_t[retry] = np.where(ok, sig_a, np.nan)
+            walk_steps = max(walk_steps, st2)
+        nu[todo] = nu_t
+        line[todo] = line_t
+        self.verified.reshape(-1)[todo] = good
+        self.timings["certificate_s"] = time.perf_counter() - t0
+        self.bar.update(total - todo.size)
+        return line, nu, walk_steps, int(retry.size), todo[~good]
+
+    def recompute(self, bad, line):
+        """4. recompute what the certificate did not confirm (the robust path), in place in line."""
+        t0 = time.perf_counter()
+        if bad.size:
+            bi, bj = np.unravel_index(bad, self.roots.shape[:2])
+            line[bad] = self.robust_fill(bi, bj).reshape(-1)
+        self.timings["recompute_s"] = time.perf_counter() - t0
+
+
 @with_x64
 def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *, mode: str = "fast", keep: int = DEFAULT_KEEP,
                         coarse: int = DEFAULT_COARSE, iterations: tuple[int, int] = DEFAULT_ITERATIONS,
@@ -434,7 +636,6 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
     if not isinstance(keep, (int, np.integer)) or keep < 1:
         raise ValueError(f"keep must be a positive integer; got {keep!r}")
     dde = as_linear_dde(system)
-    qp_np = dde.qp
     pts = check_taus(pts, dde.n_delays)
     if pts.ndim != 3:
         raise ValueError(f"pts must be an (n1, n2, m) grid of delay points; got shape {pts.shape}")
@@ -443,184 +644,26 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
         it_coarse = it_fine = int(iterations)
     else:
         it_coarse, it_fine = (int(v) for v in iterations)
-    qp = qp_arrays(qp_np)
-    require_f64(qp.coeffs)
-    runner = Runner(mesh, chunk)
-    timings = {}
+    s1, s2 = coarse_stride if coarse_stride is not None else (_coarse_stride(n1, coarse), _coarse_stride(n2, coarse))
+    for s in (s1, s2):
+        if s < 1 or s & (s - 1):
+            raise ValueError(f"coarse strides must be powers of two; got {(s1, s2)}")
     total = n1 * n2
     bar = progress_bar(progress, total > 200_000, total=total * (2 if mode == "certified" else 1),
                        desc=f"rightmost roots ({mode})", unit="pt", unit_scale=True, smoothing=0.1)
-
-    roots = np.full((n1, n2, keep), np.nan + 0j)
-    order = np.zeros((n1, n2), dtype=np.int64)
-    verified = np.zeros((n1, n2), dtype=bool)
-    recomputed = np.zeros((n1, n2), dtype=bool)
-    nu_robust = np.full((n1, n2), np.nan)
-    diagnosis = np.full((n1, n2), "", dtype=object)
-
-    def robust_fill(ii, jj):
-        with _eig_device(), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)     # counted and reported by the caller
-            res = rightmost_roots(system, pts[ii, jj], count=keep, chunk=robust_chunk, progress=False)
-        cand, ordr, ok, nu_r, line_r = runner.agree(res.candidates, res.order, res.verified, res.nu,
-                                                    res.certificate_line)
-        roots[ii, jj] = cand                    # the best guess keeps the continuation going
-        order[ii, jj] = ordr
-        verified[ii, jj] = ok
-        nu_robust[ii, jj] = nu_r
-        diagnosis[ii, jj] = res.diagnosis
-        recomputed[ii, jj] = True
-        return line_r
-
+    run = _GridRun(system, pts, int(keep), Runner(mesh, chunk), bar, robust_chunk)
+    walk_steps = n_retry = 0
     try:
-        # 1. coarse nodes: collocation eig + Newton polish
-        t0 = time.perf_counter()
-        s1, s2 = coarse_stride if coarse_stride is not None else (_coarse_stride(n1, coarse),
-                                                                  _coarse_stride(n2, coarse))
-        for s in (s1, s2):
-            if s < 1 or s & (s - 1):
-                raise ValueError(f"coarse strides must be powers of two; got {(s1, s2)}")
-        done = np.zeros((n1, n2), dtype=bool)
-        lost_total = 0
-        while True:
-            k1, k2 = _known(n1, s1), _known(n2, s2)
-            ci, cj = (a.ravel() for a in np.meshgrid(k1, k2, indexing="ij"))
-            fresh = ~done[ci, cj]
-            ci, cj = ci[fresh], cj[fresh]
-            with _eig_device():
-                roots[ci, cj] = runner.agree(_coarse_roots(dde, qp, pts[ci, cj], keep, int(coarse_order)))
-            order[ci, cj] = int(coarse_order)
-            done[ci, cj] = True
-            lost = ~np.isfinite(roots[ci, cj, 0])
-            lost_total += int(lost.sum())
-            if lost.any():
-                robust_fill(ci[lost], cj[lost])
-            bar.update(ci.size)
-            if coarse_stride is not None:
-                break
-            # the coarse spacing must resolve the rotation of e^{-s h_k}: halve the stride of an
-            # axis while a coarse step turns it by more than COARSE_PHASE at the rightmost root
-            kk1, kk2 = np.meshgrid(k1, k2, indexing="ij")
-            omega = float(np.nanmax(np.abs(roots[kk1, kk2, 0].imag), initial=0.0))
-            ph1 = _phase_step(pts[k1, 0, :], qp_np.exponents) * omega
-            ph2 = _phase_step(pts[0, k2, :], qp_np.exponents) * omega
-            grow = False
-            if ph1 > COARSE_PHASE and s1 > 1:
-                s1, grow = s1 // 2, True
-            if ph2 > COARSE_PHASE and s2 > 1:
-                s2, grow = s2 // 2, True
-            if not grow:
-                break
-        n_coarse = (len(k1), len(k2))
-        # the collocation must resolve e^{-s theta} over [-h_max, 0] at the rightmost roots'
-        # frequencies: nodes whose largest term delay needs it are recomputed at a higher order
-        orders_used = [int(coarse_order)]
-        if coarse_stride is None:
-            kk1, kk2 = (a.ravel() for a in np.meshgrid(k1, k2, indexing="ij"))
-            omega = float(np.nanmax(np.abs(roots[kk1, kk2, 0].imag), initial=0.0))
-            hmax = (pts[kk1, kk2] @ np.asarray(qp_np.exponents, dtype=np.float64).T).max(axis=1)
-            need = omega * hmax / COARSE_RESOLUTION
-            ladder = [N for N in ORDER_LADDER if N > coarse_order and N <= COARSE_MAX_ORDER]
-            for lo_N, N in zip([int(coarse_order)] + ladder[:-1], ladder):
-                sel = need > lo_N
-                if not sel.any():
-                    break
-                with _eig_device():
-                    roots[kk1[sel], kk2[sel]] = runner.agree(_coarse_roots(dde, qp, pts[kk1[sel], kk2[sel]], keep, N))
-                order[kk1[sel], kk2[sel]] = N
-                orders_used.append(N)
-                lost = ~np.isfinite(roots[kk1[sel], kk2[sel], 0])
-                lost_total += int(lost.sum())
-                if lost.any():
-                    robust_fill(kk1[sel][lost], kk2[sel][lost])
-        timings["coarse_s"] = time.perf_counter() - t0
-
-        # 2. hierarchical refinement, axis by axis
-        t0 = time.perf_counter()
-        n_hard = 0
-        while s1 > 1 or s2 > 1:
-            for axis in (0, 1):
-                s = s1 if axis == 0 else s2
-                if s <= 1:
-                    continue
-                n = n1 if axis == 0 else n2
-                known_old = _known(n, s)
-                new = np.setdiff1d(_known(n, s // 2), known_old)
-                lo, hi = _neighbours(known_old, new)
-                other = _known(n2, s2) if axis == 0 else _known(n1, s1)
-                if axis == 0:
-                    grids = [np.meshgrid(a, other, indexing="ij") for a in (new, lo, hi)]
-                else:
-                    grids = [np.meshgrid(other, a, indexing="ij") for a in (new, lo, hi)]
-                (pi_, pj_), (li, lj), (hi_, hj) = [(a.ravel(), b.ravel()) for a, b in grids]
-                iters = it_fine if s == 2 else it_coarse
-                args = (roots[li, lj], roots[hi_, hj], pts[li, lj], pts[hi_, hj], pts[pi_, pj_])
-                out, easy = runner.run(_refine_pair_batch, (qp.coeffs, qp.exponents, np.int32(PAIR_ITERATIONS)),
-                                       args, static=(("keep", keep),), bar=bar)
-                hard = np.nonzero(~easy)[0]
-                n_hard += hard.size
-                if hard.size:
-                    out[hard] = runner.run(_refine_batch, (qp.coeffs, qp.exponents, np.int32(iters)),
-                                           tuple(a[hard] for a in args), static=(("keep", keep),))
-                roots[pi_, pj_] = out
-                lost = ~np.isfinite(out[:, 0])
-                if lost.any():
-                    lost_total += int(lost.sum())
-                    robust_fill(pi_[lost], pj_[lost])
-                if axis == 0:
-                    s1 //= 2
-                else:
-                    s2 //= 2
-        timings["refine_s"] = time.perf_counter() - t0
-
-        flat_roots = roots.reshape(-1, keep)
-        flat_pts = pts.reshape(-1, m)
-        line = np.full(total, np.nan)
-        nu = _nu_numpy(flat_roots)
-        walk_steps = 0
-        n_retry = 0
+        s1, s2, n_coarse, orders_used = run.coarse(s1, s2, coarse_stride is not None, coarse_order)
+        run.refine(s1, s2, it_coarse, it_fine)
         if mode == "certified":
-            # 3. certificate. Walk 1 on a line below min(Re s_1, 0): certifies the rightmost root
-            #    and NU at once when the tracked roots are all the roots right of it. Where it
-            #    does not, and the point is unstable: walk A below s_1 (the rightmost root) and
-            #    walk B on Re s = 0 (NU is its count).
-            t0 = time.perf_counter()
-            todo = np.nonzero(~recomputed.reshape(-1))[0]
-            sig0, exp0 = runner.run(_line_batch, (), (flat_roots[todo],), static=(("cut_at_zero", True),))
-            # a short budget: a point whose walk is hard is recomputed on the robust path anyway
-            z0, walk_steps = _walk_counts(qp_np, flat_pts[todo], sig0, mesh=mesh, chunk=chunk, bar=bar,
-                                          max_passes=GRID_AP_PASSES)
-            good = (z0 >= 0) & (z0 == exp0)
-            line_t = np.where(good, sig0, np.nan)
-            nu_t = _nu_numpy(flat_roots[todo])
-            retry = np.nonzero(~good & (flat_roots[todo, 0].real > 0))[0]
-            n_retry = int(retry.size)
-            if retry.size:
-                ir = todo[retry]
-                sig_a, exp_a = runner.run(_line_batch, (), (flat_roots[ir],), static=(("cut_at_zero", False),))
-                zz, st2 = _walk_counts(qp_np, np.concatenate([flat_pts[ir], flat_pts[ir]]),
-                                       np.concatenate([sig_a, np.zeros(ir.size)]), mesh=mesh, chunk=chunk,
-                                       max_passes=GRID_AP_PASSES)
-                za, zb = zz[:ir.size], zz[ir.size:]
-                ok = (za >= 0) & (za == exp_a) & (zb >= 0) & (zb >= nu_t[retry])
-                good[retry] = ok
-                nu_t[retry] = np.where(ok, zb, nu_t[retry])
-                line_t[retry] = np.where(ok, sig_a, np.nan)
-                walk_steps = max(walk_steps, st2)
-            nu[todo] = nu_t
-            line[todo] = line_t
-            verified.reshape(-1)[todo] = good
-            timings["certificate_s"] = time.perf_counter() - t0
-            bar.update(total - todo.size)
-            # 4. recompute what the certificate did not confirm
-            t0 = time.perf_counter()
-            bad = todo[~good]
-            if bad.size:
-                bi, bj = np.unravel_index(bad, (n1, n2))
-                line[bad] = robust_fill(bi, bj).reshape(-1)
-            timings["recompute_s"] = time.perf_counter() - t0
+            line, nu, walk_steps, n_retry, bad = run.certify(mesh, chunk)
+            run.recompute(bad, line)
+        else:
+            line, nu = np.full(total, np.nan), _nu_numpy(run.roots.reshape(-1, keep))
+        verified, recomputed, diagnosis = run.verified, run.recomputed, run.diagnosis
         # the robust path's NU where it ran; unknown (NaN) wherever the point is not certified
-        nu = np.where(recomputed.reshape(-1), nu_robust.reshape(-1), nu).astype(np.float64)
+        nu = np.where(recomputed.reshape(-1), run.nu_robust.reshape(-1), nu).astype(np.float64)
         nu = np.where(verified.reshape(-1), nu, np.nan)
         not_run = ~verified & ~recomputed
         diagnosis[not_run] = ("not-verified: fast mode (Newton continuation, no certificate)" if mode == "fast"
@@ -636,14 +679,15 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
         "tracked_roots": int(keep),
         "newton_iterations": [int(it_coarse), int(it_fine)],
         "recomputed_points": int(recomputed.sum()),
-        "lost_in_continuation": int(lost_total),
-        "full_refinements": int(n_hard),
+        "lost_in_continuation": int(run.lost_total),
+        "full_refinements": int(run.n_hard),
         "certificate_max_steps": int(walk_steps),
         "certificate_second_walks": int(n_retry),
-        "devices": int(runner.n_dev),
-        "timings_s": {k: round(float(v), 4) for k, v in timings.items()},
+        "devices": int(run.runner.n_dev),
+        "timings_s": {k: round(float(v), 4) for k, v in run.timings.items()},
     }
     info["uncertified_points"] = int((~verified).sum())
+    roots = run.roots
     return FastGrid(roots=np.where(verified[..., None], roots, np.nan + 0j), candidates=roots,
-                    diagnosis=diagnosis, nu=nu.reshape(n1, n2), verified=verified, recomputed=recomputed, order=order,
-                    certificate_line=np.asarray(line).reshape(n1, n2), info=info)
+                    diagnosis=diagnosis, nu=nu.reshape(n1, n2), verified=verified, recomputed=recomputed,
+                    order=run.order, certificate_line=np.asarray(line).reshape(n1, n2), info=info)
