@@ -16,6 +16,7 @@ import numpy as np
 
 from ._cross_kernels import TWO_PI, _F, _affine_kernel2_batch, _ce, _padded, _project, _scaled_jac, _solve2
 from ._cross_problem import Reduced
+from ._pencil import SEED_NEAR_MISS
 
 
 # --------------------------------------------------------------------------------------------
@@ -179,7 +180,7 @@ def _seeds_general(red: Reduced, omega_max, n_omega: int, n_theta: int, wscale):
     d = np.min(np.abs(ell), axis=-1)
     inner = (d < np.roll(d, 1, 1)) & (d <= np.roll(d, -1, 1))
     inner[1:-1] &= (d[1:-1] <= d[:-2]) & (d[1:-1] <= d[2:])
-    inner &= d < 0.05
+    inner &= d < SEED_NEAR_MISS
     ii, jj = np.nonzero(inner)
     if ii.size:
         r = np.argmin(np.abs(ell[ii, jj]), axis=-1)

@@ -6,6 +6,7 @@ kernel / degenerate flags; with one free delay the offspring points of the cross
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -162,8 +163,45 @@ def _edge_point(Yin, Yout, lo, hi):
 # Assembly: pieces -> curves with root tendencies and flags
 # --------------------------------------------------------------------------------------------
 
+#: Memo of :func:`_pieces_2d` and :func:`_finalize` (a stability map repeats the crossing_curves
+#: call of the same window: the grid's own window, for its ``curves``); keyed by the reduced
+#: problem, the loops' contents, the window and the settings. The cached pieces are read-only.
+_PIECES_CACHE: dict = {}
+_FINAL_CACHE: dict = {}
+_CACHE_MAX = 8
+
+
+def _loops_digest(loops) -> bytes:
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for L in loops:
+        for a in (L.X, L.bad, L.winding):
+            a = np.ascontiguousarray(a)
+            h.update(str(a.shape).encode() + a.dtype.str.encode())
+            h.update(a.tobytes())
+        h.update(b"c" if L.closed else b"o")
+    return h.digest()
+
+
 def _pieces_2d(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
-    """All offspring pieces inside the window: list of (X (Q, 3) kernel coords, bad (Q,), loop id)."""
+    """All offspring pieces inside the window: list of (X (Q, 3) kernel coords, bad (Q,), loop id)
+    (memoised: :data:`_PIECES_CACHE`; the same list object for the same arguments)."""
+    lo, hi = np.asarray(win_free_lo, float), np.asarray(win_free_hi, float)
+    key = (red.key(), _loops_digest(loops), lo.tobytes(), hi.tobytes(), float(wscale), int(ndiv))
+    if key not in _PIECES_CACHE:
+        if len(_PIECES_CACHE) >= _CACHE_MAX:
+            _PIECES_CACHE.clear()
+            _FINAL_CACHE.clear()
+        pieces = _pieces_2d_uncached(red, loops, lo, hi, wscale, ndiv)
+        for X, B, _ in pieces:
+            X.setflags(write=False)
+            B.setflags(write=False)
+        _PIECES_CACHE[key] = pieces
+    return _PIECES_CACHE[key]
+
+
+def _pieces_2d_uncached(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
     arrs = red.arrays()
     lo, hi = np.asarray(win_free_lo, float), np.asarray(win_free_hi, float)
     raw = []          # (Y, bad, loop, s, e, pre, post)
@@ -215,11 +253,35 @@ def _pieces_2d(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
 
 
 def _finalize(red: Reduced, pieces, wscale):
-    """Curves from pieces: Newton-certified residuals, root tendencies, kernel/degenerate flags."""
-    from ._tendency import proposition2, tendencies
-
+    """Curves from pieces: Newton-certified residuals, root tendencies, kernel/degenerate flags
+    (memoised for pieces that :func:`_pieces_2d` returned: copies of the same curves)."""
     if not pieces:
         return []
+    key = next((k for k, v in _PIECES_CACHE.items() if v is pieces), None)
+    if key is None:
+        return _finalize_uncached(red, pieces, wscale)
+    key = key + (float(wscale), _finalize_key(red))
+    if key not in _FINAL_CACHE:
+        _FINAL_CACHE[key] = _finalize_uncached(red, pieces, wscale)
+    return [dataclasses.replace(c, **{f.name: np.array(getattr(c, f.name), copy=True)
+                                      for f in dataclasses.fields(c)
+                                      if isinstance(getattr(c, f.name), np.ndarray)})
+            for c in _FINAL_CACHE[key]]
+
+
+def _finalize_key(red) -> tuple:
+    """What the curves depend on beyond the pieces: the free and fixed delays (delay points from
+    kernel coordinates) and the full system of the root tendencies."""
+    if isinstance(red, MatrixReduced):
+        full = (np.asarray(red.dde.E).tobytes(), np.shape(red.dde.E))
+    else:
+        full = (np.asarray(red.qp.exponents).tobytes(), np.asarray(red.qp.coeffs).tobytes(), np.shape(red.qp.exponents))
+    return (tuple(red.free), tuple(sorted(red.fix.items())), int(red.m)) + full
+
+
+def _finalize_uncached(red: Reduced, pieces, wscale):
+    from ._tendency import tendencies_and_proposition2
+
     arrs = red.arrays()
     X = np.concatenate([p[0] for p in pieces])
     bad = np.concatenate([p[1] for p in pieces])
@@ -238,8 +300,7 @@ def _finalize(red: Reduced, pieces, wscale):
     omega = X[:, 0]
     tau = red.full_taus(omega, X[:, 1:])
     qpa = red.tendency_arrays()
-    T = tendencies(qpa, omega, tau)
-    P2 = proposition2(qpa, omega, tau, red.free, rt=T.rt)
+    T, P2 = tendencies_and_proposition2(qpa, omega, tau, red.free)
     free = list(red.free)
     kernel = np.all(tau[:, free] * omega[:, None] < TWO_PI, axis=1)
     degenerate = bad | ~moved | (T.residual >= RESIDUAL_TOL) | T.multiple

@@ -50,6 +50,12 @@ import numpy as np
 TWO_PI = 2.0 * math.pi
 #: Matrix elements of one seed-sweep chunk (memory of the batched numpy solves: 16 bytes each).
 SEED_CHUNK_ELEMENTS = 1 << 22
+#: Matrix elements of one tendency batch (the SVDs' memory).
+TENDENCY_CHUNK_ELEMENTS = 1 << 24
+#: The near-miss margin of the seed search (:func:`jaxctcr._cross_loops._seeds_general`: a local
+#: minimum of min_r |log |z_r|| below it seeds a curve); the sweep skips the eigenvalues of grid
+#: points whose z_2 are all provably farther out (:meth:`MatrixReduced.seed_roots`).
+SEED_NEAR_MISS = 0.05
 
 
 class PencilArrays(NamedTuple):
@@ -79,15 +85,50 @@ def pencil_ce(P: PencilArrays, w, phi):
     proves a small backward error; the reverse need not hold, so a true point may be rejected
     (reported degenerate), never a false one accepted. The curve points are then re-checked with
     the singular-value backward error (:func:`jaxctcr._matrix.tendency_point`).
+
+    Derivatives (:func:`_scaled_det`'s custom JVP): dF = F tr(M^{-1} dM) (Jacobi's formula, the
+    normaliser constant), from the same LU and one inverse: the Jacobian of the curve equation
+    costs O(n^3) once plus O(L n^2) per direction, instead of JAX's differentiated LU (two
+    triangular solves of n x n per direction).
     """
-    M, e = _matrix(P, w, phi)
+    return _scaled_det(P.A0, P.A, P.exps, P.hfix, P.norm_A0, P.norm_A,
+                       jnp.asarray(w, dtype=jnp.float64), jnp.asarray(phi, dtype=jnp.float64)), jnp.float64(1.0)
+
+
+def _scaled_det_parts(A0, A, exps, hfix, norm_A0, norm_A, w, phi):
+    s = 1j * w
+    e = jnp.exp(-s * hfix - 1j * (exps @ phi))
+    n = A0.shape[0]
+    M = s * jnp.eye(n, dtype=jnp.complex128) - A0 - jnp.einsum("l,lij->ij", e, A)
     lu, piv, _ = jax.lax.linalg.lu(M)
     d = jnp.diagonal(lu)
     ad = jax.lax.stop_gradient(jnp.maximum(jnp.abs(d), 1e-300))
     swaps = jnp.sum(piv != jnp.arange(piv.shape[0], dtype=piv.dtype))
     sign = jnp.where(swaps % 2 == 0, 1.0, -1.0)
-    beta = jax.lax.stop_gradient(jnp.abs(w) + P.norm_A0 + jnp.sum(P.norm_A * jnp.abs(e)))
-    return sign * jnp.prod(d / ad) * (jnp.min(ad) / jnp.maximum(beta, 1e-300)), jnp.float64(1.0)
+    beta = jax.lax.stop_gradient(jnp.abs(w) + norm_A0 + jnp.sum(norm_A * jnp.abs(e)))
+    F = sign * jnp.prod(d / ad) * (jnp.min(ad) / jnp.maximum(beta, 1e-300))
+    return F, lu, piv, e
+
+
+@jax.custom_jvp
+def _scaled_det(A0, A, exps, hfix, norm_A0, norm_A, w, phi):
+    return _scaled_det_parts(A0, A, exps, hfix, norm_A0, norm_A, w, phi)[0]
+
+
+@_scaled_det.defjvp
+def _scaled_det_jvp(primals, tangents):
+    A0, A, exps, hfix, norm_A0, norm_A, w, phi = primals
+    dA0, dA, dexps, dhfix, _, _, dw, dphi = tangents
+    F, lu, piv, e = _scaled_det_parts(*primals)
+    n = A0.shape[0]
+    G = jax.scipy.linalg.lu_solve((lu, piv), jnp.eye(n, dtype=jnp.complex128))      # M^{-1}
+    tA = jnp.einsum("ij,lji->l", G, A.astype(jnp.complex128))                          # tr(G A_l)
+    # dM = i dw I - dA0 - sum_l e_l dA_l - sum_l e_l dx_l A_l,  x_l = -i (w hfix_l + exps_l . phi)
+    dx = -1j * (dw * hfix + w * dhfix + dexps @ phi + exps @ dphi)
+    tr = (1j * dw * jnp.trace(G) - jnp.einsum("ij,ji->", G, dA0.astype(jnp.complex128))
+          - jnp.einsum("l,ij,lji->", e, G, dA.astype(jnp.complex128)) - jnp.sum(e * dx * tA))
+    dF = F * tr
+    return F, jnp.where(jnp.isfinite(dF), dF, 0.0)
 
 
 def unit_margin(P: PencilArrays, w):
@@ -166,9 +207,19 @@ class MatrixReduced:
                 "carries that delay at most once); this system has terms e^{-k tau s} with k > 1 in it: "
                 "use the quasi-polynomial path (JAXCTCR_MAX_EXPANSION_STATES) or swap the two free delays")
 
-    def last_roots(self, w, heads) -> np.ndarray:
+    def last_roots(self, w, heads, skip_outside: float | None = None):
         """z_last at every (omega, head) pair: w (B,), heads (B, mf - 1) phases -> (B, r) (inf where
-        the pencil has an infinite eigenvalue)."""
+        the pencil has an infinite eigenvalue).
+
+        ``skip_outside`` (a margin delta > 0): the eigenvalues are not computed where every z_last
+        provably has |z| > e^delta (the whole spectrum outside the unit circle with margin); those
+        rows are +inf, and a second array (B,) bool marks them. The proof: z = 1/mu for the
+        eigenvalues mu of W, and rho(W) = rho(W^k)^(1/k) <= ||W^k||_F^(1/k) for every k (k = 1, 2,
+        4, ..., 16 by repeated squaring, rescaled against overflow), so ||W^k||_F^(1/k) <
+        e^{-delta} (1 - 1e-6) gives every |log |z|| > delta; the margin 1e-6 covers the rounding
+        of the products and of the eigenvalue solver at the other rows. The rows that remain get
+        exactly the eigenvalues they would get without skipping (the same W, the same LAPACK call
+        on each matrix)."""
         self.check_linear_last()
         n = self.A0.shape[0]
         w = np.asarray(w, dtype=np.float64)
@@ -184,6 +235,7 @@ class MatrixReduced:
         else:
             r = n
         out = np.empty((w.size, r), dtype=np.complex128)
+        skipped = np.zeros(w.size, bool)
         B = max(1, SEED_CHUNK_ELEMENTS // (n * n))
         eye = np.eye(n)
         for c0 in range(0, w.size, B):
@@ -196,20 +248,84 @@ class MatrixReduced:
             else:
                 M1 = np.einsum("bl,lij->bij", e * lin, self.A)
                 W = _solve(M0, M1)
-            mu = np.linalg.eigvals(W) if r else np.zeros((M0.shape[0], 0), complex)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                out[c0:c0 + B] = np.where(np.abs(mu) > 0, 1.0 / mu, np.inf)
-        return out
+            sk = np.zeros(W.shape[0], bool)
+            if skip_outside is not None and r:
+                sk = _spectrum_inside_disk(W, math.exp(-skip_outside) * (1.0 - 1e-6))
+            skipped[c0:c0 + B] = sk
+            blk = np.full((W.shape[0], r), np.inf, dtype=np.complex128)
+            todo = np.flatnonzero(~sk)
+            if todo.size:
+                mu = np.linalg.eigvals(W[todo]) if r else np.zeros((todo.size, 0), complex)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    blk[todo] = np.where(np.abs(mu) > 0, 1.0 / mu, np.inf)
+            out[c0:c0 + B] = blk
+        if skip_outside is None:
+            return out
+        return out, skipped
 
     def seed_roots(self, w, th) -> np.ndarray:
-        """z_2 on the (omega, theta_1) seed grid: (nw, nth, r)."""
+        """z_2 on the (omega, theta_1) seed grid: (nw, nth, r).
+
+        Entries that the seed search of :func:`jaxctcr._cross_loops._seeds_general` cannot use are
+        not computed: a grid point where every z_2 provably lies outside the circle with the
+        margin of its near-miss test (|log |z|| > 0.05, :meth:`last_roots`) has no root inside
+        (its count is exactly 0) and no near miss, and is not a near-miss neighbour's minimum;
+        it reads +inf, except next to a change of the count along theta_1 (a crossing seed
+        interpolates both ends), where the eigenvalues are computed after all. So the seeds are
+        those of the full sweep."""
         W, T = np.meshgrid(w, th, indexing="ij")
-        Z = self.last_roots(W.ravel(), T.ravel()[:, None])
-        return Z.reshape(W.shape + (Z.shape[-1],))
+        Z, sk = self.last_roots(W.ravel(), T.ravel()[:, None], skip_outside=SEED_NEAR_MISS)
+        Z = Z.reshape(W.shape + (Z.shape[-1],))
+        sk = sk.reshape(W.shape)
+        if sk.any():
+            with np.errstate(divide="ignore", invalid="ignore"):
+                neg = np.sum(np.log(np.abs(Z)) < 0, axis=-1)
+            change = neg != np.roll(neg, -1, axis=1)
+            need = sk & (change | np.roll(change, 1, axis=1))
+            ii, jj = np.nonzero(need)
+            if ii.size:
+                Z[ii, jj] = self.last_roots(w[ii], th[jj][:, None])
+        return Z
 
     def points_1d_roots(self, w) -> np.ndarray:
         """One free delay: z at each crossing frequency (B, r)."""
         return self.last_roots(np.asarray(w, dtype=np.float64), np.zeros((np.size(w), 0)))
+
+
+def _spectrum_inside_disk(W, radius, max_power: int = 16):
+    """(B,) bool: rho(W_b) < radius proven by ||W^k||_F^(1/k) < radius for some k = 1, 2, 4, ...,
+    max_power (rho(W)^k = rho(W^k) <= ||W^k||_F). The powers are rescaled after each squaring (log
+    of the norm accumulated), so nothing overflows; a row stops squaring once proven, or once its
+    bound is so far above the radius that the remaining squarings cannot bring it below (the bound
+    tends to rho from above no faster than (sqrt(r) kappa)^(1/k); this cut only saves work, every
+    row not proven gets its eigenvalues)."""
+    B, r = W.shape[0], W.shape[-1]
+    out = np.zeros(B, bool)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        nrm = np.sqrt(np.sum(np.abs(W) ** 2, axis=(1, 2)))
+        logb = np.log(nrm)                                  # log ||W^k||_F, k = 1
+        ok = np.isfinite(logb) & (nrm > 0)
+        out[ok & (nrm < radius)] = True
+        active = np.flatnonzero(ok & ~out)
+        X = W[active] / nrm[active, None, None]
+        k = 1
+        lr = math.log(radius)
+        while active.size and 2 * k <= max_power:
+            # hopeless rows: even if the bound fell as fast as (25 r)^(1/(2k)) per step it would stay above
+            keep = logb[active] / k - lr < math.log(25.0 * r) / k
+            active, X = active[keep], X[keep]
+            if not active.size:
+                break
+            X = X @ X
+            k *= 2
+            n2 = np.sqrt(np.sum(np.abs(X) ** 2, axis=(1, 2)))
+            fin = np.isfinite(n2) & (n2 > 0)
+            logb[active] = np.where(fin, 2.0 * logb[active] + np.log(np.where(fin, n2, 1.0)), np.inf)
+            proven = fin & (logb[active] / k < lr)
+            out[active[proven]] = True
+            keep = fin & ~proven
+            active, X = active[keep], X[keep] / n2[keep, None, None]
+    return out
 
 
 def full_taus(omega, phi, free, fix, m) -> np.ndarray:
@@ -299,3 +415,60 @@ def state_space_omega_bound(dde) -> float:
     A0 + sum_l A_l z_l with |z_l| = 1)."""
     A = np.asarray(dde.A).reshape(-1, *np.shape(dde.A0))
     return float(np.linalg.norm(dde.A0, 2) + sum(np.linalg.norm(a, 2) for a in A))
+
+
+# --------------------------------------------------------------------------------------------
+# Root tendencies and Proposition 2 from one SVD a point
+# --------------------------------------------------------------------------------------------
+
+def tendency_kernel_point(M, w, tau, taus_k):
+    """:func:`jaxctcr._matrix.tendency_point` at (w, tau), plus ds/dtau at the points ``taus_k``
+    (K, m): the same point with one delay moved by whole periods 2 pi / w (Proposition 2's kernel
+    points). Delta(i w) is the same matrix there (e^{-i w (tau_j + 2 pi k / w)} = e^{-i w tau_j}), so
+    are its singular vectors u, v and the numerator u^H dDelta/dtau_j v; only the denominator
+    u^H Delta'(i w) v changes, through h_l = E_l . tau: one SVD serves all K + 1 points.
+
+    Returns (ds/dtau (m,), multiplicity measure, backward error, ds/dtau at each kernel point (K, m)).
+    """
+    from ._matrix import _delta, _scale
+
+    s = 1j * jnp.asarray(w, dtype=jnp.float64)
+    D, _, e, h = _delta(M, s, tau)
+    U, S, Vh = jnp.linalg.svd(D)
+    v = jnp.conj(Vh[-1])
+    u = U[:, -1]
+    scale = jnp.maximum(_scale(M, s, e), jnp.finfo(jnp.float64).tiny)
+    c = jnp.einsum("i,lij,j->l", jnp.conj(u), M.A, v)          # u^H A_l v
+    uv = jnp.vdot(u, v)
+    den = uv + jnp.sum(h * e * c)
+    mult = jnp.abs(den) * jnp.maximum(1.0, jnp.abs(s)) / scale
+    if S.shape[0] > 1:
+        mult = jnp.minimum(mult, S[-2] / scale)
+    num = (c * e * s) @ M.E
+    hk = taus_k @ M.E.T                                         # (K, L)
+    den_k = uv + hk @ (e * c)
+    return -num / den, mult, S[-1] / scale, -num[None, :] / den_k[:, None]
+
+
+_tendency_kernel_jit = jax.jit(jax.vmap(tendency_kernel_point, in_axes=(None, 0, 0, 0)))
+
+
+def tendency_kernel_batch(M, omega, taus, taus_k):
+    """Batched :func:`tendency_kernel_point`: omega (P,), taus (P, m), taus_k (P, K, m) -> numpy
+    (S (P, m), mult (P,), residual (P,), S_k (P, K, m))."""
+    from ._batching import pad_rows, pow2_bucket
+
+    omega = np.asarray(omega, dtype=np.float64)
+    taus = np.asarray(taus, dtype=np.float64)
+    taus_k = np.asarray(taus_k, dtype=np.float64)
+    P = omega.size
+    n = int(M.A0.shape[0])
+    cap = max(256, min(16384, TENDENCY_CHUNK_ELEMENTS // (n * n)))
+    outs = []
+    for c0 in range(0, P, cap):
+        c1 = min(P, c0 + cap)
+        B = pow2_bucket(c1 - c0, cap)
+        o = _tendency_kernel_jit(M, jnp.asarray(pad_rows(omega[c0:c1], B)), jnp.asarray(pad_rows(taus[c0:c1], B)),
+                                 jnp.asarray(pad_rows(taus_k[c0:c1], B)))
+        outs.append([np.asarray(a)[:c1 - c0] for a in o])
+    return tuple(np.concatenate([o[i] for o in outs]) for i in range(4))

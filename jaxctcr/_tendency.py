@@ -165,6 +165,41 @@ def proposition2(qp_arrs, omega, taus, free=None, rt=None) -> Proposition2Check:
     return Proposition2Check(consistent, np.asarray(rt), rt_k)
 
 
+def tendencies_and_proposition2(qp_arrs, omega, taus, free=None):
+    """Internal: (:func:`tendencies`, :func:`proposition2` with rt=its rt) at once. On the matrix
+    path one SVD a point serves both (:func:`jaxctcr._pencil.tendency_kernel_point`: the kernel
+    points differ from the point by whole periods, where Delta(i omega) is the same matrix); the
+    quasi-polynomial path calls the two."""
+    from ._matrix import MatrixArrays
+
+    omega = np.asarray(omega, dtype=np.float64).reshape(-1)
+    taus = np.asarray(taus, dtype=np.float64).reshape(omega.size, -1)
+    m = taus.shape[1]
+    free = tuple(range(m)) if free is None else tuple(free)
+    if not isinstance(qp_arrs, MatrixArrays) or omega.size == 0 or not free:
+        T = tendencies(qp_arrs, omega, taus)
+        return T, proposition2(qp_arrs, omega, taus, free, rt=T.rt)
+    from ._pencil import tendency_kernel_batch
+
+    period = 2 * np.pi / omega
+    tk = np.repeat(taus[:, None, :], len(free), axis=1)
+    for i, j in enumerate(free):
+        tk[:, i, j] = np.mod(taus[:, j], period)
+    S, mult, res, Sk = tendency_kernel_batch(qp_arrs, omega, taus, tk)
+
+    def sgn(z):
+        return np.where(np.abs(z.real) <= TANGENCY_TOL * np.abs(z), 0, np.sign(z.real)).astype(np.int8)
+
+    rt = sgn(S)
+    T = RootTendency(rt, S, mult < MULTIPLE_TOL, res)
+    rt_k = np.array(rt, copy=True)
+    consistent = np.ones(rt.shape, bool)
+    for i, j in enumerate(free):
+        rt_k[:, j] = sgn(Sk[:, i, j])
+        consistent[:, j] = rt_k[:, j] == rt[:, j]
+    return T, Proposition2Check(consistent, np.asarray(rt), rt_k)
+
+
 @with_x64
 def check_proposition2(system: DelaySystem | QuasiPolynomial, omega: ArrayLike, taus: ArrayLike,
                        free: Sequence[int] | None = None) -> Proposition2Check:
