@@ -4,6 +4,8 @@ in one run: crossing_curves of a window and the NU map of a grid (stability_map,
 traced kernel curves of the same system), dense random two-delay systems and the built-in platoon.
 
     .venv/bin/python benchmarks/ctcr_vs_n.py [--sizes 4 8 16 32] [--grid 41] [--platoon 10]
+        [--save FILE.npz] [--sigma 400]
+    .venv/bin/python benchmarks/ctcr_vs_n.py --compare A.npz B.npz     # two trees' saved runs
 
 Prints per size and path: the crossing set + kernel curves + offspring in the window (curves),
 the NU map (map), the number of curve points, and that the two paths' NU maps are identical where
@@ -34,18 +36,65 @@ def dense(n, seed=0):
     return DelaySystem(-0.5 * np.eye(n) + E[0], np.stack([-np.eye(n) + E[1], -np.eye(n) + E[2]]))
 
 
-def run(system, window, grid, method):
-    from jaxctcr import _cross_loops, _cross_set
+def clear_caches():
+    """Every timed crossing_curves call traces its curves itself (the caches of whichever tree runs)."""
+    from jaxctcr import _cross_loops, _cross_offspring, _cross_set
 
-    _cross_loops._LOOP_CACHE.clear()       # every timed call traces its curves itself
+    _cross_loops._LOOP_CACHE.clear()
     _cross_set._SET_CACHE.clear()
+    for name in ("_PIECES_CACHE", "_FINAL_CACHE"):
+        getattr(_cross_offspring, name, {}).clear()
+    getattr(_cross_set, "_FULL_SET_CACHE", {}).clear()
+
+
+def run(system, window, grid, method):
+    clear_caches()
     t0 = time.perf_counter()
     c = jaxctcr.crossing_curves(system, window, method=method)
     t1 = time.perf_counter()
     g = [np.linspace(lo, hi, grid) for lo, hi in window]
     smap = jaxctcr.stability_map(system, g[0], g[1], method=method)
     t2 = time.perf_counter()
-    return t1 - t0, t2 - t1, sum(len(k) for k in c.curves), smap.nu
+    return t1 - t0, t2 - t1, sum(len(k) for k in c.curves), smap.nu, c
+
+
+def sigma_rel(system, omega, tau):
+    """Independent numpy: sigma_min(Delta(i omega; tau)) / (omega + ||A0|| + sum ||A_j||)."""
+    A0, A = np.asarray(system.A0), np.asarray(system.delayed)
+    base = np.linalg.norm(A0, 2) + sum(np.linalg.norm(a, 2) for a in A)
+    out = []
+    for w, t in zip(omega, tau):
+        s = 1j * w
+        D = s * np.eye(A0.shape[0]) - A0 - sum(a * np.exp(-s * tj) for a, tj in zip(A, t))
+        out.append(np.linalg.svd(D, compute_uv=False)[-1] / (w + base))
+    return np.array(out)
+
+
+def curve_arrays(c):
+    if not c.curves:
+        return np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2), np.int8), np.zeros(0, bool)
+    return (np.concatenate([k.omega for k in c.curves]), np.concatenate([k.tau for k in c.curves]),
+            np.concatenate([k.rt for k in c.curves]), np.concatenate([k.degenerate for k in c.curves]))
+
+
+def compare(fa, fb):
+    """NU maps equal? Curve point sets: the distance (in tau, relative to the window) from each point
+    of one run to the nearest point of the other, and the same for root tendencies."""
+    from scipy.spatial import cKDTree
+
+    A, B = np.load(fa), np.load(fb)
+    for key in sorted(k for k in A.files if k.startswith("nu_")):
+        name = key[3:]
+        same = key in B.files and np.array_equal(A[key], B[key])
+        line = f"{name:>14}: NU maps {'identical' if same else 'DIFFER'}"
+        if "tau_" + name in B.files:
+            ta, tb = A["tau_" + name], B["tau_" + name]
+            if ta.size and tb.size:
+                d_ab = cKDTree(tb).query(ta)[0].max()
+                d_ba = cKDTree(ta).query(tb)[0].max()
+                line += (f"; points {ta.shape[0]} / {tb.shape[0]}, max distance to the other run's nearest "
+                         f"point {d_ab:.2e} / {d_ba:.2e} s")
+        print(line)
 
 
 def main():
@@ -54,8 +103,16 @@ def main():
     ap.add_argument("--grid", type=int, default=41)
     ap.add_argument("--window", type=float, default=2.0)
     ap.add_argument("--platoon", type=int, default=10, help="followers of the platoon example (0: skip)")
+    ap.add_argument("--save", default=None, help="write NU maps and curve points to this .npz")
+    ap.add_argument("--sigma", type=int, default=400, help="curve points checked by an independent SVD")
+    ap.add_argument("--compare", nargs=2, default=None, metavar=("A", "B"))
     args = ap.parse_args()
+    if args.compare:
+        compare(*args.compare)
+        return
+    saved = {}
     win = [(0.0, args.window), (0.0, args.window)]
+    print(f"jaxctcr from {os.path.dirname(jaxctcr.__file__)}")
     print(f"machine: {os.cpu_count()} cores; window {win} s; NU grid {args.grid} x {args.grid}")
     print(f"{'system':>14} {'path':>8} {'curves s':>9} {'map s':>8} {'points':>7}  check")
     rows = []
@@ -64,26 +121,39 @@ def main():
         sysm = dense(n)
         if first:                                # compile once, on another system
             run(dense(n, seed=99), win, 5, "matrix")
-            run(DelaySystem(dense(n, seed=99).A0, dense(n, seed=99).delayed), win, 5, "general")
+            if n <= 10:
+                run(DelaySystem(dense(n, seed=99).A0, dense(n, seed=99).delayed), win, 5, "general")
             first = False
-        tc, tm, pts, nu_m = run(sysm, win, args.grid, "matrix")
+        load = os.getloadavg()[0]
+        tc, tm, pts, nu_m, cm = run(sysm, win, args.grid, "matrix")
         check = ""
         if n <= 10:
-            tcq, tmq, ptsq, nu_q = run(DelaySystem(sysm.A0, sysm.delayed), win, args.grid, "general")
+            tcq, tmq, ptsq, nu_q, _ = run(DelaySystem(sysm.A0, sysm.delayed), win, args.grid, "general")
             print(f"{'dense n=%d' % n:>14} {'qp':>8} {tcq:9.1f} {tmq:8.1f} {ptsq:7d}")
             check = "NU maps identical" if np.array_equal(nu_m, nu_q) else "NU MAPS DIFFER"
-        print(f"{'dense n=%d' % n:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  {check}  NU max {int(nu_m.max())}",
-              flush=True)
+        om, tau, rt, deg = curve_arrays(cm)
+        if args.sigma and om.size:
+            sel = np.flatnonzero(~deg)
+            sel = sel[np.linspace(0, sel.size - 1, min(args.sigma, sel.size)).astype(int)] if sel.size else sel
+            check += f"  max sigma_rel {sigma_rel(sysm, om[sel], tau[sel]).max():.1e} ({sel.size} pts)"
+        saved[f"nu_dense{n}"], saved[f"tau_dense{n}"], saved[f"rt_dense{n}"] = nu_m, tau, rt
+        print(f"{'dense n=%d' % n:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  NU max {int(nu_m.max())}  "
+              f"load {load:.1f}{check}", flush=True)
         rows.append((n, tc, tm))
     if args.platoon:
         sysp = jaxctcr.platoon(args.platoon)
-        tc, tm, pts, nu = run(sysp, [(0.0, 1.5), (0.0, 1.5)], args.grid, "auto")
-        print(f"{'platoon n=%d' % sysp.n_states:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  NU max {int(nu.max())}")
+        load = os.getloadavg()[0]
+        tc, tm, pts, nu, cp = run(sysp, [(0.0, 1.5), (0.0, 1.5)], args.grid, "auto")
+        saved[f"nu_platoon{args.platoon}"], saved[f"tau_platoon{args.platoon}"] = nu, curve_arrays(cp)[1]
+        print(f"{'platoon n=%d' % sysp.n_states:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  NU max {int(nu.max())}"
+              f"  load {load:.1f}", flush=True)
     if len(rows) >= 2:
         n, tc, tm = (np.array(v, dtype=float) for v in zip(*rows))
         for name, t in (("curves", tc), ("map", tm)):
             slope = np.polyfit(np.log(n), np.log(t), 1)[0]
             print(f"growth exponent ({name}, matrix path): {slope:.2f}")
+    if args.save:
+        np.savez_compressed(args.save, **saved)
 
 
 if __name__ == "__main__":

@@ -33,39 +33,99 @@ def _shift_range(X, lo, hi):
     return klo, khi
 
 
+#: Rows of one projection call (buckets 256 and 2048 of :data:`jaxctcr._cross_kernels.BUCKETS`):
+#: small enough that the padding of a batch wastes little and that n = 50 matrices fit in memory.
+PROJECT_CHUNK = 2048
+
+
+def _chunk_cuts(n: int) -> list:
+    """Row ranges for padded kernel calls: PROJECT_CHUNK rows each, the remainder in calls of 256
+    (padded to that bucket) unless it is large."""
+    small = 256
+    cuts = list(range(0, n - n % PROJECT_CHUNK, PROJECT_CHUNK))
+    rest = n % PROJECT_CHUNK
+    if rest:
+        start = n - rest
+        if rest > 4 * small:
+            cuts.append(start)
+        else:
+            cuts += list(range(start, n, small))
+    cuts.append(n)
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def _project_chunked(arrs, X, wscale):
+    """:func:`jaxctcr._cross_kernels._project` in calls of at most PROJECT_CHUNK rows, the remainder in
+    calls of 256 (instead of one call padded to the next bucket: 300 rows ran as 2048). Each row's
+    projection is the same single-point kernel, so the result does not depend on the chunking."""
+    X = np.asarray(X, dtype=np.float64)
+    if X.shape[0] == 0:
+        return _project(arrs, X, wscale)
+    outs = [_project(arrs, X[c0:c1], wscale) for c0, c1 in _chunk_cuts(X.shape[0])]
+    return tuple(np.concatenate([o[i] for o in outs]) for i in range(3))
+
+
+def _residual_chunked(arrs, X, wscale):
+    """(residual, sing) of :func:`jaxctcr._cross_kernels._residual_point` at the rows of X, chunked
+    as :func:`_project_chunked` (bounded memory at n = 50)."""
+    outs = [_padded(lambda a, x: _residual_batch(a, x, jnp.float64(wscale)), c1 - c0, (arrs,), (X[c0:c1],))
+            for c0, c1 in _chunk_cuts(X.shape[0])]
+    return tuple(np.concatenate([o[i] for o in outs]) for i in range(2))
+
+
 def _densify(arrs, X, lo, hi, wscale, ndiv: int, bad, rounds: int = 30):
     """Insert Newton-projected midpoints until every segment that can appear in the window is
     shorter than 1/ndiv of the window (in tau, for the largest relevant offspring shift) and short in
-    kernel coordinates."""
-    span = hi - lo
-    for _ in range(rounds):
-        if X.shape[0] < 2:
-            break
-        klo, khi = _shift_range(X, lo, hi)
-        a, b = X[:-1], X[1:]
-        kl = np.minimum(klo[:-1], klo[1:])
-        kh = np.maximum(khi[:-1], khi[1:])
-        relevant = np.all(kl <= kh, axis=1)
-        L2 = np.zeros(a.shape[0])
-        for k in (kl, kh):
-            ta = (a[:, 1:] + TWO_PI * k) / a[:, :1]
-            tb = (b[:, 1:] + TWO_PI * k) / b[:, :1]
-            L2 = np.maximum(L2, np.sum(((tb - ta) / span) ** 2, axis=1))
-        kern = np.sqrt(((b[:, 0] - a[:, 0]) / wscale) ** 2 + np.sum((b[:, 1:] - a[:, 1:]) ** 2, axis=1))
-        need = (relevant & (L2 > (1.0 / ndiv) ** 2)) | (kern > 0.05)
-        need &= ~(bad[:-1] & bad[1:])
-        idx = np.flatnonzero(need)
-        if idx.size == 0:
-            break
-        mid = 0.5 * (a[idx] + b[idx])
-        P, res, _ = _project(arrs, mid, wscale)
-        seg = np.sqrt(((b[idx, 0] - a[idx, 0]) / wscale) ** 2 + np.sum((b[idx, 1:] - a[idx, 1:]) ** 2, axis=1))
-        moved = np.sqrt(((P[:, 0] - mid[:, 0]) / wscale) ** 2 + np.sum((P[:, 1:] - mid[:, 1:]) ** 2, axis=1))
-        good = (res < RESIDUAL_TOL) & (moved <= seg) & np.all(np.isfinite(P), axis=1)
-        P = np.where(good[:, None], P, mid)
-        X = np.insert(X, idx + 1, P, axis=0)
-        bad = np.insert(bad, idx + 1, ~good)
+    kernel coordinates (one polyline: :func:`_densify_many`)."""
+    (X,), (bad,) = _densify_many(arrs, [X], [bad], lo, hi, wscale, ndiv, rounds)
     return X, bad
+
+
+def _densify_many(arrs, Xs, bads, lo, hi, wscale, ndiv: int, rounds: int = 30):
+    """:func:`_densify` of several polylines at once: each round projects the midpoints of all of
+    them in one batch (the same rule, rounds and projections per polyline as one at a time)."""
+    span = hi - lo
+    Xs, bads = list(Xs), list(bads)
+    active = [i for i, X in enumerate(Xs) if X.shape[0] >= 2]
+    for _ in range(rounds):
+        jobs = []
+        for i in active:
+            X, bad = Xs[i], bads[i]
+            if X.shape[0] < 2:
+                continue
+            klo, khi = _shift_range(X, lo, hi)
+            a, b = X[:-1], X[1:]
+            kl = np.minimum(klo[:-1], klo[1:])
+            kh = np.maximum(khi[:-1], khi[1:])
+            relevant = np.all(kl <= kh, axis=1)
+            L2 = np.zeros(a.shape[0])
+            for k in (kl, kh):
+                ta = (a[:, 1:] + TWO_PI * k) / a[:, :1]
+                tb = (b[:, 1:] + TWO_PI * k) / b[:, :1]
+                L2 = np.maximum(L2, np.sum(((tb - ta) / span) ** 2, axis=1))
+            kern = np.sqrt(((b[:, 0] - a[:, 0]) / wscale) ** 2 + np.sum((b[:, 1:] - a[:, 1:]) ** 2, axis=1))
+            need = (relevant & (L2 > (1.0 / ndiv) ** 2)) | (kern > 0.05)
+            need &= ~(bad[:-1] & bad[1:])
+            idx = np.flatnonzero(need)
+            if idx.size:
+                jobs.append((i, idx, 0.5 * (a[idx] + b[idx])))
+        if not jobs:
+            break
+        active = [i for i, _, _ in jobs]
+        P_all, res_all, _ = _project_chunked(arrs, np.concatenate([m for _, _, m in jobs]), wscale)
+        o = 0
+        for i, idx, mid in jobs:
+            X, bad = Xs[i], bads[i]
+            P, res = P_all[o:o + idx.size], res_all[o:o + idx.size]
+            o += idx.size
+            a, b = X[:-1], X[1:]
+            seg = np.sqrt(((b[idx, 0] - a[idx, 0]) / wscale) ** 2 + np.sum((b[idx, 1:] - a[idx, 1:]) ** 2, axis=1))
+            moved = np.sqrt(((P[:, 0] - mid[:, 0]) / wscale) ** 2 + np.sum((P[:, 1:] - mid[:, 1:]) ** 2, axis=1))
+            good = (res < RESIDUAL_TOL) & (moved <= seg) & np.all(np.isfinite(P), axis=1)
+            P = np.where(good[:, None], P, mid)
+            Xs[i] = np.insert(X, idx + 1, P, axis=0)
+            bads[i] = np.insert(bad, idx + 1, ~good)
+    return Xs, bads
 
 
 def _offspring_polylines(loop: _Loop, lo, hi):
@@ -205,11 +265,9 @@ def _pieces_2d_uncached(red: Reduced, loops, win_free_lo, win_free_hi, wscale, n
     arrs = red.arrays()
     lo, hi = np.asarray(win_free_lo, float), np.asarray(win_free_hi, float)
     raw = []          # (Y, bad, loop, s, e, pre, post)
+    Xd, Bd = _densify_many(arrs, [L.X for L in loops], [L.bad for L in loops], lo, hi, wscale, ndiv)
     for li, loop in enumerate(loops):
-        X, bad = loop.X, loop.bad
-        if X.shape[0] >= 2:
-            X, bad = _densify(arrs, X, lo, hi, wscale, ndiv, bad)
-        dense = _Loop(X, loop.closed, loop.winding, bad)
+        dense = _Loop(Xd[li], loop.closed, loop.winding, Bd[li])
         for Y, b in _offspring_polylines(dense, lo, hi):
             for s, e, pre, post in _clip(Y, lo, hi):
                 raw.append((Y, b, li, s, e, pre, post))
@@ -287,11 +345,11 @@ def _finalize_uncached(red: Reduced, pieces, wscale):
     bad = np.concatenate([p[1] for p in pieces])
     sizes = [p[0].shape[0] for p in pieces]
     # residual and singularity at every point; points above the tolerance get a Newton polish
-    res, sing = _padded(lambda a, x: _residual_batch(a, x, jnp.float64(wscale)), X.shape[0], (arrs,), (X,))
+    res, sing = _residual_chunked(arrs, X, wscale)
     moved = np.ones(X.shape[0], bool)
     redo = np.flatnonzero(~(res < RESIDUAL_TOL))
     if redo.size:
-        Xp, rp, sp = _project(arrs, X[redo], wscale)
+        Xp, rp, sp = _project_chunked(arrs, X[redo], wscale)
         close = np.abs(Xp - X[redo]).max(axis=1) <= 1e-6 * np.maximum(1.0, np.abs(X[redo]).max(axis=1))
         X[redo] = np.where(close[:, None], Xp, X[redo])
         res[redo] = np.where(close, rp, res[redo])

@@ -196,8 +196,28 @@ def _loop_intervals(red: Reduced, loops, wscale):
     return _merge_intervals([[w[2 * i], w[2 * i + 1]] for i in range(len(loops))])
 
 
+_FULL_SET_CACHE: dict = {}
+
+#: The near-root test of the sampled torus sweep (min |log |z|| below it marks a frequency).
+FULL_SET_NEAR = 1e-3
+
+
 def _sampled_full_set(red_full: Reduced, omega_max, n_omega=512, n_theta=64, n_head=16):
-    """m >= 3, non-affine: crossing evidence on a sampled torus (theta_1..theta_{m-2} on a grid)."""
+    """m >= 3, non-affine: crossing evidence on a sampled torus (theta_1..theta_{m-2} on a grid);
+    memoised on the reduced problem (a 2-D slice's curves and map both ask for it)."""
+    key = red_full.key() + (float(omega_max), int(n_omega), int(n_theta), int(n_head))
+    if key not in _FULL_SET_CACHE:
+        if len(_FULL_SET_CACHE) > 16:
+            _FULL_SET_CACHE.clear()
+        _FULL_SET_CACHE[key] = _sampled_full_set_uncached(red_full, omega_max, n_omega, n_theta, n_head)
+    return _FULL_SET_CACHE[key].copy()
+
+
+def _sampled_full_set_uncached(red_full: Reduced, omega_max, n_omega, n_theta, n_head):
+    """On the matrix path the torus points whose z_last all lie provably outside the circle by more
+    than the near-root margin (:meth:`jaxctcr._pencil.MatrixReduced.last_roots` with
+    ``skip_outside``) are not solved: their inside count is exactly 0 and they are not near, which
+    is all this sweep reads, so the marked frequencies are those of the full sweep."""
     m = red_full.mf
     w = np.linspace(omega_max / n_omega, omega_max, n_omega)
     th = np.linspace(0, TWO_PI, n_theta, endpoint=False)
@@ -207,7 +227,8 @@ def _sampled_full_set(red_full: Reduced, omega_max, n_omega=512, n_theta=64, n_h
 
         def f(_a, _s, ww, _h, _t):
             ww = np.asarray(ww)
-            Zf = red_full.last_roots(np.repeat(ww, H.shape[0]), np.tile(H, (ww.size, 1)))
+            Zf, _ = red_full.last_roots(np.repeat(ww, H.shape[0]), np.tile(H, (ww.size, 1)),
+                                        skip_outside=FULL_SET_NEAR)
             return Zf.reshape(ww.size, heads.shape[0], th.size, -1)
 
         arrs = S = None
@@ -224,7 +245,7 @@ def _sampled_full_set(red_full: Reduced, omega_max, n_omega=512, n_theta=64, n_h
     for c0 in range(0, n_omega, 64):
         Z = np.asarray(f(arrs, S, jnp.asarray(w[c0:c0 + 64]), jnp.asarray(heads), jnp.asarray(th)))
         inside = np.sum(np.abs(Z) < 1, axis=-1).reshape(Z.shape[0], -1)
-        near = np.min(np.abs(np.log(np.abs(Z) + 1e-300)), axis=-1).reshape(Z.shape[0], -1).min(axis=1) < 1e-3
+        near = np.min(np.abs(np.log(np.abs(Z) + 1e-300)), axis=-1).reshape(Z.shape[0], -1).min(axis=1) < FULL_SET_NEAR
         has[c0:c0 + 64] = (inside.min(axis=1) != inside.max(axis=1)) | near
     if not has.any():
         return np.zeros((0, 2))

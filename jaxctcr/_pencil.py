@@ -292,38 +292,42 @@ class MatrixReduced:
         return self.last_roots(np.asarray(w, dtype=np.float64), np.zeros((np.size(w), 0)))
 
 
+def _frobenius(X):
+    """(B,) Frobenius norms of a stack of complex matrices (as one real dot product per matrix)."""
+    Xf = X.view(np.float64).reshape(X.shape[0], -1)
+    return np.sqrt(np.einsum("bi,bi->b", Xf, Xf))
+
+
 def _spectrum_inside_disk(W, radius, max_power: int = 16):
     """(B,) bool: rho(W_b) < radius proven by ||W^k||_F^(1/k) < radius for some k = 1, 2, 4, ...,
     max_power (rho(W)^k = rho(W^k) <= ||W^k||_F). The powers are rescaled after each squaring (log
     of the norm accumulated), so nothing overflows; a row stops squaring once proven, or once its
-    bound is so far above the radius that the remaining squarings cannot bring it below (the bound
-    tends to rho from above no faster than (sqrt(r) kappa)^(1/k); this cut only saves work, every
-    row not proven gets its eigenvalues)."""
+    bound is so far above the radius that the remaining squarings are unlikely to bring it below
+    (for a diagonalisable W the bound exceeds rho by at most (sqrt(r) kappa(V))^(1/k); rows whose
+    bound is above radius (4 sqrt(r))^(1/k) are left). That cut only saves work: every row not
+    proven gets its eigenvalues."""
     B, r = W.shape[0], W.shape[-1]
     out = np.zeros(B, bool)
+    W = np.ascontiguousarray(W)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        nrm = np.sqrt(np.sum(np.abs(W) ** 2, axis=(1, 2)))
+        nrm = _frobenius(W)
         logb = np.log(nrm)                                  # log ||W^k||_F, k = 1
         ok = np.isfinite(logb) & (nrm > 0)
         out[ok & (nrm < radius)] = True
-        active = np.flatnonzero(ok & ~out)
-        X = W[active] / nrm[active, None, None]
         k = 1
         lr = math.log(radius)
+        cut = math.log(4.0 * math.sqrt(max(r, 1)))
+        active = np.flatnonzero(ok & ~out & (logb - lr < cut))
+        X = W[active] / nrm[active, None, None]
         while active.size and 2 * k <= max_power:
-            # hopeless rows: even if the bound fell as fast as (25 r)^(1/(2k)) per step it would stay above
-            keep = logb[active] / k - lr < math.log(25.0 * r) / k
-            active, X = active[keep], X[keep]
-            if not active.size:
-                break
             X = X @ X
             k *= 2
-            n2 = np.sqrt(np.sum(np.abs(X) ** 2, axis=(1, 2)))
+            n2 = _frobenius(X)
             fin = np.isfinite(n2) & (n2 > 0)
             logb[active] = np.where(fin, 2.0 * logb[active] + np.log(np.where(fin, n2, 1.0)), np.inf)
             proven = fin & (logb[active] / k < lr)
             out[active[proven]] = True
-            keep = fin & ~proven
+            keep = fin & ~proven & (logb[active] / k - lr < cut / k)
             active, X = active[keep], X[keep] / n2[keep, None, None]
     return out
 

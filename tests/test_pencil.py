@@ -158,3 +158,32 @@ def test_thread_settings_before_jax(tmp_path):
     env["OPENBLAS_NUM_THREADS"] = "2"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["2", "3"]
+
+
+def test_three_delay_slice_matrix_equals_expansion():
+    """Three delays, tau3 fixed (a 2-D slice): the matrix path's curves are true crossings (numpy
+    SVD), its full crossing set (the sampled torus, whose provably empty points are skipped) and NU
+    map equal the expansion path's."""
+    rng = np.random.default_rng(7)
+    n = 4
+    E = 0.3 / np.sqrt(n) * rng.normal(size=(4, n, n))
+    sys3 = DelaySystem(-0.5 * np.eye(n) + E[0], np.stack([-np.eye(n) + E[1], -0.7 * np.eye(n) + E[2],
+                                                          -0.4 * np.eye(n) + E[3]]))
+    fix = {3: 0.4}
+    win = [(0.0, 2.0), (0.0, 2.0)]
+    mat = jaxctcr.crossing_curves(sys3, win, fix=fix, method="matrix")
+    gen = jaxctcr.crossing_curves(sys3, win, fix=fix, method="general")
+    assert mat.method == "matrix" and mat.curves and not mat.crossing_set_exact
+    np.testing.assert_array_equal(mat.crossing_frequencies, gen.crossing_frequencies)
+    np.testing.assert_allclose(mat.slice_frequencies, gen.slice_frequencies, rtol=1e-8)
+    om = np.concatenate([c.omega for c in mat.curves])
+    tau = np.concatenate([c.tau for c in mat.curves])
+    good = ~np.concatenate([c.degenerate for c in mat.curves])
+    assert good.mean() > 0.95 and np.all(tau[:, 2] == 0.4)
+    sel = np.flatnonzero(good)[::25]
+    assert np.all(_sigma_rel(sys3, om[sel], tau[sel]) < 1e-11)
+    g = np.linspace(0.0, 2.0, 13)
+    nu_m = jaxctcr.stability_map(sys3, g, g, fix=fix, method="matrix").nu
+    nu_g = jaxctcr.stability_map(sys3, g, g, fix=fix, method="general").nu
+    np.testing.assert_array_equal(nu_m, nu_g)
+    assert nu_m.max() > 0 and nu_m.min() == 0
