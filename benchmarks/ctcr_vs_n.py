@@ -47,13 +47,21 @@ def clear_caches():
     getattr(_cross_set, "_FULL_SET_CACHE", {}).clear()
 
 
-def run(system, window, grid, method):
+def dense3(n, seed=0):
+    """Three delays: A0 = -0.5 I + E0, A1 = -I + E1, A2 = -0.7 I + E2, A3 = -0.4 I + E3."""
+    rng = np.random.default_rng(seed)
+    E = 0.3 / np.sqrt(n) * rng.normal(size=(4, n, n))
+    return DelaySystem(-0.5 * np.eye(n) + E[0], np.stack([-np.eye(n) + E[1], -0.7 * np.eye(n) + E[2],
+                                                          -0.4 * np.eye(n) + E[3]]))
+
+
+def run(system, window, grid, method, fix=None):
     clear_caches()
     t0 = time.perf_counter()
-    c = jaxctcr.crossing_curves(system, window, method=method)
+    c = jaxctcr.crossing_curves(system, window, method=method, fix=fix)
     t1 = time.perf_counter()
     g = [np.linspace(lo, hi, grid) for lo, hi in window]
-    smap = jaxctcr.stability_map(system, g[0], g[1], method=method)
+    smap = jaxctcr.stability_map(system, g[0], g[1], method=method, fix=fix)
     t2 = time.perf_counter()
     return t1 - t0, t2 - t1, sum(len(k) for k in c.curves), smap.nu, c
 
@@ -99,13 +107,17 @@ def compare(fa, fb):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", type=int, nargs="+", default=[4, 8, 16, 32])
+    ap.add_argument("--sizes", type=int, nargs="*", default=[4, 8, 16, 32])
     ap.add_argument("--grid", type=int, default=41)
     ap.add_argument("--window", type=float, default=2.0)
     ap.add_argument("--platoon", type=int, default=10, help="followers of the platoon example (0: skip)")
+    ap.add_argument("--three", type=int, nargs="*", default=[],
+                    help="sizes of three-delay systems (dense3) mapped as the 2-D slice tau3 = 0.4 s")
     ap.add_argument("--save", default=None, help="write NU maps and curve points to this .npz")
     ap.add_argument("--sigma", type=int, default=400, help="curve points checked by an independent SVD")
     ap.add_argument("--compare", nargs=2, default=None, metavar=("A", "B"))
+    ap.add_argument("--no-warmup", action="store_true",
+                    help="skip the untimed first run on another system (compilation then counts in the first size)")
     args = ap.parse_args()
     if args.compare:
         compare(*args.compare)
@@ -119,7 +131,7 @@ def main():
     first = True
     for n in args.sizes:
         sysm = dense(n)
-        if first:                                # compile once, on another system
+        if first and not args.no_warmup:         # compile once, on another system
             run(dense(n, seed=99), win, 5, "matrix")
             if n <= 10:
                 run(DelaySystem(dense(n, seed=99).A0, dense(n, seed=99).delayed), win, 5, "general")
@@ -140,6 +152,22 @@ def main():
         print(f"{'dense n=%d' % n:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  NU max {int(nu_m.max())}  "
               f"load {load:.1f}{check}", flush=True)
         rows.append((n, tc, tm))
+    for n in args.three:
+        s3 = dense3(n)
+        load = os.getloadavg()[0]
+        tc, tm, pts, nu3, c3 = run(s3, win, args.grid, "matrix", fix={3: 0.4})
+        check = ""
+        if n <= 10:
+            _, _, _, nu3q, _ = run(DelaySystem(s3.A0, s3.delayed), win, args.grid, "general", fix={3: 0.4})
+            check = "  NU maps identical" if np.array_equal(nu3, nu3q) else "  NU MAPS DIFFER"
+        om, tau, rt, deg = curve_arrays(c3)
+        if args.sigma and om.size:
+            sel = np.flatnonzero(~deg)
+            sel = sel[np.linspace(0, sel.size - 1, min(args.sigma, sel.size)).astype(int)] if sel.size else sel
+            check += f"  max sigma_rel {sigma_rel(s3, om[sel], tau[sel]).max():.1e} ({sel.size} pts)"
+        saved[f"nu_three{n}"], saved[f"tau_three{n}"] = nu3, tau
+        print(f"{'3 delays n=%d' % n:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  NU max {int(nu3.max())}  "
+              f"load {load:.1f}{check}", flush=True)
     if args.platoon:
         sysp = jaxctcr.platoon(args.platoon)
         load = os.getloadavg()[0]

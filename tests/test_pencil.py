@@ -160,10 +160,12 @@ def test_thread_settings_before_jax(tmp_path):
     assert out.stdout.split() == ["2", "3"]
 
 
+@pytest.mark.slow
 def test_three_delay_slice_matrix_equals_expansion():
     """Three delays, tau3 fixed (a 2-D slice): the matrix path's curves are true crossings (numpy
     SVD), its full crossing set (the sampled torus, whose provably empty points are skipped) and NU
-    map equal the expansion path's."""
+    map equal the expansion path's (~20 s on an idle 2-core machine, two torus sweeps of 524288
+    points: slow-marked; benchmarks/ctcr_vs_n.py --three runs n = 20)."""
     rng = np.random.default_rng(7)
     n = 4
     E = 0.3 / np.sqrt(n) * rng.normal(size=(4, n, n))
@@ -175,7 +177,8 @@ def test_three_delay_slice_matrix_equals_expansion():
     gen = jaxctcr.crossing_curves(sys3, win, fix=fix, method="general")
     assert mat.method == "matrix" and mat.curves and not mat.crossing_set_exact
     np.testing.assert_array_equal(mat.crossing_frequencies, gen.crossing_frequencies)
-    np.testing.assert_allclose(mat.slice_frequencies, gen.slice_frequencies, rtol=1e-8)
+    # (the set reaches omega -> 0+, where the traces stop at ~1e-10: an absolute tolerance there)
+    np.testing.assert_allclose(mat.slice_frequencies, gen.slice_frequencies, rtol=1e-8, atol=1e-9)
     om = np.concatenate([c.omega for c in mat.curves])
     tau = np.concatenate([c.tau for c in mat.curves])
     good = ~np.concatenate([c.degenerate for c in mat.curves])
