@@ -361,3 +361,48 @@ def _fold_point(arrs, x):
 
 
 _fold_batch = jax.jit(jax.vmap(_fold_point, in_axes=(None, 0)))
+
+
+def _project_point_converged(arrs, x0, wscale, iterations: int = 8):
+    """:func:`_project_point` that stops once its scaled step is below CONVERGED_STEP (at most
+    ``iterations`` steps, the same Gauss-Newton step). A converged Newton step is quadratically
+    small, so the steps left out would move the point by rounding only; a vmapped batch runs until
+    its slowest row is done, each row keeping its own result."""
+
+    def step(x):
+        F = _F(arrs, x)
+        J, D = _scaled_jac(arrs, x, wscale)
+        dy = -J.T @ _solve2(J @ J.T, F)
+        dx = D * dy
+        ok = jnp.all(jnp.isfinite(dx))
+        lim = 0.5
+        nrm = jnp.linalg.norm(dy)
+        dx = jnp.where(nrm > lim, dx * lim / jnp.maximum(nrm, 1e-300), dx)
+        scale = jnp.maximum(1.0, jnp.linalg.norm(x / D))
+        return jnp.where(ok, x + dx, x), ok & (nrm <= CONVERGED_STEP * scale)
+
+    def cond(st):
+        i, _, done = st
+        return (i < iterations) & ~done
+
+    def body(st):
+        i, x, _ = st
+        x, done = step(x)
+        return i + 1, x, done
+
+    _, x, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), x0, jnp.bool_(False)))
+    res, sing = _residual_point(arrs, x, wscale)
+    return x, res, sing
+
+
+#: The scaled Newton step below which :func:`_project_point_converged` stops.
+CONVERGED_STEP = 1e-12
+_project_converged_batch = jax.jit(jax.vmap(_project_point_converged, in_axes=(None, 0, None)))
+
+
+def _project_converged(red_arrs, X, wscale):
+    """:func:`_project` with the early-stopping kernel :func:`_project_point_converged`."""
+    X = np.asarray(X, dtype=np.float64)
+    if X.shape[0] == 0:
+        return X, np.zeros(0), np.zeros(0)
+    return _padded(lambda a, x: _project_converged_batch(a, x, jnp.float64(wscale)), X.shape[0], (red_arrs,), (X,))

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._cross_kernels import TWO_PI, _F, _affine_kernel2_batch, _ce, _padded, _project, _scaled_jac, _solve2
+from ._cross_kernels import TWO_PI, _F, _affine_kernel2_batch, _ce, _padded, _project_converged, _scaled_jac, _solve2
 from ._cross_problem import Reduced
 from ._pencil import SEED_NEAR_MISS
 
@@ -189,7 +189,8 @@ def _seeds_general(red: Reduced, omega_max, n_omega: int, n_theta: int, wscale):
     if not seeds:
         return np.zeros((0, 3)), w, (neg.min(axis=1) != neg.max(axis=1))
     X0 = np.concatenate(seeds, axis=0)
-    X, res, _ = _project(arrs, X0, wscale)
+    parts = [_project_converged(arrs, X0[c0:c0 + 2048], wscale) for c0 in range(0, X0.shape[0], 2048)]
+    X, res = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
     ok = (res < 1e-11) & np.all(np.isfinite(X), axis=1) & (X[:, 0] > 0) & (X[:, 0] <= omega_max)
     column_has = neg.min(axis=1) != neg.max(axis=1)
     return X[ok], w, column_has

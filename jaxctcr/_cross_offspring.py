@@ -13,7 +13,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from ._cross_kernels import TWO_PI, _padded, _project, _project_face, _residual_batch
+from ._cross_kernels import TWO_PI, _padded, _project_converged, _project_face, _residual_batch
 from ._cross_loops import _Loop
 from ._cross_problem import RESIDUAL_TOL, Reduced, WindowError
 from ._cross_results import Curve
@@ -55,13 +55,14 @@ def _chunk_cuts(n: int) -> list:
 
 
 def _project_chunked(arrs, X, wscale):
-    """:func:`jaxctcr._cross_kernels._project` in calls of at most PROJECT_CHUNK rows, the remainder in
+    """:func:`jaxctcr._cross_kernels._project_converged` (Gauss-Newton until converged, at most 8
+    steps) in calls of at most PROJECT_CHUNK rows, the remainder in
     calls of 256 (instead of one call padded to the next bucket: 300 rows ran as 2048). Each row's
     projection is the same single-point kernel, so the result does not depend on the chunking."""
     X = np.asarray(X, dtype=np.float64)
     if X.shape[0] == 0:
-        return _project(arrs, X, wscale)
-    outs = [_project(arrs, X[c0:c1], wscale) for c0, c1 in _chunk_cuts(X.shape[0])]
+        return _project_converged(arrs, X, wscale)
+    outs = [_project_converged(arrs, X[c0:c1], wscale) for c0, c1 in _chunk_cuts(X.shape[0])]
     return tuple(np.concatenate([o[i] for o in outs]) for i in range(3))
 
 
@@ -406,7 +407,7 @@ def _points_1d(red: Reduced, points, lo, hi, wscale):
             r = r[np.abs(np.abs(r) - 1) < 1e-5]
             cand += [(w, np.mod(-np.angle(zz), TWO_PI)) for zz in r]
     X0 = np.array(cand, dtype=np.float64).reshape(-1, 2)
-    X, res, sing = _project(arrs, X0, wscale)
+    X, res, sing = _project_chunked(arrs, X0, wscale)
     pieces = []
     for x, r, sg in zip(X, res, sing):
         w, th = x[0], np.mod(x[1], TWO_PI)

@@ -18,7 +18,9 @@ so everything CTCR needs comes from n x n matrices instead of the quasi-polynomi
   2000) from above up to the factor ||L||_2 <= n, so the residual tolerances keep their meaning. The
   normaliser is held constant under differentiation (``stop_gradient``): F and det M have the same
   zeros and, on the curve, the same tangent; Newton stays quadratic (the omitted term is
-  proportional to F). The product is of unit phases, so n = 100 cannot overflow.
+  proportional to F). The product is of unit phases, so n = 100 cannot overflow. Its derivatives
+  are Jacobi's formula dF = F tr(M^{-1} dM) (a custom JVP: one LU and one inverse serve every
+  direction, O(L n^2) each, instead of JAX's differentiated LU), the same values up to rounding.
 * **Seeds (completeness).** For fixed (omega, theta_1) and a last free delay that enters linearly
   (every E_{l,last} in {0, 1}: state-space systems), z_2 = e^{-i theta_2} solves the pencil
   det(M_0 - z_2 M_1) = 0 with M_1 = sum_{E_{l,2} = 1} A_l e^{...}. Where M_1 does not depend on
@@ -27,11 +29,20 @@ so everything CTCR needs comes from n x n matrices instead of the quasi-polynomi
   eigenvalues of M_0^{-1} M_1. These z_2 play the role of the roots of the z_2-polynomial of the
   expansion path: the same (omega, theta_1) sweep finds a seed wherever a root crosses or nearly
   touches the unit circle, so the completeness argument is the expansion path's (the pencil's
-  eigenvalues ARE that polynomial's roots, computed without forming it).
+  eigenvalues ARE that polynomial's roots, computed without forming it). The sweep keeps every
+  grid point but skips the eigenvalue solve where it cannot matter: where rho(W) <
+  e^{-0.05} is proven by ||W^k||_F^(1/k) (k = 1, 2, 4, 8, 16; rho(W)^k <= ||W^k||_F), every z_2 lies
+  outside the circle by more than the near-miss margin, so the point's inside count is exactly 0,
+  it is no near miss and no neighbour's minimum; next to a change of the count along theta_1 the
+  eigenvalues are computed anyway (a crossing seed interpolates both ends). The seeds are then
+  exactly those of the full sweep (:meth:`MatrixReduced.seed_roots`); about 2/3 of the points of
+  the dense benchmark systems are skipped.
 * **One free delay.** The crossing frequencies are the zeros of prod_r (1 - |mu_r|^2)/(1 + |mu_r|^2)
   (mu_r the eigenvalues of M_0^{-1} M_1: a z on the unit circle is a |mu| = 1), continuous in omega
   and changing sign where one z crosses the circle.
-* **Root tendencies** from the singular vectors (:func:`jaxctcr._matrix.sensitivity_point`).
+* **Root tendencies** from the singular vectors (:func:`jaxctcr._matrix.sensitivity_point`);
+  Proposition 2's check at the kernel points (a delay moved by whole periods 2 pi / omega, where
+  Delta(i omega) is the same matrix) reuses the point's SVD (:func:`tendency_kernel_point`).
 
 Every JAX kernel is a single-point function; the seed sweep is a batched numpy LAPACK loop (its
 eigenvalue problems are small and, on a GPU, better left on the host).
