@@ -150,7 +150,7 @@ def main():
             check += f"  max sigma_rel {sigma_rel(sysm, om[sel], tau[sel]).max():.1e} ({sel.size} pts)"
         saved[f"nu_dense{n}"], saved[f"tau_dense{n}"], saved[f"rt_dense{n}"] = nu_m, tau, rt
         print(f"{'dense n=%d' % n:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  NU max {int(nu_m.max())}  "
-              f"load {load:.1f}{check}", flush=True)
+              f"load {load:.1f}  {check}", flush=True)
         rows.append((n, tc, tm))
     for n in args.three:
         s3 = dense3(n)
@@ -167,7 +167,7 @@ def main():
             check += f"  max sigma_rel {sigma_rel(s3, om[sel], tau[sel]).max():.1e} ({sel.size} pts)"
         saved[f"nu_three{n}"], saved[f"tau_three{n}"] = nu3, tau
         print(f"{'3 delays n=%d' % n:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  NU max {int(nu3.max())}  "
-              f"load {load:.1f}{check}", flush=True)
+              f"load {load:.1f}  {check}", flush=True)
     if args.platoon:
         sysp = jaxctcr.platoon(args.platoon)
         load = os.getloadavg()[0]
