@@ -85,9 +85,34 @@ def curve_arrays(c):
             np.concatenate([k.rt for k in c.curves]), np.concatenate([k.degenerate for k in c.curves]))
 
 
+def _to_polylines(ta, tb, lens_b):
+    """Largest distance from the points ta to the polylines tb (curves of lengths lens_b, points
+    concatenated): the nearest vertices first, then the segments at them."""
+    from scipy.spatial import cKDTree
+
+    ends = np.cumsum(lens_b)
+    starts = ends - lens_b
+    curve = np.repeat(np.arange(lens_b.size), lens_b)
+    k = min(8, tb.shape[0])
+    _, idx = cKDTree(tb).query(ta, k=k)
+    idx = idx.reshape(ta.shape[0], k)
+    best = np.full(ta.shape[0], np.inf)
+    for col in range(k):
+        v = idx[:, col]
+        for nb in (v - 1, v + 1):
+            same = (nb >= 0) & (nb < tb.shape[0])
+            nbc = np.clip(nb, 0, tb.shape[0] - 1)
+            same &= curve[nbc] == curve[v]
+            a, b = tb[v], np.where(same[:, None], tb[nbc], tb[v])
+            e = b - a
+            t = np.clip(np.sum((ta - a) * e, axis=1) / np.maximum(np.sum(e * e, axis=1), 1e-300), 0, 1)
+            best = np.minimum(best, np.linalg.norm(ta - a - t[:, None] * e, axis=1))
+    return best.max()
+
+
 def compare(fa, fb):
-    """NU maps equal? Curve point sets: the distance (in tau, relative to the window) from each point
-    of one run to the nearest point of the other, and the same for root tendencies."""
+    """NU maps equal? Curve point sets: the largest distance (s) from a point of one run to the other
+    run's polylines (to its nearest point where the file has no curve lengths)."""
     from scipy.spatial import cKDTree
 
     A, B = np.load(fa), np.load(fb)
@@ -98,10 +123,16 @@ def compare(fa, fb):
         if "tau_" + name in B.files:
             ta, tb = A["tau_" + name], B["tau_" + name]
             if ta.size and tb.size:
-                d_ab = cKDTree(tb).query(ta)[0].max()
-                d_ba = cKDTree(ta).query(tb)[0].max()
-                line += (f"; points {ta.shape[0]} / {tb.shape[0]}, max distance to the other run's nearest "
-                         f"point {d_ab:.2e} / {d_ba:.2e} s")
+                if "len_" + name in A.files and "len_" + name in B.files:
+                    d_ab = _to_polylines(ta, tb, B["len_" + name])
+                    d_ba = _to_polylines(tb, ta, A["len_" + name])
+                    what = "polylines"
+                else:
+                    d_ab = cKDTree(tb).query(ta)[0].max()
+                    d_ba = cKDTree(ta).query(tb)[0].max()
+                    what = "nearest point"
+                line += (f"; points {ta.shape[0]} / {tb.shape[0]}, max distance to the other run's {what} "
+                         f"{d_ab:.2e} / {d_ba:.2e} s")
         print(line)
 
 
@@ -149,6 +180,7 @@ def main():
             sel = sel[np.linspace(0, sel.size - 1, min(args.sigma, sel.size)).astype(int)] if sel.size else sel
             check += f"  max sigma_rel {sigma_rel(sysm, om[sel], tau[sel]).max():.1e} ({sel.size} pts)"
         saved[f"nu_dense{n}"], saved[f"tau_dense{n}"], saved[f"rt_dense{n}"] = nu_m, tau, rt
+        saved[f"len_dense{n}"] = np.array([len(k) for k in cm.curves], dtype=np.int64)
         print(f"{'dense n=%d' % n:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  NU max {int(nu_m.max())}  "
               f"load {load:.1f}  {check}", flush=True)
         rows.append((n, tc, tm))
@@ -165,7 +197,8 @@ def main():
             sel = np.flatnonzero(~deg)
             sel = sel[np.linspace(0, sel.size - 1, min(args.sigma, sel.size)).astype(int)] if sel.size else sel
             check += f"  max sigma_rel {sigma_rel(s3, om[sel], tau[sel]).max():.1e} ({sel.size} pts)"
-        saved[f"nu_three{n}"], saved[f"tau_three{n}"] = nu3, tau
+        saved[f"nu_three{n}"], saved[f"tau_three{n}"] = nu3, tau[:, :2]
+        saved[f"len_three{n}"] = np.array([len(k) for k in c3.curves], dtype=np.int64)
         print(f"{'3 delays n=%d' % n:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  NU max {int(nu3.max())}  "
               f"load {load:.1f}  {check}", flush=True)
     if args.platoon:
@@ -173,6 +206,7 @@ def main():
         load = os.getloadavg()[0]
         tc, tm, pts, nu, cp = run(sysp, [(0.0, 1.5), (0.0, 1.5)], args.grid, "auto")
         saved[f"nu_platoon{args.platoon}"], saved[f"tau_platoon{args.platoon}"] = nu, curve_arrays(cp)[1]
+        saved[f"len_platoon{args.platoon}"] = np.array([len(k) for k in cp.curves], dtype=np.int64)
         print(f"{'platoon n=%d' % sysp.n_states:>14} {'matrix':>8} {tc:9.1f} {tm:8.1f} {pts:7d}  NU max {int(nu.max())}"
               f"  load {load:.1f}", flush=True)
     if len(rows) >= 2:
