@@ -14,9 +14,62 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._cross_kernels import TWO_PI, _F, _affine_kernel2_batch, _ce, _padded, _project_converged, _scaled_jac, _solve2
+from ._cross_kernels import TWO_PI, _F, _affine_kernel2_batch, _ce, _padded, _residual_point, _scaled_jac, _solve2
 from ._cross_problem import Reduced
 from ._pencil import SEED_NEAR_MISS
+
+
+# --------------------------------------------------------------------------------------------
+# Newton projection onto the curve, stopping once converged
+# --------------------------------------------------------------------------------------------
+
+#: The scaled Newton step below which :func:`_project_point_converged` stops.
+CONVERGED_STEP = 1e-12
+
+
+def _project_point_converged(arrs, x0, wscale, iterations: int = 8):
+    """:func:`jaxctcr._cross_kernels._project_point` that stops once its scaled step is below
+    CONVERGED_STEP (at most ``iterations`` steps, the same Gauss-Newton step). A converged Newton
+    step is quadratically small, so the steps left out would move the point by rounding only; a
+    vmapped batch runs until its slowest row is done, each row keeping its own result.
+    Returns (x, relative residual, sigma_min(J)/scale) as the fixed-step kernel."""
+
+    def step(x):
+        F = _F(arrs, x)
+        J, D = _scaled_jac(arrs, x, wscale)
+        dy = -J.T @ _solve2(J @ J.T, F)
+        dx = D * dy
+        ok = jnp.all(jnp.isfinite(dx))
+        lim = 0.5
+        nrm = jnp.linalg.norm(dy)
+        dx = jnp.where(nrm > lim, dx * lim / jnp.maximum(nrm, 1e-300), dx)
+        scale = jnp.maximum(1.0, jnp.linalg.norm(x / D))
+        return jnp.where(ok, x + dx, x), ok & (nrm <= CONVERGED_STEP * scale)
+
+    def cond(st):
+        i, _, done = st
+        return (i < iterations) & ~done
+
+    def body(st):
+        i, x, _ = st
+        x, done = step(x)
+        return i + 1, x, done
+
+    _, x, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), x0, jnp.bool_(False)))
+    res, sing = _residual_point(arrs, x, wscale)
+    return x, res, sing
+
+
+_project_converged_batch = jax.jit(jax.vmap(_project_point_converged, in_axes=(None, 0, None)))
+
+
+def _project_converged(red_arrs, X, wscale):
+    """Project points X (P, 1+mf) onto CE = 0 with :func:`_project_point_converged` (padded batches,
+    as :func:`jaxctcr._cross_kernels._project`). Returns (X, residual, sing)."""
+    X = np.asarray(X, dtype=np.float64)
+    if X.shape[0] == 0:
+        return X, np.zeros(0), np.zeros(0)
+    return _padded(lambda a, x: _project_converged_batch(a, x, jnp.float64(wscale)), X.shape[0], (red_arrs,), (X,))
 
 
 # --------------------------------------------------------------------------------------------

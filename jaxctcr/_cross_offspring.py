@@ -13,8 +13,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from ._cross_kernels import TWO_PI, _padded, _project_converged, _project_face, _residual_batch
-from ._cross_loops import _Loop
+from ._cross_kernels import TWO_PI, _padded, _project_face, _residual_batch
+from ._cross_loops import _Loop, _project_converged
 from ._cross_problem import RESIDUAL_TOL, Reduced, WindowError
 from ._cross_results import Curve
 from ._pencil import MatrixReduced
@@ -55,7 +55,7 @@ def _chunk_cuts(n: int) -> list:
 
 
 def _project_chunked(arrs, X, wscale):
-    """:func:`jaxctcr._cross_kernels._project_converged` (Gauss-Newton until converged, at most 8
+    """:func:`jaxctcr._cross_loops._project_converged` (Gauss-Newton until converged, at most 8
     steps) in calls of at most PROJECT_CHUNK rows, the remainder in
     calls of 256 (instead of one call padded to the next bucket: 300 rows ran as 2048). Each row's
     projection is the same single-point kernel, so the result does not depend on the chunking."""
