@@ -14,8 +14,62 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._cross_kernels import TWO_PI, _F, _affine_kernel2_batch, _ce, _padded, _project, _scaled_jac, _solve2
+from ._cross_kernels import TWO_PI, _F, _affine_kernel2_batch, _ce, _padded, _residual_point, _scaled_jac, _solve2
 from ._cross_problem import Reduced
+from ._pencil import SEED_NEAR_MISS
+
+
+# --------------------------------------------------------------------------------------------
+# Newton projection onto the curve, stopping once converged
+# --------------------------------------------------------------------------------------------
+
+#: The scaled Newton step below which :func:`_project_point_converged` stops.
+CONVERGED_STEP = 1e-12
+
+
+def _project_point_converged(arrs, x0, wscale, iterations: int = 8):
+    """:func:`jaxctcr._cross_kernels._project_point` that stops once its scaled step is below
+    CONVERGED_STEP (at most ``iterations`` steps, the same Gauss-Newton step). A converged Newton
+    step is quadratically small, so the steps left out would move the point by rounding only; a
+    vmapped batch runs until its slowest row is done, each row keeping its own result.
+    Returns (x, relative residual, sigma_min(J)/scale) as the fixed-step kernel."""
+
+    def step(x):
+        F = _F(arrs, x)
+        J, D = _scaled_jac(arrs, x, wscale)
+        dy = -J.T @ _solve2(J @ J.T, F)
+        dx = D * dy
+        ok = jnp.all(jnp.isfinite(dx))
+        lim = 0.5
+        nrm = jnp.linalg.norm(dy)
+        dx = jnp.where(nrm > lim, dx * lim / jnp.maximum(nrm, 1e-300), dx)
+        scale = jnp.maximum(1.0, jnp.linalg.norm(x / D))
+        return jnp.where(ok, x + dx, x), ok & (nrm <= CONVERGED_STEP * scale)
+
+    def cond(st):
+        i, _, done = st
+        return (i < iterations) & ~done
+
+    def body(st):
+        i, x, _ = st
+        x, done = step(x)
+        return i + 1, x, done
+
+    _, x, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), x0, jnp.bool_(False)))
+    res, sing = _residual_point(arrs, x, wscale)
+    return x, res, sing
+
+
+_project_converged_batch = jax.jit(jax.vmap(_project_point_converged, in_axes=(None, 0, None)))
+
+
+def _project_converged(red_arrs, X, wscale):
+    """Project points X (P, 1+mf) onto CE = 0 with :func:`_project_point_converged` (padded batches,
+    as :func:`jaxctcr._cross_kernels._project`). Returns (X, residual, sing)."""
+    X = np.asarray(X, dtype=np.float64)
+    if X.shape[0] == 0:
+        return X, np.zeros(0), np.zeros(0)
+    return _padded(lambda a, x: _project_converged_batch(a, x, jnp.float64(wscale)), X.shape[0], (red_arrs,), (X,))
 
 
 # --------------------------------------------------------------------------------------------
@@ -179,7 +233,7 @@ def _seeds_general(red: Reduced, omega_max, n_omega: int, n_theta: int, wscale):
     d = np.min(np.abs(ell), axis=-1)
     inner = (d < np.roll(d, 1, 1)) & (d <= np.roll(d, -1, 1))
     inner[1:-1] &= (d[1:-1] <= d[:-2]) & (d[1:-1] <= d[2:])
-    inner &= d < 0.05
+    inner &= d < SEED_NEAR_MISS
     ii, jj = np.nonzero(inner)
     if ii.size:
         r = np.argmin(np.abs(ell[ii, jj]), axis=-1)
@@ -188,7 +242,8 @@ def _seeds_general(red: Reduced, omega_max, n_omega: int, n_theta: int, wscale):
     if not seeds:
         return np.zeros((0, 3)), w, (neg.min(axis=1) != neg.max(axis=1))
     X0 = np.concatenate(seeds, axis=0)
-    X, res, _ = _project(arrs, X0, wscale)
+    parts = [_project_converged(arrs, X0[c0:c0 + 2048], wscale) for c0 in range(0, X0.shape[0], 2048)]
+    X, res = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
     ok = (res < 1e-11) & np.all(np.isfinite(X), axis=1) & (X[:, 0] > 0) & (X[:, 0] <= omega_max)
     column_has = neg.min(axis=1) != neg.max(axis=1)
     return X[ok], w, column_has

@@ -6,14 +6,15 @@ kernel / degenerate flags; with one free delay the offspring points of the cross
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
 import jax.numpy as jnp
 import numpy as np
 
-from ._cross_kernels import TWO_PI, _padded, _project, _project_face, _residual_batch
-from ._cross_loops import _Loop
+from ._cross_kernels import TWO_PI, _padded, _project_face, _residual_batch
+from ._cross_loops import _Loop, _project_converged
 from ._cross_problem import RESIDUAL_TOL, Reduced, WindowError
 from ._cross_results import Curve
 from ._pencil import MatrixReduced
@@ -32,39 +33,100 @@ def _shift_range(X, lo, hi):
     return klo, khi
 
 
+#: Rows of one projection call (buckets 256 and 2048 of :data:`jaxctcr._cross_kernels.BUCKETS`):
+#: small enough that the padding of a batch wastes little and that n = 50 matrices fit in memory.
+PROJECT_CHUNK = 2048
+
+
+def _chunk_cuts(n: int) -> list:
+    """Row ranges for padded kernel calls: PROJECT_CHUNK rows each, the remainder in calls of 256
+    (padded to that bucket) unless it is large."""
+    small = 256
+    cuts = list(range(0, n - n % PROJECT_CHUNK, PROJECT_CHUNK))
+    rest = n % PROJECT_CHUNK
+    if rest:
+        start = n - rest
+        if rest > 4 * small:
+            cuts.append(start)
+        else:
+            cuts += list(range(start, n, small))
+    cuts.append(n)
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def _project_chunked(arrs, X, wscale):
+    """:func:`jaxctcr._cross_loops._project_converged` (Gauss-Newton until converged, at most 8
+    steps) in calls of at most PROJECT_CHUNK rows, the remainder in
+    calls of 256 (instead of one call padded to the next bucket: 300 rows ran as 2048). Each row's
+    projection is the same single-point kernel, so the result does not depend on the chunking."""
+    X = np.asarray(X, dtype=np.float64)
+    if X.shape[0] == 0:
+        return _project_converged(arrs, X, wscale)
+    outs = [_project_converged(arrs, X[c0:c1], wscale) for c0, c1 in _chunk_cuts(X.shape[0])]
+    return tuple(np.concatenate([o[i] for o in outs]) for i in range(3))
+
+
+def _residual_chunked(arrs, X, wscale):
+    """(residual, sing) of :func:`jaxctcr._cross_kernels._residual_point` at the rows of X, chunked
+    as :func:`_project_chunked` (bounded memory at n = 50)."""
+    outs = [_padded(lambda a, x: _residual_batch(a, x, jnp.float64(wscale)), c1 - c0, (arrs,), (X[c0:c1],))
+            for c0, c1 in _chunk_cuts(X.shape[0])]
+    return tuple(np.concatenate([o[i] for o in outs]) for i in range(2))
+
+
 def _densify(arrs, X, lo, hi, wscale, ndiv: int, bad, rounds: int = 30):
     """Insert Newton-projected midpoints until every segment that can appear in the window is
     shorter than 1/ndiv of the window (in tau, for the largest relevant offspring shift) and short in
-    kernel coordinates."""
-    span = hi - lo
-    for _ in range(rounds):
-        if X.shape[0] < 2:
-            break
-        klo, khi = _shift_range(X, lo, hi)
-        a, b = X[:-1], X[1:]
-        kl = np.minimum(klo[:-1], klo[1:])
-        kh = np.maximum(khi[:-1], khi[1:])
-        relevant = np.all(kl <= kh, axis=1)
-        L2 = np.zeros(a.shape[0])
-        for k in (kl, kh):
-            ta = (a[:, 1:] + TWO_PI * k) / a[:, :1]
-            tb = (b[:, 1:] + TWO_PI * k) / b[:, :1]
-            L2 = np.maximum(L2, np.sum(((tb - ta) / span) ** 2, axis=1))
-        kern = np.sqrt(((b[:, 0] - a[:, 0]) / wscale) ** 2 + np.sum((b[:, 1:] - a[:, 1:]) ** 2, axis=1))
-        need = (relevant & (L2 > (1.0 / ndiv) ** 2)) | (kern > 0.05)
-        need &= ~(bad[:-1] & bad[1:])
-        idx = np.flatnonzero(need)
-        if idx.size == 0:
-            break
-        mid = 0.5 * (a[idx] + b[idx])
-        P, res, _ = _project(arrs, mid, wscale)
-        seg = np.sqrt(((b[idx, 0] - a[idx, 0]) / wscale) ** 2 + np.sum((b[idx, 1:] - a[idx, 1:]) ** 2, axis=1))
-        moved = np.sqrt(((P[:, 0] - mid[:, 0]) / wscale) ** 2 + np.sum((P[:, 1:] - mid[:, 1:]) ** 2, axis=1))
-        good = (res < RESIDUAL_TOL) & (moved <= seg) & np.all(np.isfinite(P), axis=1)
-        P = np.where(good[:, None], P, mid)
-        X = np.insert(X, idx + 1, P, axis=0)
-        bad = np.insert(bad, idx + 1, ~good)
+    kernel coordinates (one polyline: :func:`_densify_many`)."""
+    (X,), (bad,) = _densify_many(arrs, [X], [bad], lo, hi, wscale, ndiv, rounds)
     return X, bad
+
+
+def _densify_many(arrs, Xs, bads, lo, hi, wscale, ndiv: int, rounds: int = 30):
+    """:func:`_densify` of several polylines at once: each round projects the midpoints of all of
+    them in one batch (the same rule, rounds and projections per polyline as one at a time)."""
+    span = hi - lo
+    Xs, bads = list(Xs), list(bads)
+    active = [i for i, X in enumerate(Xs) if X.shape[0] >= 2]
+    for _ in range(rounds):
+        jobs = []
+        for i in active:
+            X, bad = Xs[i], bads[i]
+            if X.shape[0] < 2:
+                continue
+            klo, khi = _shift_range(X, lo, hi)
+            a, b = X[:-1], X[1:]
+            kl = np.minimum(klo[:-1], klo[1:])
+            kh = np.maximum(khi[:-1], khi[1:])
+            relevant = np.all(kl <= kh, axis=1)
+            L2 = np.zeros(a.shape[0])
+            for k in (kl, kh):
+                ta = (a[:, 1:] + TWO_PI * k) / a[:, :1]
+                tb = (b[:, 1:] + TWO_PI * k) / b[:, :1]
+                L2 = np.maximum(L2, np.sum(((tb - ta) / span) ** 2, axis=1))
+            kern = np.sqrt(((b[:, 0] - a[:, 0]) / wscale) ** 2 + np.sum((b[:, 1:] - a[:, 1:]) ** 2, axis=1))
+            need = (relevant & (L2 > (1.0 / ndiv) ** 2)) | (kern > 0.05)
+            need &= ~(bad[:-1] & bad[1:])
+            idx = np.flatnonzero(need)
+            if idx.size:
+                jobs.append((i, idx, 0.5 * (a[idx] + b[idx])))
+        if not jobs:
+            break
+        active = [i for i, _, _ in jobs]
+        P_all, res_all, _ = _project_chunked(arrs, np.concatenate([m for _, _, m in jobs]), wscale)
+        o = 0
+        for i, idx, mid in jobs:
+            X, bad = Xs[i], bads[i]
+            P, res = P_all[o:o + idx.size], res_all[o:o + idx.size]
+            o += idx.size
+            a, b = X[:-1], X[1:]
+            seg = np.sqrt(((b[idx, 0] - a[idx, 0]) / wscale) ** 2 + np.sum((b[idx, 1:] - a[idx, 1:]) ** 2, axis=1))
+            moved = np.sqrt(((P[:, 0] - mid[:, 0]) / wscale) ** 2 + np.sum((P[:, 1:] - mid[:, 1:]) ** 2, axis=1))
+            good = (res < RESIDUAL_TOL) & (moved <= seg) & np.all(np.isfinite(P), axis=1)
+            P = np.where(good[:, None], P, mid)
+            Xs[i] = np.insert(X, idx + 1, P, axis=0)
+            bads[i] = np.insert(bad, idx + 1, ~good)
+    return Xs, bads
 
 
 def _offspring_polylines(loop: _Loop, lo, hi):
@@ -162,16 +224,51 @@ def _edge_point(Yin, Yout, lo, hi):
 # Assembly: pieces -> curves with root tendencies and flags
 # --------------------------------------------------------------------------------------------
 
+#: Memo of :func:`_pieces_2d` and :func:`_finalize` (a stability map repeats the crossing_curves
+#: call of the same window: the grid's own window, for its ``curves``); keyed by the reduced
+#: problem, the loops' contents, the window and the settings. The cached pieces are read-only.
+_PIECES_CACHE: dict = {}
+_FINAL_CACHE: dict = {}
+_CACHE_MAX = 8
+
+
+def _loops_digest(loops) -> bytes:
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=16)
+    for L in loops:
+        for a in (L.X, L.bad, L.winding):
+            a = np.ascontiguousarray(a)
+            h.update(str(a.shape).encode() + a.dtype.str.encode())
+            h.update(a.tobytes())
+        h.update(b"c" if L.closed else b"o")
+    return h.digest()
+
+
 def _pieces_2d(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
-    """All offspring pieces inside the window: list of (X (Q, 3) kernel coords, bad (Q,), loop id)."""
+    """All offspring pieces inside the window: list of (X (Q, 3) kernel coords, bad (Q,), loop id)
+    (memoised: :data:`_PIECES_CACHE`; the same list object for the same arguments)."""
+    lo, hi = np.asarray(win_free_lo, float), np.asarray(win_free_hi, float)
+    key = (red.key(), _loops_digest(loops), lo.tobytes(), hi.tobytes(), float(wscale), int(ndiv))
+    if key not in _PIECES_CACHE:
+        if len(_PIECES_CACHE) >= _CACHE_MAX:
+            _PIECES_CACHE.clear()
+            _FINAL_CACHE.clear()
+        pieces = _pieces_2d_uncached(red, loops, lo, hi, wscale, ndiv)
+        for X, B, _ in pieces:
+            X.setflags(write=False)
+            B.setflags(write=False)
+        _PIECES_CACHE[key] = pieces
+    return _PIECES_CACHE[key]
+
+
+def _pieces_2d_uncached(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
     arrs = red.arrays()
     lo, hi = np.asarray(win_free_lo, float), np.asarray(win_free_hi, float)
     raw = []          # (Y, bad, loop, s, e, pre, post)
+    Xd, Bd = _densify_many(arrs, [L.X for L in loops], [L.bad for L in loops], lo, hi, wscale, ndiv)
     for li, loop in enumerate(loops):
-        X, bad = loop.X, loop.bad
-        if X.shape[0] >= 2:
-            X, bad = _densify(arrs, X, lo, hi, wscale, ndiv, bad)
-        dense = _Loop(X, loop.closed, loop.winding, bad)
+        dense = _Loop(Xd[li], loop.closed, loop.winding, Bd[li])
         for Y, b in _offspring_polylines(dense, lo, hi):
             for s, e, pre, post in _clip(Y, lo, hi):
                 raw.append((Y, b, li, s, e, pre, post))
@@ -215,21 +312,45 @@ def _pieces_2d(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
 
 
 def _finalize(red: Reduced, pieces, wscale):
-    """Curves from pieces: Newton-certified residuals, root tendencies, kernel/degenerate flags."""
-    from ._tendency import proposition2, tendencies
-
+    """Curves from pieces: Newton-certified residuals, root tendencies, kernel/degenerate flags
+    (memoised for pieces that :func:`_pieces_2d` returned: copies of the same curves)."""
     if not pieces:
         return []
+    key = next((k for k, v in _PIECES_CACHE.items() if v is pieces), None)
+    if key is None:
+        return _finalize_uncached(red, pieces, wscale)
+    key = key + (float(wscale), _finalize_key(red))
+    if key not in _FINAL_CACHE:
+        _FINAL_CACHE[key] = _finalize_uncached(red, pieces, wscale)
+    return [dataclasses.replace(c, **{f.name: np.array(getattr(c, f.name), copy=True)
+                                      for f in dataclasses.fields(c)
+                                      if isinstance(getattr(c, f.name), np.ndarray)})
+            for c in _FINAL_CACHE[key]]
+
+
+def _finalize_key(red) -> tuple:
+    """What the curves depend on beyond the pieces: the free and fixed delays (delay points from
+    kernel coordinates) and the full system of the root tendencies."""
+    if isinstance(red, MatrixReduced):
+        full = (np.asarray(red.dde.E).tobytes(), np.shape(red.dde.E))
+    else:
+        full = (np.asarray(red.qp.exponents).tobytes(), np.asarray(red.qp.coeffs).tobytes(), np.shape(red.qp.exponents))
+    return (tuple(red.free), tuple(sorted(red.fix.items())), int(red.m)) + full
+
+
+def _finalize_uncached(red: Reduced, pieces, wscale):
+    from ._tendency import tendencies_and_proposition2
+
     arrs = red.arrays()
     X = np.concatenate([p[0] for p in pieces])
     bad = np.concatenate([p[1] for p in pieces])
     sizes = [p[0].shape[0] for p in pieces]
     # residual and singularity at every point; points above the tolerance get a Newton polish
-    res, sing = _padded(lambda a, x: _residual_batch(a, x, jnp.float64(wscale)), X.shape[0], (arrs,), (X,))
+    res, sing = _residual_chunked(arrs, X, wscale)
     moved = np.ones(X.shape[0], bool)
     redo = np.flatnonzero(~(res < RESIDUAL_TOL))
     if redo.size:
-        Xp, rp, sp = _project(arrs, X[redo], wscale)
+        Xp, rp, sp = _project_chunked(arrs, X[redo], wscale)
         close = np.abs(Xp - X[redo]).max(axis=1) <= 1e-6 * np.maximum(1.0, np.abs(X[redo]).max(axis=1))
         X[redo] = np.where(close[:, None], Xp, X[redo])
         res[redo] = np.where(close, rp, res[redo])
@@ -238,8 +359,7 @@ def _finalize(red: Reduced, pieces, wscale):
     omega = X[:, 0]
     tau = red.full_taus(omega, X[:, 1:])
     qpa = red.tendency_arrays()
-    T = tendencies(qpa, omega, tau)
-    P2 = proposition2(qpa, omega, tau, red.free, rt=T.rt)
+    T, P2 = tendencies_and_proposition2(qpa, omega, tau, red.free)
     free = list(red.free)
     kernel = np.all(tau[:, free] * omega[:, None] < TWO_PI, axis=1)
     degenerate = bad | ~moved | (T.residual >= RESIDUAL_TOL) | T.multiple
@@ -287,7 +407,7 @@ def _points_1d(red: Reduced, points, lo, hi, wscale):
             r = r[np.abs(np.abs(r) - 1) < 1e-5]
             cand += [(w, np.mod(-np.angle(zz), TWO_PI)) for zz in r]
     X0 = np.array(cand, dtype=np.float64).reshape(-1, 2)
-    X, res, sing = _project(arrs, X0, wscale)
+    X, res, sing = _project_chunked(arrs, X0, wscale)
     pieces = []
     for x, r, sg in zip(X, res, sing):
         w, th = x[0], np.mod(x[1], TWO_PI)
