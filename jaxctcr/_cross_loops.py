@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._cross_kernels import TWO_PI, _F, _affine_kernel2_batch, _ce, _padded, _residual_point, _scaled_jac, _solve2
+from ._cache import CachedKernel
 from ._cross_problem import Reduced
 from ._pencil import SEED_NEAR_MISS
 
@@ -60,7 +61,11 @@ def _project_point_converged(arrs, x0, wscale, iterations: int = 8):
     return x, res, sing
 
 
-_project_converged_batch = jax.jit(jax.vmap(_project_point_converged, in_axes=(None, 0, None)))
+def _project_converged_arrays(arrs, X, wscale):
+    return jax.vmap(_project_point_converged, in_axes=(None, 0, None))(arrs, X, wscale)
+
+
+_project_converged_batch = CachedKernel(_project_converged_arrays)
 
 
 def _project_converged(red_arrs, X, wscale):

@@ -58,6 +58,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._cache import CachedKernel
+
 TWO_PI = 2.0 * math.pi
 #: Matrix elements of one seed-sweep chunk (memory of the batched numpy solves: 16 bytes each).
 SEED_CHUNK_ELEMENTS = 1 << 22
@@ -465,7 +467,11 @@ def tendency_kernel_point(M, w, tau, taus_k):
     return -num / den, mult, S[-1] / scale, -num[None, :] / den_k[:, None]
 
 
-_tendency_kernel_jit = jax.jit(jax.vmap(tendency_kernel_point, in_axes=(None, 0, 0, 0)))
+def _tendency_kernel_arrays(M, omega, taus, taus_k):
+    return jax.vmap(tendency_kernel_point, in_axes=(None, 0, 0, 0))(M, omega, taus, taus_k)
+
+
+_tendency_kernel_jit = CachedKernel(_tendency_kernel_arrays)
 
 
 def tendency_kernel_batch(M, omega, taus, taus_k):

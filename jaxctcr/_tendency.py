@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._batching import bucket, pad_rows
+from ._cache import CachedKernel
 from ._charfun import characteristic_and_ds, qp_arrays, root_sensitivity, with_x64
 from ._results import FieldsJson
 from ._system import to_quasi_polynomial
@@ -58,7 +59,11 @@ def _sens_single(qp, w, tau):
     return S, jnp.abs(df) * jnp.maximum(1.0, jnp.abs(s)) / scale, jnp.abs(f) / scale
 
 
-_sens_batch = jax.jit(jax.vmap(_sens_single, in_axes=(None, 0, 0)))
+def _sens_arrays(qp, w, taus):
+    return jax.vmap(_sens_single, in_axes=(None, 0, 0))(qp, w, taus)
+
+
+_sens_batch = CachedKernel(_sens_arrays)
 
 
 #: Static batch sizes of the sensitivity kernel (the crossing sweep's; one compilation each).
