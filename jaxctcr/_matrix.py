@@ -24,16 +24,24 @@ here every quantity comes from an LU factorisation of the n x n matrix, O(n^3) a
   pi/2 + asin(0.8) = 0.80 pi).
   A second proof of a step, often longer (where Delta ~ i w I the phase hardly moves while the
   nuclear bound still allows only ~ 1.8 w / n): arg det(I + X) = Im tr X + Im sum_i (log(1 + mu_i)
-  - mu_i), the sum at most sum |mu_i|^2 / (2 (1 - |mu_i|)) <= ||X||_2 ||X||_* / (2 (1 - ||X||_2));
-  tr X(t') = i t' tr G - sum_l (e^{-i t' h_l} - 1) e^{-s h_l} tr(G A_l) (G = Delta^{-1}) gives
-  |Im tr X(t')| <= t' tau_1, tau_1 = |Re tr G| + sum_l h_l e^{-sigma h_l} |tr(G A_l)|. With
-  r_2 = ||G||_F + sum_l h_l e^{-sigma h_l} ||G A_l||_F (>= ||X||_F / t) and r_* = sqrt(max(n, 4)) r_2,
-  any t with t r_2 < 1 and t tau_1 + t r_2 t r_* / (2 (1 - t r_2)) <= AP_PHASE < pi keeps every
+  - mu_i) while every |mu_i| < 1 (then Log det(I + X(t')) = tr Log(I + X(t')) is continuous in t',
+  Log(1 + mu) being analytic on |mu| < 1), and |log(1 + mu) - mu| <= sum_{k>=2} |mu|^k / k <=
+  |mu|^2 / (2 (1 - |mu|)), so the sum is at most sum |mu_i|^2 / (2 (1 - max |mu_i|)) <=
+  ||X||_F^2 / (2 (1 - ||X||_F)) (Schur's inequality sum |mu_i|^2 <= ||X||_F^2, and |mu_i| <=
+  ||X||_2 <= ||X||_F; before, ||X||_2 ||X||_* >= ||X||_F^2 was used here, a factor up to
+  sqrt(n) larger); tr X(t') = i t' tr G - sum_l (e^{-i t' h_l} - 1) e^{-s h_l} tr(G A_l)
+  (G = Delta^{-1}) gives |Im tr X(t')| <= t' tau_1, tau_1 = |Re tr G| + sum_l h_l e^{-sigma h_l}
+  |tr(G A_l)|. With r_2 = ||G||_F + sum_l h_l e^{-sigma h_l} ||G A_l||_F (>= ||X(t')||_F / t'), any t
+  with t r_2 < 1 and t tau_1 + (t r_2)^2 / (2 (1 - t r_2)) <= AP_PHASE < pi keeps every
   |mu_i| < 1 and |arg det(I + X(t'))| < pi on [0, t] (each term grows with t'): the step is the
   larger of the two. Past
-  Omega = 2 (||A0||_* + sum_l ||A_l||_* e^{-sigma h_l}) (and >= 1), det Delta = s^n det(I - M/s)
-  with ||M/s||_* <= 1/2, whose phase stays within pi/4 and tends to 0: the rest of the change is
-  closed-form, n (pi/2 - arg s_Omega) - Arg det(I - M/s_Omega).
+  Omega = mu / TAIL_NUCLEAR, mu = ||A0||_* + sum_l ||A_l||_* e^{-sigma h_l} (and >= 1; it was 2 mu),
+  det Delta = s^n det(I - M/s) with ||M/s||_* <= mu / |s| <= TAIL_NUCLEAR = 0.9 < 1: the eigenvalues
+  nu_i of M/s have sum |nu_i| <= 0.9, so det(I - M/s) = prod (1 - nu_i) never vanishes, its phase
+  Im tr Log(I - M/s) (continuous while ||M/s||_2 < 1) is at most sum asin|nu_i| <= asin(0.9) < pi/2
+  (asin convex on [0, 1], asin 0 = 0: superadditive) and tends to 0 as |s| -> inf: the rest of the
+  change is closed-form, n (pi/2 - arg s_Omega) - Arg det(I - M/s_Omega) (the principal Arg is the
+  continuous one).
 
 Every kernel is a single-point function vmapped once; float64/complex128 only.
 """
@@ -47,7 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._batching import pad_rows, pow2_bucket
+from ._batching import bucket, pad_rows, pow2_bucket
 from ._charfun import require_f64
 
 #: State-space systems with at least this many states use the matrix path (below it the
@@ -56,10 +64,13 @@ MATRIX_MIN_STATES = 7
 #: Certificate: ||X||_* per step (< 2, see the module docstring; 0.9 before, which took twice the
 #: steps), adaptive steps per pass, passes before a point is given up.
 AP_SAFETY = 1.8
-#: The second-order step: the phase bound |Im tr X| + ||X||_2 ||X||_* / (2 (1 - ||X||_2)) stays
+#: The second-order step: the phase bound |Im tr X| + ||X||_F^2 / (2 (1 - ||X||_F)) stays
 #: below this (< pi; the margin covers the rounding of the LU phases).
 AP_PHASE = 2.5
 AP_STEPS = 32
+#: The walk ends at Omega = mu / TAIL_NUCLEAR (mu bounds ||M(s)||_* on the line; < 1, see the
+#: module docstring; 1/2 before, which walked 2.2x further along the geometric tail).
+TAIL_NUCLEAR = 0.9
 AP_MAX_PASSES = 256
 #: A Newton run from a nearby start counts as converged when its last step is below this
 #: (relative to max(1, |s|)).
@@ -159,6 +170,25 @@ def newton_point_converged(M: MatrixArrays, s0, tau, iterations: int):
     return s, jnp.where(done, resid, jnp.inf), mult
 
 
+def _newton_until(M: MatrixArrays, s0, tau, iterations: int, tol):
+    """Newton from s0 until a step moves s by at most tol max(1, |s|) (or ``iterations`` steps):
+    (s, the last step's size). A non-finite s stops at once (it stays non-finite: no root).
+    Stopping at a step of tol changes s by O(tol^2) at a simple root (quadratic convergence);
+    where convergence is slower (a multiple root) it runs on, to ``iterations``."""
+    def small(s, last):
+        return (last <= tol * jnp.maximum(1.0, jnp.abs(s))) | ~jnp.isfinite(s)
+
+    def body(c):
+        i, s, _ = c
+        st = _newton_step(M, s, tau)
+        return i + 1, s - st, jnp.abs(st)
+
+    _, s, last = jax.lax.while_loop(
+        lambda c: (c[0] < iterations) & ~small(c[1], c[2]), body,
+        (jnp.asarray(0), jnp.asarray(s0, dtype=jnp.complex128), jnp.asarray(jnp.inf, dtype=jnp.float64)))
+    return s, last
+
+
 def _finish(M: MatrixArrays, s, tau):
     D, dD, e, _ = _delta(M, s, tau)
     U, S, Vh = jnp.linalg.svd(D)
@@ -192,7 +222,7 @@ def _lu_sign_and_inverse(D):
 def _step(M: MatrixArrays, inv, h, weights):
     """A proven step length t from the current point (see the module docstring): the larger of
     the nuclear-norm step AP_SAFETY / r_* and the second-order step (the largest t with
-    t r_2 < 1 and t tau_1 + t r_2 t r_* / (2 (1 - t r_2)) <= AP_PHASE, by bisection)."""
+    t r_2 < 1 and t tau_1 + (t r_2)^2 / (2 (1 - t r_2)) <= AP_PHASE, by bisection)."""
     n = M.A0.shape[0]
     fro = jnp.sqrt(jnp.sum(jnp.abs(inv) ** 2))
     # Delta^{-1} A_l with A_l real: one real product [Re G; Im G] [A_1 ... A_L] (2 L n^3 flops,
@@ -211,7 +241,7 @@ def _step(M: MatrixArrays, inv, h, weights):
 
     def excess(t):
         x = t * r2
-        return jnp.where(x < 1.0, t * tau1 + x * t * rnuc / (2.0 * jnp.maximum(1.0 - x, 1e-300)), jnp.inf)
+        return jnp.where(x < 1.0, t * tau1 + x * x / (2.0 * jnp.maximum(1.0 - x, 1e-300)), jnp.inf)
 
     def bisect(_, lohi):
         lo, hi = lohi
@@ -228,7 +258,7 @@ def walk_start(M: MatrixArrays, tau, sigma):
     h = M.E @ tau
     weights = jnp.exp(-sigma * h)
     mu = M.nuc_A0 + jnp.sum(M.nuc_A * weights)
-    omega_max = jnp.maximum(2.0 * mu, 1.0)
+    omega_max = jnp.maximum(mu / TAIL_NUCLEAR, 1.0)
     D, _, _, _ = _delta(M, sigma + 0j, tau)
     sign, inv = _lu_sign_and_inverse(D)
     return omega_max, (jnp.zeros(()), jnp.zeros(()), sign, _step(M, inv, h, weights))
@@ -285,6 +315,59 @@ def polish_converged_batch(M: MatrixArrays, cands, taus, iterations: int = 10):
     return f(cands, taus)
 
 
+@functools.partial(jax.jit, static_argnames=("iterations",))
+def _until_batch(M: MatrixArrays, cands, taus, tol, iterations: int):
+    f = jax.vmap(jax.vmap(lambda s, t: _newton_until(M, s, t, iterations, tol), in_axes=(0, None)))
+    return f(cands, taus)
+
+
+@functools.partial(jax.jit, static_argnames=("iterations",))
+def _until_flat(M: MatrixArrays, s, taus, tol, iterations: int):
+    return jax.vmap(lambda s, t: _newton_until(M, s, t, iterations, tol))(s, taus)
+
+
+@jax.jit
+def _finish_batch(M: MatrixArrays, s, taus):
+    return jax.vmap(jax.vmap(lambda s, t: _finish(M, s, t), in_axes=(0, None)))(s, taus)
+
+
+#: Newton lanes (one candidate at one point) still moving after the first steps are gathered into
+#: batches of these sizes for the rest (a batch steps until its last lane stops).
+LANE_BUCKETS = (64, 512, 4096)
+
+
+def polish_lanes(M: MatrixArrays, cands, taus, iterations: int, *, tol: float, first: int,
+                 converged: bool):
+    """Newton from every candidate (P, C) at its point (P, m), at most ``iterations`` steps, each
+    lane stopping once a step is below tol max(1, |s|): the batch takes ``first`` steps, then only
+    the lanes still moving go on (gathered), so that a few slow lanes do not keep the whole batch
+    stepping. Returns numpy (s, backward error, multiplicity measure) as :func:`newton_point`;
+    ``converged``: the backward error is +inf where the last step was not below the tolerance
+    (:func:`newton_point_converged`, whose result this is, lane by lane)."""
+    cands = jnp.asarray(cands)
+    taus = jnp.asarray(taus)
+    k1 = min(first, iterations)
+    s, last = (np.array(v) for v in _until_batch(M, cands, taus, tol, k1))
+    with np.errstate(invalid="ignore"):
+        moving = np.isfinite(s) & ~(last <= tol * np.maximum(1.0, np.abs(s)))
+    if iterations > k1 and moving.any():
+        P, C = s.shape
+        pi, ci = np.nonzero(moving)
+        K = pi.size
+        b = bucket(K, LANE_BUCKETS)
+        tk = np.asarray(taus)[pi]
+        s2, last2 = _until_flat(M, jnp.asarray(pad_rows(s[pi, ci], b)), jnp.asarray(pad_rows(tk, b)), tol,
+                                iterations - k1)
+        s[pi, ci] = np.asarray(s2)[:K]
+        last[pi, ci] = np.asarray(last2)[:K]
+    s_out, resid, mult = (np.asarray(v) for v in _finish_batch(M, jnp.asarray(s), taus))
+    if converged:
+        with np.errstate(invalid="ignore"):
+            done = last <= tol * np.maximum(1.0, np.abs(s_out))
+        resid = np.where(done, resid, np.inf)
+    return s_out, resid, mult
+
+
 @jax.jit
 def _start_batch(M, taus, sigma):
     return jax.vmap(lambda t, sg: walk_start(M, t, sg))(taus, sigma)
@@ -309,33 +392,78 @@ def scan_batch(M, taus, sigmas, omegas):
 
 def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES, chunk: int = 256):
     """Rigorous counts of the roots with Re s > sigma at points taus (P, m); -1 where the walk
-    failed, -2 where it did not finish in max_passes x AP_STEPS steps. Returns (counts int64, steps)."""
+    failed, -2 where it did not finish in max_passes x AP_STEPS steps. Returns (counts int64, steps).
+
+    One batch of B lanes (B = chunk, or the points' power-of-two bucket) walks AP_STEPS steps a
+    pass; a lane whose walk has ended (or run out of passes) is counted and refilled with the next
+    point's start, so that no lane idles while points wait (each lane's walk is the same as in a
+    batch of its own: every kernel is vmapped per point)."""
     taus = np.asarray(taus, dtype=np.float64)
     sigma = np.asarray(sigma, dtype=np.float64)
     P = taus.shape[0]
     out = np.full(P, -1, dtype=np.int64)
     ok_in = np.nonzero(np.isfinite(sigma))[0]
+    Q = ok_in.size
+    if Q == 0:
+        return out, 0
+    B = pow2_bucket(Q, chunk)
+    # every point's start (Omega and the first LU) in batches of B
+    om_all = np.empty(Q)
+    st_all = [np.empty(Q), np.empty(Q), np.empty(Q, dtype=np.complex128), np.empty(Q)]
+    for start in range(0, Q, B):
+        idx = ok_in[start:start + B]
+        om, st = _start_batch(M, jnp.asarray(pad_rows(taus[idx], B)), jnp.asarray(pad_rows(sigma[idx], B)))
+        om_all[start:start + idx.size] = np.asarray(om)[:idx.size]
+        for a, v in zip(st_all, st):
+            a[start:start + idx.size] = np.asarray(v)[:idx.size]
+    # lanes: lane_q[b] = the point (index into ok_in) lane b walks, -1 when idle (an idle lane
+    # repeats a finished walk: w = Omega, nothing moves)
+    first = min(B, Q)
+    lane_q = np.full(B, -1, dtype=np.int64)
+    lane_q[:first] = np.arange(first)
+    src = np.where(lane_q >= 0, lane_q, first - 1)
+    t_l, s_l, om_l = taus[ok_in[src]], sigma[ok_in[src]], om_all[src].copy()
+    st_l = [a[src].copy() for a in st_all]
+    st_l[0][lane_q < 0] = om_l[lane_q < 0]
+    passes = np.zeros(B, dtype=np.int64)
+    nxt = first
     used = 0
-    for start in range(0, ok_in.size, chunk):
-        idx = ok_in[start:start + chunk]
-        B = pow2_bucket(idx.size, chunk)
-        t_ = jnp.asarray(pad_rows(taus[idx], B))
-        s_ = jnp.asarray(pad_rows(sigma[idx], B))
-        om, st = _start_batch(M, t_, s_)
-        for p in range(max_passes):
-            st = _steps_batch(M, t_, s_, om, st, AP_STEPS)
-            w = np.asarray(st[0])[:idx.size]
-            used = max(used, (p + 1) * AP_STEPS)
-            if not np.any(np.isfinite(w) & (w < np.asarray(om)[:idx.size])):
-                break
-        res = np.asarray(_count_batch(M, t_, s_, om, st))[:idx.size]
-        w = np.asarray(st[0])[:idx.size]
-        out[idx] = np.where((res < 0) & np.isfinite(w) & (w < np.asarray(om)[:idx.size]), -2, res)
+    while True:
+        st = _steps_batch(M, jnp.asarray(t_l), jnp.asarray(s_l), jnp.asarray(om_l),
+                          tuple(jnp.asarray(a) for a in st_l), AP_STEPS)
+        active = lane_q >= 0
+        passes[active] += 1
+        used = max(used, int(passes[active].max(initial=0)) * AP_STEPS)
+        w = np.asarray(st[0])
+        running = np.isfinite(w) & (w < om_l)
+        ended = active & ~running
+        over = active & running & (passes >= max_passes)
+        st_l = [np.array(a) for a in st]
+        if ended.any():
+            res = np.asarray(_count_batch(M, jnp.asarray(t_l), jnp.asarray(s_l), jnp.asarray(om_l), st))
+            out[ok_in[lane_q[ended]]] = res[ended]
+        out[ok_in[lane_q[over]]] = -2
+        free = np.nonzero(ended | over)[0]
+        if free.size:
+            take = free[:max(0, min(free.size, Q - nxt))]
+            q = np.arange(nxt, nxt + take.size)
+            nxt += take.size
+            lane_q[take] = q
+            t_l[take], s_l[take], om_l[take] = taus[ok_in[q]], sigma[ok_in[q]], om_all[q]
+            for a, b in zip(st_l, st_all):
+                a[take] = b[q]
+            passes[take] = 0
+            idle = free[take.size:]
+            lane_q[idle] = -1
+            st_l[0][idle] = om_l[idle]
+        if not np.any(lane_q >= 0):
+            break
     return out, used
 
 
 def omega_radius(M: MatrixArrays, taus, sigma) -> np.ndarray:
-    """Omega of the walk (no root on Re s = sigma beyond it)."""
+    """2 mu (mu bounds ||M(s)||_* on Re s = sigma): no root on the line beyond it (the walk's own
+    end, mu / TAIL_NUCLEAR, is below it; the hunt scans up to this radius)."""
     taus = np.asarray(taus, dtype=np.float64)
     h = taus @ np.asarray(M.E).T
     w = np.exp(-np.asarray(sigma)[:, None] * h)

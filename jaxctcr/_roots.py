@@ -70,6 +70,13 @@ WARM_STRIDE = 16
 WARM_ITERATIONS = 10
 WARM_ROUNDS = 3
 WARM_EXTRA = 5
+#: Newton steps the whole batch takes together (the continuation's, and the matrix path's polish
+#: of eig candidates); lanes still moving then go on alone (:func:`jaxctcr._matrix.polish_lanes`).
+WARM_FIRST = 4
+POLISH_FIRST = 8
+#: The matrix path's polish stops a lane once a Newton step is below this (relative to
+#: max(1, |s|)); at most its iterations (30) as before.
+POLISH_STOP = 1e-14
 #: Bisection steps of the missing-root search, and the relative width at which it stops (Newton
 #: needs a line near the root, not through it: a walk along a line through a root never ends).
 HUNT_BISECTIONS = 24
@@ -272,7 +279,10 @@ class _MatrixBackend:
         self.M = _matrix.matrix_arrays(dde)
 
     def polish(self, cands, pts, iterations: int = 30):
-        return _matrix.polish_batch(self.M, cands, pts, iterations)
+        # lanes stop once converged (a step below POLISH_STOP, O(POLISH_STOP^2) from the fixed
+        # number of steps); the few slow ones go on alone
+        return _matrix.polish_lanes(self.M, cands, pts, iterations, tol=POLISH_STOP, first=POLISH_FIRST,
+                                    converged=False)
 
     def counts(self, taus, sigma, max_passes=None):
         if max_passes is None:
@@ -636,8 +646,8 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
             b = pow2_bucket(idx.size, chunk)
             pts = jnp.asarray(pad_rows(flat[idx], b))
             cands = jnp.asarray(pad_rows(seed_roots[sx], b))
-            s, resid, dmeas = (np.asarray(v)[:idx.size] for v in
-                               _matrix.polish_converged_batch(be.M, cands, pts, WARM_ITERATIONS))
+            s, resid, dmeas = (np.asarray(v)[:idx.size] for v in _matrix.polish_lanes(
+                be.M, cands, pts, WARM_ITERATIONS, tol=_matrix.CONVERGED_STEP, first=WARM_FIRST, converged=True))
             roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)
             good, roots, mult, flag, rres, lines, reason = _certify(
                 be, flat[idx], roots, mult, flag, rres, count, s, resid, dmeas, hunt=False,
