@@ -36,7 +36,9 @@ here every quantity comes from an LU factorisation of the n x n matrix, O(n^3) a
   |mu_i| < 1 and |arg det(I + X(t'))| < pi on [0, t] (each term grows with t'): the step is the
   larger of the two. Past
   Omega = mu / TAIL_NUCLEAR, mu = ||A0||_* + sum_l ||A_l||_* e^{-sigma h_l} (and >= 1; it was 2 mu),
-  det Delta = s^n det(I - M/s) with ||M/s||_* <= mu / |s| <= TAIL_NUCLEAR = 0.9 < 1: the eigenvalues
+  det Delta = s^n det(I - M/s) with ||M/s||_* <= mu / |s| <= TAIL_NUCLEAR = 0.9
+#: Steps of one pass of walk_counts' batch (a lane whose walk ended is refilled between passes).
+WALK_PASS = 16 < 1: the eigenvalues
   nu_i of M/s have sum |nu_i| <= 0.9, so det(I - M/s) = prod (1 - nu_i) never vanishes, its phase
   Im tr Log(I - M/s) (continuous while ||M/s||_2 < 1) is at most sum asin|nu_i| <= asin(0.9) < pi/2
   (asin convex on [0, 1], asin 0 = 0: superadditive) and tends to 0 as |s| -> inf: the rest of the
@@ -71,6 +73,8 @@ AP_STEPS = 32
 #: The walk ends at Omega = mu / TAIL_NUCLEAR (mu bounds ||M(s)||_* on the line; < 1, see the
 #: module docstring; 1/2 before, which walked 2.2x further along the geometric tail).
 TAIL_NUCLEAR = 0.9
+#: Steps of one pass of walk_counts' batch (a lane whose walk ended is refilled between passes).
+WALK_PASS = 16
 AP_MAX_PASSES = 256
 #: A Newton run from a nearby start counts as converged when its last step is below this
 #: (relative to max(1, |s|)).
@@ -336,30 +340,36 @@ def _finish_batch(M: MatrixArrays, s, taus):
 LANE_BUCKETS = (64, 512, 4096)
 
 
-def polish_lanes(M: MatrixArrays, cands, taus, iterations: int, *, tol: float, first: int,
+def polish_lanes(M: MatrixArrays, cands, taus, iterations: int, *, tol: float, phases=(8,),
                  converged: bool):
     """Newton from every candidate (P, C) at its point (P, m), at most ``iterations`` steps, each
-    lane stopping once a step is below tol max(1, |s|): the batch takes ``first`` steps, then only
-    the lanes still moving go on (gathered), so that a few slow lanes do not keep the whole batch
+    lane stopping once a step is below tol max(1, |s|): the batch takes ``phases[0]`` steps
+    together, then only the lanes still moving go on (gathered), ``phases[1]`` steps, and so on
+    (the last phase to ``iterations``), so that a few slow lanes do not keep the whole batch
     stepping. Returns numpy (s, backward error, multiplicity measure) as :func:`newton_point`;
     ``converged``: the backward error is +inf where the last step was not below the tolerance
     (:func:`newton_point_converged`, whose result this is, lane by lane)."""
     cands = jnp.asarray(cands)
     taus = jnp.asarray(taus)
-    k1 = min(first, iterations)
-    s, last = (np.array(v) for v in _until_batch(M, cands, taus, tol, k1))
-    with np.errstate(invalid="ignore"):
-        moving = np.isfinite(s) & ~(last <= tol * np.maximum(1.0, np.abs(s)))
-    if iterations > k1 and moving.any():
-        P, C = s.shape
+    done_it = min(int(phases[0]), iterations)
+    s, last = (np.array(v) for v in _until_batch(M, cands, taus, tol, done_it))
+    taus_np = np.asarray(taus)
+    for k, ph in enumerate(list(phases[1:]) + [iterations]):
+        ph = iterations - done_it if k == len(phases) - 1 else min(int(ph), iterations - done_it)
+        if ph <= 0:
+            break
+        with np.errstate(invalid="ignore"):
+            moving = np.isfinite(s) & ~(last <= tol * np.maximum(1.0, np.abs(s)))
+        if not moving.any():
+            break
         pi, ci = np.nonzero(moving)
         K = pi.size
         b = bucket(K, LANE_BUCKETS)
-        tk = np.asarray(taus)[pi]
-        s2, last2 = _until_flat(M, jnp.asarray(pad_rows(s[pi, ci], b)), jnp.asarray(pad_rows(tk, b)), tol,
-                                iterations - k1)
+        s2, last2 = _until_flat(M, jnp.asarray(pad_rows(s[pi, ci], b)), jnp.asarray(pad_rows(taus_np[pi], b)),
+                                tol, ph)
         s[pi, ci] = np.asarray(s2)[:K]
         last[pi, ci] = np.asarray(last2)[:K]
+        done_it += ph
     s_out, resid, mult = (np.asarray(v) for v in _finish_batch(M, jnp.asarray(s), taus))
     if converged:
         with np.errstate(invalid="ignore"):
@@ -394,7 +404,7 @@ def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES
     """Rigorous counts of the roots with Re s > sigma at points taus (P, m); -1 where the walk
     failed, -2 where it did not finish in max_passes x AP_STEPS steps. Returns (counts int64, steps).
 
-    One batch of B lanes (B = chunk, or the points' power-of-two bucket) walks AP_STEPS steps a
+    One batch of B lanes (B = chunk, or the points' power-of-two bucket) walks WALK_PASS steps a
     pass; a lane whose walk has ended (or run out of passes) is counted and refilled with the next
     point's start, so that no lane idles while points wait (each lane's walk is the same as in a
     batch of its own: every kernel is vmapped per point)."""
@@ -406,7 +416,7 @@ def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES
     Q = ok_in.size
     if Q == 0:
         return out, 0
-    B = pow2_bucket(Q, chunk)
+    B = pow2_bucket(min(Q, chunk))
     # every point's start (Omega and the first LU) in batches of B
     om_all = np.empty(Q)
     st_all = [np.empty(Q), np.empty(Q), np.empty(Q, dtype=np.complex128), np.empty(Q)]
@@ -426,18 +436,19 @@ def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES
     st_l = [a[src].copy() for a in st_all]
     st_l[0][lane_q < 0] = om_l[lane_q < 0]
     passes = np.zeros(B, dtype=np.int64)
+    lane_passes = max(1, max_passes * AP_STEPS // WALK_PASS)      # the same step budget
     nxt = first
     used = 0
     while True:
         st = _steps_batch(M, jnp.asarray(t_l), jnp.asarray(s_l), jnp.asarray(om_l),
-                          tuple(jnp.asarray(a) for a in st_l), AP_STEPS)
+                          tuple(jnp.asarray(a) for a in st_l), WALK_PASS)
         active = lane_q >= 0
         passes[active] += 1
-        used = max(used, int(passes[active].max(initial=0)) * AP_STEPS)
+        used = max(used, int(passes[active].max(initial=0)) * WALK_PASS)
         w = np.asarray(st[0])
         running = np.isfinite(w) & (w < om_l)
         ended = active & ~running
-        over = active & running & (passes >= max_passes)
+        over = active & running & (passes >= lane_passes)
         st_l = [np.array(a) for a in st]
         if ended.any():
             res = np.asarray(_count_batch(M, jnp.asarray(t_l), jnp.asarray(s_l), jnp.asarray(om_l), st))

@@ -70,10 +70,16 @@ WARM_STRIDE = 16
 WARM_ITERATIONS = 10
 WARM_ROUNDS = 3
 WARM_EXTRA = 5
+#: Batches of more than WARM_LARGE points draw max(WARM_SEEDS_LARGE, P / WARM_STRIDE^2) seeds for
+#: the ladder; one point in WARM_STRIDE continues from them before the rest (a 200 x 200 grid:
+#: 256 seeds, 2244 points from them, 37500 points from those 2500).
+WARM_LARGE = 4096
+WARM_SEEDS_LARGE = 256
 #: Newton steps the whole batch takes together (the continuation's, and the matrix path's polish
-#: of eig candidates); lanes still moving then go on alone (:func:`jaxctcr._matrix.polish_lanes`).
-WARM_FIRST = 4
-POLISH_FIRST = 8
+#: of eig candidates), then the lanes still moving, gathered, and so on to the iteration limit
+#: (:func:`jaxctcr._matrix.polish_lanes`).
+WARM_PHASES = (4, 2, 4)
+POLISH_PHASES = (8, 8)
 #: The matrix path's polish stops a lane once a Newton step is below this (relative to
 #: max(1, |s|)); at most its iterations (30) as before.
 POLISH_STOP = 1e-14
@@ -281,7 +287,7 @@ class _MatrixBackend:
     def polish(self, cands, pts, iterations: int = 30):
         # lanes stop once converged (a step below POLISH_STOP, O(POLISH_STOP^2) from the fixed
         # number of steps); the few slow ones go on alone
-        return _matrix.polish_lanes(self.M, cands, pts, iterations, tol=POLISH_STOP, first=POLISH_FIRST,
+        return _matrix.polish_lanes(self.M, cands, pts, iterations, tol=POLISH_STOP, phases=POLISH_PHASES,
                                     converged=False)
 
     def counts(self, taus, sigma, max_passes=None):
@@ -647,7 +653,7 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
             pts = jnp.asarray(pad_rows(flat[idx], b))
             cands = jnp.asarray(pad_rows(seed_roots[sx], b))
             s, resid, dmeas = (np.asarray(v)[:idx.size] for v in _matrix.polish_lanes(
-                be.M, cands, pts, WARM_ITERATIONS, tol=_matrix.CONVERGED_STEP, first=WARM_FIRST, converged=True))
+                be.M, cands, pts, WARM_ITERATIONS, tol=_matrix.CONVERGED_STEP, phases=WARM_PHASES, converged=True))
             roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)
             good, roots, mult, flag, rres, lines, reason = _certify(
                 be, flat[idx], roots, mult, flag, rres, count, s, resid, dmeas, hunt=False,
@@ -660,16 +666,26 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
 
     try:
         if warm:
-            # seeds spread over the batch whatever its layout (a fixed draw: reproducible)
-            seeds = np.sort(np.random.default_rng(0).permutation(P)[:-(-P // WARM_STRIDE)])
+            # seeds spread over the batch whatever its layout (a fixed draw: reproducible); a large
+            # batch has fewer (WARM_SEEDS_LARGE), and one point in WARM_STRIDE (the next of the
+            # draw) continues from them first, so that the others start next to a certified point
+            perm = np.random.default_rng(0).permutation(P)
+            n1 = -(-P // WARM_STRIDE)
+            n0 = n1 if P <= WARM_LARGE else max(WARM_SEEDS_LARGE, -(-P // WARM_STRIDE ** 2))
+            seeds = np.sort(perm[:n0])
             run_ladder(seeds)
-            rest = np.setdiff1d(np.arange(P), seeds)
-            for _ in range(WARM_ROUNDS):        # points certified in a round seed the next one
-                left = run_warm(rest)
-                if left.size == rest.size:
-                    break
-                rest = left
-            run_ladder(rest)
+            stages = [np.sort(perm[n0:n1])] if n1 > n0 else []
+            stages.append(np.sort(perm[n1:]))
+            left = np.array([], dtype=np.int64)
+            for stage in stages:
+                rest = np.union1d(left, stage)
+                for _ in range(WARM_ROUNDS):        # points certified in a round seed the next one
+                    left = run_warm(rest)
+                    if left.size == rest.size:
+                        break
+                    rest = left
+                left = rest
+            run_ladder(left)
         else:
             run_ladder(np.arange(P))
     finally:
