@@ -37,6 +37,8 @@ here every quantity comes from an LU factorisation of the n x n matrix, O(n^3) a
   larger of the two. Past
   Omega = mu / TAIL_NUCLEAR, mu = ||A0||_* + sum_l ||A_l||_* e^{-sigma h_l} (and >= 1; it was 2 mu),
   det Delta = s^n det(I - M/s) with ||M/s||_* <= mu / |s| <= TAIL_NUCLEAR = 0.9
+#: The ball walk (one count for all delays near a point): ||X||_F stays below this (< 1).
+BALL_NORM = 0.9
 #: Steps of one pass of walk_counts' batch (a lane whose walk ended is refilled between passes).
 WALK_PASS = 16 < 1: the eigenvalues
   nu_i of M/s have sum |nu_i| <= 0.9, so det(I - M/s) = prod (1 - nu_i) never vanishes, its phase
@@ -44,6 +46,21 @@ WALK_PASS = 16 < 1: the eigenvalues
   (asin convex on [0, 1], asin 0 = 0: superadditive) and tends to 0 as |s| -> inf: the rest of the
   change is closed-form, n (pi/2 - arg s_Omega) - Arg det(I - M/s_Omega) (the principal Arg is the
   continuous one).
+* **One walk for a ball of delays** (``ball=``): the count right of Re s = sigma is the same at
+  every delay point of the ball B = {tau' : h' = E tau' >= 0, |h'_l - h_l| <= delta_l} (convex,
+  so connected) if det Delta(s; tau') != 0 on the line for every tau' in B. On the contour made of
+  the line segment |Im s| <= R and the arc |s| = R, Re s >= sigma (R >= Omega_B), this holds on the
+  arc and on the line past Omega_B = mu_B / TAIL_NUCLEAR, mu_B = ||A0||_* + sum_l ||A_l||_*
+  e^{-sigma h_l + |sigma| delta_l} >= ||M(s; tau')||_* for Re s >= sigma (|e^{-s h'}| <=
+  e^{-sigma h'}), and it holds on |Im s| <= Omega_B by the walk at the centre tau: from a walk
+  point s (Re s = sigma), for s' = s + i t', t' <= t, and tau' in B, X = G (Delta(s'; tau') -
+  Delta(s; tau)) = i t' G - sum_l e^{-s h_l} (e^{-(s' (h'_l - h_l) + i t' h_l)} - 1) G A_l has
+  ||X||_F <= t ||G||_F + sum_l e^{-sigma h_l} ||G A_l||_F (e^{(|sigma| + w + t) delta_l + t h_l} - 1)
+  (|e^z - 1| <= e^{|z|} - 1, |s'| <= |sigma| + w + t), and a step keeps this <= BALL_NORM < 1, so
+  I + X, hence Delta(s'; tau') = Delta(s; tau) (I + X), is nonsingular (conjugate symmetry covers
+  Im s < 0). The count itself is the centre's walk (its steps are also the usual proven ones; its
+  tail starts at Omega_B >= Omega). The argument principle on the contour is an integer continuous
+  in tau' while no zero meets the contour: constant on B.
 
 Every kernel is a single-point function vmapped once; float64/complex128 only.
 """
@@ -73,6 +90,8 @@ AP_STEPS = 32
 #: The walk ends at Omega = mu / TAIL_NUCLEAR (mu bounds ||M(s)||_* on the line; < 1, see the
 #: module docstring; 1/2 before, which walked 2.2x further along the geometric tail).
 TAIL_NUCLEAR = 0.9
+#: The ball walk (one count for all delays near a point): ||X||_F stays below this (< 1).
+BALL_NORM = 0.9
 #: Steps of one pass of walk_counts' batch (a lane whose walk ended is refilled between passes).
 WALK_PASS = 16
 AP_MAX_PASSES = 256
@@ -223,10 +242,11 @@ def _lu_sign_and_inverse(D):
     return sign, inv
 
 
-def _step(M: MatrixArrays, inv, h, weights):
+def _step(M: MatrixArrays, inv, h, weights, ball=None):
     """A proven step length t from the current point (see the module docstring): the larger of
     the nuclear-norm step AP_SAFETY / r_* and the second-order step (the largest t with
-    t r_2 < 1 and t tau_1 + (t r_2)^2 / (2 (1 - t r_2)) <= AP_PHASE, by bisection)."""
+    t r_2 < 1 and t tau_1 + (t r_2)^2 / (2 (1 - t r_2)) <= AP_PHASE, by bisection).
+    ``ball`` = (sigma, w, delta): also at most the ball step (:func:`_ball_step`)."""
     n = M.A0.shape[0]
     fro = jnp.sqrt(jnp.sum(jnp.abs(inv) ** 2))
     # Delta^{-1} A_l with A_l real: one real product [Re G; Im G] [A_1 ... A_L] (2 L n^3 flops,
@@ -254,21 +274,48 @@ def _step(M: MatrixArrays, inv, h, weights):
         return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
 
     lo, _ = jax.lax.fori_loop(0, 30, bisect, (jnp.zeros_like(r2), 1.0 / r2))
-    return jnp.maximum(t_nuc, lo)
+    t = jnp.maximum(t_nuc, lo)
+    if ball is not None:
+        t = jnp.minimum(t, _ball_step(fro, fro_l, h, weights, *ball))
+    return t
 
 
-def walk_start(M: MatrixArrays, tau, sigma):
-    """(Omega, state) of the walk along Re s = sigma: state = (w, phase, sign, next step)."""
+def _ball_step(fro, fro_l, h, weights, sigma, w, delta):
+    """The ball step (module docstring, "one walk for a ball of delays"): the largest t with
+    t ||G||_F + sum_l e^{-sigma h_l} ||G A_l||_F (exp((|sigma| + w + t) delta_l + t h_l) - 1)
+    <= BALL_NORM (by bisection; 0 where not even t = 0 satisfies it: the walk then fails)."""
+    a = jnp.abs(sigma) + w
+
+    def bound(t):
+        return t * fro + jnp.sum(weights * fro_l * jnp.expm1((a + t) * delta + t * h))
+
+    def bisect(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        ok = bound(mid) <= BALL_NORM
+        return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
+
+    lo, _ = jax.lax.fori_loop(0, 40, bisect, (jnp.zeros_like(fro), BALL_NORM / fro))
+    return jnp.where(bound(lo) <= BALL_NORM, lo, 0.0)
+
+
+def walk_start(M: MatrixArrays, tau, sigma, delta=None):
+    """(Omega, state) of the walk along Re s = sigma: state = (w, phase, sign, next step).
+    ``delta`` (L,): the walk for the ball |h' - h| <= delta (its Omega and steps)."""
     h = M.E @ tau
     weights = jnp.exp(-sigma * h)
-    mu = M.nuc_A0 + jnp.sum(M.nuc_A * weights)
+    if delta is None:
+        mu = M.nuc_A0 + jnp.sum(M.nuc_A * weights)
+    else:
+        mu = M.nuc_A0 + jnp.sum(M.nuc_A * jnp.exp(-sigma * h + jnp.abs(sigma) * delta))
     omega_max = jnp.maximum(mu / TAIL_NUCLEAR, 1.0)
     D, _, _, _ = _delta(M, sigma + 0j, tau)
     sign, inv = _lu_sign_and_inverse(D)
-    return omega_max, (jnp.zeros(()), jnp.zeros(()), sign, _step(M, inv, h, weights))
+    ball = None if delta is None else (sigma, jnp.zeros(()), delta)
+    return omega_max, (jnp.zeros(()), jnp.zeros(()), sign, _step(M, inv, h, weights, ball))
 
 
-def walk_steps(M: MatrixArrays, tau, sigma, omega_max, state, steps: int):
+def walk_steps(M: MatrixArrays, tau, sigma, omega_max, state, steps: int, delta=None):
     """`steps` rigorous steps; w becomes NaN where the walk failed (det Delta ~ 0 on the line)."""
     h = M.E @ tau
     weights = jnp.exp(-sigma * h)
@@ -279,7 +326,7 @@ def walk_steps(M: MatrixArrays, tau, sigma, omega_max, state, steps: int):
         w_new = jnp.minimum(w + t, omega_max)
         D, _, _, _ = _delta(M, sigma + 1j * w_new, tau)
         sign_new, inv = _lu_sign_and_inverse(D)
-        t_new = _step(M, inv, h, weights)
+        t_new = _step(M, inv, h, weights, None if delta is None else (sigma, w_new, delta))
         dph = jnp.angle(sign_new / sign)
         bad = ~(jnp.isfinite(dph) & jnp.isfinite(t_new) & jnp.isfinite(t)) | (
             running & (t <= 1e-13 * jnp.maximum(1.0, w)))
@@ -389,6 +436,17 @@ def _steps_batch(M, taus, sigma, omega_max, state, steps: int):
 
 
 @jax.jit
+def _ball_start_batch(M, taus, sigma, delta):
+    return jax.vmap(lambda t, sg, d: walk_start(M, t, sg, d))(taus, sigma, delta)
+
+
+@functools.partial(jax.jit, static_argnames=("steps",))
+def _ball_steps_batch(M, taus, sigma, omega_max, state, delta, steps: int):
+    return jax.vmap(lambda t, sg, om, d, *st: walk_steps(M, t, sg, om, st, steps, d))(
+        taus, sigma, omega_max, delta, *state)
+
+
+@jax.jit
 def _count_batch(M, taus, sigma, omega_max, state):
     return jax.vmap(lambda t, sg, om, *st: walk_count(M, t, sg, om, st))(taus, sigma, omega_max, *state)
 
@@ -400,9 +458,12 @@ def scan_batch(M, taus, sigmas, omegas):
         taus, sigmas, omegas)
 
 
-def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES, chunk: int = 256):
+def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES, chunk: int = 256,
+                ball=None):
     """Rigorous counts of the roots with Re s > sigma at points taus (P, m); -1 where the walk
     failed, -2 where it did not finish in max_passes x AP_STEPS steps. Returns (counts int64, steps).
+    ``ball`` (P, L) >= 0: each count holds for every delay point whose h' = E tau' has
+    |h'_l - h_l| <= ball_l (module docstring); a walk that cannot prove it for the ball fails (-1).
 
     One batch of B lanes (B = chunk, or the points' power-of-two bucket) walks WALK_PASS steps a
     pass; a lane whose walk has ended (or run out of passes) is counted and refilled with the next
@@ -422,7 +483,11 @@ def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES
     st_all = [np.empty(Q), np.empty(Q), np.empty(Q, dtype=np.complex128), np.empty(Q)]
     for start in range(0, Q, B):
         idx = ok_in[start:start + B]
-        om, st = _start_batch(M, jnp.asarray(pad_rows(taus[idx], B)), jnp.asarray(pad_rows(sigma[idx], B)))
+        if ball is None:
+            om, st = _start_batch(M, jnp.asarray(pad_rows(taus[idx], B)), jnp.asarray(pad_rows(sigma[idx], B)))
+        else:
+            om, st = _ball_start_batch(M, jnp.asarray(pad_rows(taus[idx], B)), jnp.asarray(pad_rows(sigma[idx], B)),
+                                       jnp.asarray(pad_rows(ball[idx], B)))
         om_all[start:start + idx.size] = np.asarray(om)[:idx.size]
         for a, v in zip(st_all, st):
             a[start:start + idx.size] = np.asarray(v)[:idx.size]
@@ -433,6 +498,9 @@ def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES
     lane_q[:first] = np.arange(first)
     src = np.where(lane_q >= 0, lane_q, first - 1)
     t_l, s_l, om_l = taus[ok_in[src]], sigma[ok_in[src]], om_all[src].copy()
+    if ball is not None:
+        ball = np.asarray(ball, dtype=np.float64)
+        d_l = ball[ok_in[src]]
     st_l = [a[src].copy() for a in st_all]
     st_l[0][lane_q < 0] = om_l[lane_q < 0]
     passes = np.zeros(B, dtype=np.int64)
@@ -440,8 +508,12 @@ def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES
     nxt = first
     used = 0
     while True:
-        st = _steps_batch(M, jnp.asarray(t_l), jnp.asarray(s_l), jnp.asarray(om_l),
-                          tuple(jnp.asarray(a) for a in st_l), WALK_PASS)
+        if ball is None:
+            st = _steps_batch(M, jnp.asarray(t_l), jnp.asarray(s_l), jnp.asarray(om_l),
+                              tuple(jnp.asarray(a) for a in st_l), WALK_PASS)
+        else:
+            st = _ball_steps_batch(M, jnp.asarray(t_l), jnp.asarray(s_l), jnp.asarray(om_l),
+                                   tuple(jnp.asarray(a) for a in st_l), jnp.asarray(d_l), WALK_PASS)
         active = lane_q >= 0
         passes[active] += 1
         used = max(used, int(passes[active].max(initial=0)) * WALK_PASS)
@@ -461,6 +533,8 @@ def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES
             nxt += take.size
             lane_q[take] = q
             t_l[take], s_l[take], om_l[take] = taus[ok_in[q]], sigma[ok_in[q]], om_all[q]
+            if ball is not None:
+                d_l[take] = ball[ok_in[q]]
             for a, b in zip(st_l, st_all):
                 a[take] = b[q]
             passes[take] = 0

@@ -69,7 +69,7 @@ WARM_MIN_POINTS = 64
 WARM_STRIDE = 16
 WARM_ITERATIONS = 10
 WARM_ROUNDS = 3
-WARM_EXTRA = 5
+WARM_EXTRA = 2
 #: Batches of more than WARM_LARGE points draw max(WARM_SEEDS_LARGE, P / WARM_STRIDE^2) seeds for
 #: the ladder; one point in WARM_STRIDE continues from them before the rest (a 200 x 200 grid:
 #: 256 seeds, 2244 points from them, 37500 points from those 2500).
@@ -83,6 +83,11 @@ POLISH_PHASES = (8, 8)
 #: The matrix path's polish stops a lane once a Newton step is below this (relative to
 #: max(1, |s|)); at most its iterations (30) as before.
 POLISH_STOP = 1e-14
+#: The continuation's certificate walks once per box of BALL_CELLS x BALL_CELLS nearby points
+#: (the median nearest-neighbour distance per cell; a 3 x 3 block of a grid) where a chunk has at
+#: least BALL_MIN_POINTS points (:func:`_ball_certify`).
+BALL_CELLS = 3
+BALL_MIN_POINTS = 16
 #: Bisection steps of the missing-root search, and the relative width at which it stops (Newton
 #: needs a line near the root, not through it: a walk along a line through a root never ends).
 HUNT_BISECTIONS = 24
@@ -298,6 +303,9 @@ class _MatrixBackend:
     def scan(self, taus, sigma, omegas):
         return _matrix.scan_batch(self.M, taus, sigma, omegas)
 
+    def ball_counts(self, taus, sigma, delta, max_passes):
+        return _matrix.walk_counts(self.M, taus, sigma, max_passes=max(1, max_passes // 2), ball=delta)
+
     def precount(self, taus, sigma):
         return np.full(np.asarray(taus).shape[0], -1, dtype=np.int64)
 
@@ -407,12 +415,8 @@ def _hunt(be, taus, roots, mult, lines):
     return s, resid, dmeas
 
 
-def _certify(be, taus, roots, mult, flag, rres, count, cand_s, cand_r, cand_d, hunt: bool = True,
-             passes: int = CERTIFICATE_PASSES):
-    """Certify every point (F,); escalate failures (shifted lines, missing-root search).
-
-    Returns (good, roots, mult, flag, rres, lines, reason strings)."""
-    F = taus.shape[0]
+def _pick_lines(be, taus, roots, mult, count):
+    """The certificate line per point and the count expected right of it."""
     lines, expected = _certificate_lines(roots, mult, count)
     # a deep line costs walking (the walk runs up to the dominance radius, which grows like
     # e^{-sigma h_max} for long delays, and passes every root of the chains right of it): where
@@ -424,6 +428,67 @@ def _certify(be, taus, roots, mult, flag, rres, count, cand_s, cand_r, cand_d, h
         Rn = be.radius(taus[differ], near[differ])
         take = differ[4.0 * Rn < Rw]
         lines[take], expected[take] = near[take], exp_near[take]
+    return lines, expected
+
+
+def _ball_certify(be, taus, roots, mult, count, E, passes: int = CERTIFICATE_PASSES):
+    """One walk for a box of nearby points (matrix path, :func:`jaxctcr._matrix.walk_counts`
+    with ``ball=``): the points (F, m) are cut into boxes of BALL_CELLS x their median
+    nearest-neighbour distance per axis; each box's walk runs at its point nearest the box's
+    centre, on that point's certificate line, and proves the count right of the line for every
+    delay point within delta_l = max over the box of |h'_l - h_l| (h = E tau). A point of the box
+    is certified when that count equals its own polished roots right of the line and its k-th root
+    lies right of it (the line is below 0 and below the centre's k-th root). Returns (certified
+    (F,), line (F,), NaN where not certified); the others go the usual way."""
+    F = taus.shape[0]
+    good = np.zeros(F, dtype=bool)
+    out_lines = np.full(F, np.nan)
+    if F < BALL_MIN_POINTS:
+        return good, out_lines
+    from scipy.spatial import cKDTree
+    d, _ = cKDTree(taus).query(taus, k=2)
+    spacing = float(np.median(d[:, 1]))
+    if not (np.isfinite(spacing) and spacing > 0):
+        return good, out_lines
+    lines, expected = _pick_lines(be, taus, roots, mult, count)
+    side = BALL_CELLS * spacing
+    key = np.floor((taus - taus.min(axis=0) + 0.5 * spacing) / side).astype(np.int64)
+    _, grp = np.unique(key, axis=0, return_inverse=True)
+    grp = grp.reshape(-1)
+    G = int(grp.max()) + 1
+    cnt = np.bincount(grp, minlength=G)
+    cen = np.stack([np.bincount(grp, weights=taus[:, j], minlength=G) for j in range(taus.shape[1])], 1) / cnt[:, None]
+    dist = np.linalg.norm(taus - cen[grp], axis=1)
+    order = np.lexsort((dist, grp))
+    first = np.ones(F, dtype=bool)
+    first[1:] = grp[order][1:] != grp[order][:-1]
+    centre = np.empty(G, dtype=np.int64)
+    centre[grp[order][first]] = order[first]
+    c_of = centre[grp]                                           # each point's box centre
+    h = taus @ E.T
+    delta = np.zeros((G, E.shape[0]))
+    np.maximum.at(delta, grp, np.abs(h - h[c_of]))
+    sig = lines[centre]
+    ok_c = np.isfinite(sig)
+    z = np.full(G, -1, dtype=np.int64)
+    if ok_c.any():
+        z[ok_c], _ = be.ball_counts(taus[centre[ok_c]], sig[ok_c], delta[ok_c], passes)
+    line_p = sig[grp]
+    with np.errstate(invalid="ignore"):
+        kth = roots[:, min(count, roots.shape[1]) - 1].real
+        exp_p = _found_right(roots, mult, np.where(np.isfinite(line_p), line_p, np.inf))
+        good = (z[grp] >= 0) & (exp_p == z[grp]) & np.isfinite(kth) & (kth > line_p) & (line_p < 0)
+    out_lines[good] = line_p[good]
+    return good, out_lines
+
+
+def _certify(be, taus, roots, mult, flag, rres, count, cand_s, cand_r, cand_d, hunt: bool = True,
+             passes: int = CERTIFICATE_PASSES):
+    """Certify every point (F,); escalate failures (shifted lines, missing-root search).
+
+    Returns (good, roots, mult, flag, rres, lines, reason strings)."""
+    F = taus.shape[0]
+    lines, expected = _pick_lines(be, taus, roots, mult, count)
     # a line with far more roots right of it than were found cannot certify: skip its walk (the
     # sampled precount only ever prevents a certificate, it never grants one)
     pre = np.asarray(be.precount(taus, lines))
@@ -549,6 +614,7 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
     A0 = jnp.asarray(dde.A0)
     A = jnp.asarray(dde.A)
     E = jnp.asarray(dde.E, dtype=jnp.float64)
+    E_np = np.asarray(dde.E, dtype=np.float64)
 
     res_roots = np.full((P, count), np.nan + 0j)
     res_cand = np.full((P, count), np.nan + 0j)
@@ -655,9 +721,15 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
             s, resid, dmeas = (np.asarray(v)[:idx.size] for v in _matrix.polish_lanes(
                 be.M, cands, pts, WARM_ITERATIONS, tol=_matrix.CONVERGED_STEP, phases=WARM_PHASES, converged=True))
             roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)
-            good, roots, mult, flag, rres, lines, reason = _certify(
-                be, flat[idx], roots, mult, flag, rres, count, s, resid, dmeas, hunt=False,
-                passes=QUICK_PASSES)
+            # one walk for each box of nearby points, then the usual certificate for the rest
+            good, lines = _ball_certify(be, flat[idx], roots, mult, count, E_np, passes=QUICK_PASSES)
+            reason = np.full(idx.size, "", dtype=object)
+            rest_b = np.nonzero(~good)[0]
+            if rest_b.size:
+                g2, r2, m2, f2, q2, l2, reason2 = _certify(
+                    be, flat[idx[rest_b]], roots[rest_b], mult[rest_b], flag[rest_b], rres[rest_b], count,
+                    s[rest_b], resid[rest_b], dmeas[rest_b], hunt=False, passes=QUICK_PASSES)
+                good[rest_b], lines[rest_b], reason[rest_b] = g2, l2, reason2
             kk = min(count, roots.shape[1])
             good = good & (kk == count) & np.isfinite(roots[:, kk - 1])
             store(idx, roots, mult, flag, rres, good, lines, reason, good, res_order[sx])

@@ -149,3 +149,70 @@ def test_continuation_from_seed_points_equals_point_by_point():
     ref = np.array([r.roots for r in rows])
     assert np.max(np.abs(grid.roots - ref) / np.maximum(1.0, np.abs(ref))) < 1e-10
     assert np.array_equal(grid.nu, np.array([r.nu for r in rows]))
+
+
+def _walk_system():
+    sysm = _dense(8, 7, shift=1.5)          # its window (0.05, 0.8)^2 crosses Re s = 0
+    with x64():
+        return sysm, MX.matrix_arrays(jaxctcr.as_linear_dde(sysm))
+
+
+def test_walk_refill_does_not_change_counts():
+    """walk_counts refills finished lanes: a batch of 8 lanes (many refills) counts as one of 256
+    and as the numpy argument-principle reference (the rectangle count of conftest)."""
+    sysm, M = _walk_system()
+    rng = np.random.default_rng(11)
+    taus = rng.uniform(0.05, 0.8, (40, 2))
+    sig = rng.uniform(-4.0, 1.0, 40)
+    with x64():
+        z8, used8 = MX.walk_counts(M, taus, sig, chunk=8)
+        z256, used256 = MX.walk_counts(M, taus, sig)
+    assert np.array_equal(z8, z256) and (z8 >= 0).mean() > 0.9 and used8 == used256
+    z = jaxctcr.count_right_roots(sysm, taus[:6], sig[:6])
+    assert np.array_equal(z, z256[:6].astype(float))
+
+
+def test_ball_walk_counts_hold_on_the_ball_and_fail_across_a_crossing():
+    """One walk for a ball of delays: the count equals every member's own count; a ball that
+    contains points with different counts (a root crosses the line between them) cannot be proven
+    (-1), never a wrong count."""
+    sysm, M = _walk_system()
+    g = np.linspace(0.05, 0.8, 21)
+    pts = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    with x64():
+        z0, _ = MX.walk_counts(M, pts, np.zeros(pts.shape[0]))
+        assert np.unique(z0).size > 1 and (z0 >= 0).all()      # the window crosses Re s = 0
+        centres = np.arange(0, pts.shape[0], 29)
+        delta = np.full((centres.size, 2), 0.002)       # the count holds at the corners of the box
+        zb, _ = MX.walk_counts(M, pts[centres], np.zeros(centres.size), ball=delta)
+        corners = pts[centres][:, None, :] + delta[:, None, :] * np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]])
+        zc, _ = MX.walk_counts(M, np.clip(corners.reshape(-1, 2), 0, None), np.zeros(4 * centres.size))
+        ok = zb >= 0
+        assert ok.mean() > 0.5
+        assert np.all(zc.reshape(-1, 4)[ok] == zb[ok, None])
+        # balls over a crossing: centre i, a neighbour j with another count, delta reaching j
+        i, j = np.nonzero((z0[:-1] != z0[1:]))[0][:5], None
+        j = i + 1
+        far = np.abs(pts[j] - pts[i]) * 1.01
+        zx, _ = MX.walk_counts(M, pts[i], np.zeros(i.size), ball=far)
+        assert np.all(zx == -1)
+
+
+def test_polish_lanes_equals_the_batch_newton():
+    """polish_lanes (lanes stop when converged, slow ones gathered) gives the converged Newton's
+    result lane by lane, and the fixed-iteration Newton's roots to rounding."""
+    sysm, M = _walk_system()
+    rng = np.random.default_rng(5)
+    taus = rng.uniform(0.05, 0.8, (24, 2))
+    cands = rng.uniform(-3, 1, (24, 6)) + 1j * rng.uniform(0, 6, (24, 6))
+    with x64():
+        a = [np.asarray(v) for v in MX.polish_converged_batch(M, cands, taus, 10)]
+        b = MX.polish_lanes(M, cands, taus, 10, tol=MX.CONVERGED_STEP, phases=(4, 2, 4), converged=True)
+        ok = np.isfinite(a[1])
+        assert ok.mean() > 0.3 and np.array_equal(ok, np.isfinite(b[1]))
+        assert np.array_equal(a[0][ok], b[0][ok])
+        c = [np.asarray(v) for v in MX.polish_batch(M, cands, taus, 30)]
+        d = MX.polish_lanes(M, cands, taus, 30, tol=1e-14, phases=(8, 8), converged=False)
+        good = c[1] < 1e-10
+        assert np.array_equal(good, d[1] < 1e-10)
+        assert np.max(np.abs(c[0][good] - d[0][good]) / np.maximum(1, np.abs(c[0][good]))) < 1e-13
