@@ -7,7 +7,8 @@ Newton on det via LU, no certificate), in one run. Dense random two-delay system
 Prints per size: the expansion (to_quasi_polynomial) time, certified rightmost_roots per point
 (all points in one batched call), the certificate walk per point (count_right_roots on Re s = 0),
 with ``--map G`` a certified dominant_map of a G x G grid of (0.05, 0.5)^2 s per point (after the
-same call once: compilation excluded), the numpy
+same call once: compilation excluded; ``--map-cold``: the first call, compilation included; wall
+and CPU time; ``--skip-roots``: the map only; ``--save FILE.npz``: its roots, to compare trees), the numpy
 loop per point, the machine's load, and the fitted growth exponent of each (slope of log cost
 against log n, over the sizes on the matrix path, n >= 7).
 """
@@ -51,6 +52,10 @@ def main():
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 8, 16, 32])
     ap.add_argument("--points", type=int, default=4)
     ap.add_argument("--map", type=int, default=0, help="G: also time a certified G x G dominant_map")
+    ap.add_argument("--map-cold", action="store_true",
+                    help="time the map's first call (compilation included) instead of a second one")
+    ap.add_argument("--skip-roots", action="store_true", help="time only the map (no roots, walk or numpy loop)")
+    ap.add_argument("--save", default=None, help="write the map's rightmost roots and verified flags to this .npz")
     ap.add_argument("--numpy-max", type=int, default=50, help="skip the numpy loop above this n")
     args = ap.parse_args()
     print(f"load {os.getloadavg()}", flush=True)
@@ -61,20 +66,33 @@ def main():
         exp_t = np.nan
         if n <= jaxctcr._system.max_expansion_states():
             exp_t, _ = timed(jaxctcr.to_quasi_polynomial, DelaySystem(sysm.A0, sysm.delayed))
-        jaxctcr.rightmost_roots(sysm, taus[:1])                     # compile
-        t_roots, r = timed(jaxctcr.rightmost_roots, sysm, taus)
-        jaxctcr.count_right_roots(sysm, taus[:1], 0.0)
-        t_walk, _ = timed(jaxctcr.count_right_roots, sysm, taus, 0.0)
+        t_roots = t_walk = np.nan
+        r = None
+        if not args.skip_roots:
+            jaxctcr.rightmost_roots(sysm, taus[:1])                     # compile
+            t_roots, r = timed(jaxctcr.rightmost_roots, sysm, taus)
+            jaxctcr.count_right_roots(sysm, taus[:1], 0.0)
+            t_walk, _ = timed(jaxctcr.count_right_roots, sysm, taus, 0.0)
         t_map, map_ok = np.nan, ""
         if args.map:
             import warnings
             g = np.linspace(0.05, 0.5, args.map)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                jaxctcr.dominant_map(sysm, g, g, mode="certified", progress=False)   # compile
+                if not args.map_cold:
+                    jaxctcr.dominant_map(sysm, g, g, mode="certified", progress=False)   # compile
+                cpu = time.process_time()
                 t_map, d = timed(jaxctcr.dominant_map, sysm, g, g, mode="certified", progress=False)
+                cpu = time.process_time() - cpu
+            print(f"n = {n}: certified {args.map} x {args.map} dominant_map {t_map:.1f} s wall, {cpu:.1f} s CPU "
+                  f"({'compilation included' if args.map_cold else 'after a first call'}), "
+                  f"{int(d.verified.sum())}/{d.verified.size} certified, load {os.getloadavg()[0]:.1f}", flush=True)
+            if args.save:
+                np.savez(args.save, rightmost=d.rightmost, verified=d.verified, order=d.order)
             t_map /= args.map ** 2
             map_ok = f" ({int(d.verified.sum())}/{d.verified.size} certified)"
+        if args.skip_roots:
+            continue
         if n <= args.numpy_max:
             t_np, ref = timed(numpy_loop, sysm, taus)
             err = float(np.max(np.abs(np.array(ref).real - r.roots[:, 0].real)))
