@@ -72,7 +72,9 @@ WARM_ROUNDS = 3
 WARM_EXTRA = 2
 #: Batches of more than WARM_LARGE points draw max(WARM_SEEDS_LARGE, P / WARM_STRIDE^2) seeds for
 #: the ladder; one point in WARM_STRIDE continues from them before the rest (a 200 x 200 grid:
-#: 256 seeds, 2244 points from them, 37500 points from those 2500).
+#: 256 seeds, 2244 points from them, 37500 points from those 2500). A seed count above 8 is
+#: rounded down to a power of two (the eig batch's size: 2500 points draw 128 seeds, not 157
+#: padded to 256).
 WARM_LARGE = 4096
 WARM_SEEDS_LARGE = 256
 #: Newton steps the whole batch takes together (the continuation's, and the matrix path's polish
@@ -744,6 +746,8 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
             perm = np.random.default_rng(0).permutation(P)
             n1 = -(-P // WARM_STRIDE)
             n0 = n1 if P <= WARM_LARGE else max(WARM_SEEDS_LARGE, -(-P // WARM_STRIDE ** 2))
+            if n0 > 8:          # a power of two: the eig batch is not padded with repeated points
+                n0 = 1 << (n0.bit_length() - 1)
             seeds = np.sort(perm[:n0])
             run_ladder(seeds)
             stages = [np.sort(perm[n0:n1])] if n1 > n0 else []
