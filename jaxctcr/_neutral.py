@@ -60,7 +60,7 @@ from ._system import NeutralSystemError, QuasiPolynomial, as_linear_dde, check_t
 from ._system import is_neutral, refuse_neutral as refuse  # noqa: F401  (re-exported; they live low in the graph)
 from ._batching import pad_rows as _pad_rows, pow2_bucket as _pow2_bucket
 from ._polish import ORDER_LADDER, _fold_and_dedupe, _polish_batch, _weights, report_uncertified
-from ._results import FieldsJson, roots_json
+from ._results import FieldsJson, RightmostRoots
 from ._walk import AP_PASS_CAP, AP_STEPS, _abs_polys, _walk_batch
 
 #: Distance of the lowest certificate line right of C_D, in units of 1/h_max (and at most |C_D|/2).
@@ -563,11 +563,11 @@ def _chain_side(qp, a, K, tau, C):
     return ""
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class NeutralRightmostRoots:
+@dataclasses.dataclass(frozen=True, eq=False, kw_only=True)
+class NeutralRightmostRoots(RightmostRoots):
     """Rightmost roots of a neutral system, right of its essential spectrum.
 
-    Like :class:`jaxctcr.RightmostRoots` (same fields), plus:
+    A :class:`jaxctcr.RightmostRoots` (its fields, and they come first), plus these (keyword-only):
 
     Attributes:
         essential_spectrum_bound: (...) C_D(tau), the robust bound (see :mod:`jaxctcr._neutral`).
@@ -585,30 +585,11 @@ class NeutralRightmostRoots:
     the essential spectrum) is not resolved.
     """
 
-    taus: np.ndarray
-    roots: np.ndarray
-    nu: np.ndarray
-    verified: np.ndarray
-    multiple: np.ndarray
-    residual: np.ndarray
-    order: np.ndarray
-    certificate_line: np.ndarray
-    candidates: np.ndarray
-    diagnosis: np.ndarray
     essential_spectrum_bound: np.ndarray
     essential_spectrum_nominal: np.ndarray
     nu_infinite: np.ndarray
     rightmost_attained: np.ndarray
     chain_side: np.ndarray
-
-    def to_json(self) -> list:
-        """One dict per point (C order), what ``jaxctcr roots --json`` prints (with C_D, the chain
-        side and why NU is infinite where it is): see :func:`jaxctcr._results.roots_json`."""
-        return roots_json(self)
-
-    @property
-    def rightmost(self):
-        return self.roots[..., 0]
 
     @property
     def stable(self):
@@ -625,14 +606,6 @@ class NeutralRightmostRoots:
             g = np.where(re < 0, -1.0 / np.where(re < 0, re, -1.0), np.inf)
             g = np.where(self.nu_infinite, np.inf, g)
         return np.where(np.asarray(self.verified, bool), g, np.nan)
-
-    @property
-    def n_unknown(self) -> int:
-        return int(np.size(self.verified) - np.count_nonzero(self.verified))
-
-    def reasons(self) -> dict:
-        from ._errors import reason_summary
-        return reason_summary(self.diagnosis)
 
 
 def rightmost_roots(system, taus, count, *, order=None, candidates=None, verify=True, chunk=1024,

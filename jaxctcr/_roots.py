@@ -45,7 +45,7 @@ from ._charfun import QPArrays, characteristic_and_ds, qp_arrays, with_x64
 from . import _limits, _matrix
 from ._errors import reason_summary
 from ._progress import progress_bar
-from ._results import roots_json
+from ._results import CertifiedPoints, RightmostRoots, _gamma, roots_json  # noqa: F401
 from ._polish import (MULTIPLE_TOL, ORDER_LADDER, RESIDUAL_TOL, _fold_and_dedupe, _is_real,  # noqa: F401
                       _polish_arrays, _polish_batch, _polish_kernel, _weights, report_uncertified)
 from ._spectral import rightmost_eigenvalues
@@ -108,89 +108,8 @@ HUNT_SAMPLES = 4096
 HUNT_STARTS = 8
 
 
-# --------------------------------------------------------------------------------------------
-# Result
-# --------------------------------------------------------------------------------------------
-
-class CertifiedPoints:
-    """What every result with per-point certificates shares (needs ``rightmost``, ``verified``
-    and ``diagnosis``): nothing uncertified looks certified."""
-
-    @property
-    def gamma(self) -> np.ndarray:
-        """Dominant time constant -1/Re(s_dom) (eq. (25)), seconds: +inf where a certified point is
-        not asymptotically stable, NaN where unknown."""
-        return _gamma(self.rightmost.real, self.verified)
-
-    @property
-    def stable(self) -> np.ndarray:
-        """True only where certified and Re(s_dom) < 0 (an unknown point is never stable)."""
-        with np.errstate(invalid="ignore"):
-            return np.asarray(self.verified, dtype=bool) & (self.rightmost.real < 0)
-
-    @property
-    def n_unknown(self) -> int:
-        return int(np.size(self.verified) - np.count_nonzero(self.verified))
-
-    def reasons(self) -> dict:
-        """{reason: number of unknown points}."""
-        return reason_summary(self.diagnosis)
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class RightmostRoots(CertifiedPoints):
-    """The k rightmost characteristic roots at every delay point.
-
-    Every point is either **certified** (``verified``) or **unknown**: at an unknown point
-    ``roots``, ``nu`` and ``gamma`` are NaN and ``stable`` is False; ``diagnosis`` says why.
-
-    Attributes:
-        taus: (..., m) delays, seconds.
-        roots: (..., k) complex128, rightmost first, one member of each conjugate pair (Im >= 0);
-            NaN where fewer than k distinct roots were found, and at unknown points.
-        nu: (...) float64: the number of roots with Re s > 0 (both members of a pair, with
-            multiplicity), an exact integer where verified, NaN where unknown.
-        verified: (...) the argument-principle count right of the certificate line agreed with
-            the polished roots (no root lies right of the k-th one that is not listed).
-        multiple: (..., k) the root is numerically multiple (Newton loses half the digits there;
-            its accuracy is then about sqrt(eps) rather than 1e-8 relative).
-        residual: (..., k) backward error |CE| / sum_k sum_i |c_ki| |s|^i |e^{-s h_k}|.
-        order: (...) collocation order N of the last level the point went through (a point
-            started from a neighbour's roots, see :data:`WARM_STRIDE`: its seed's).
-        certificate_line: (...) the abscissa sigma of the certificate (NaN where unknown).
-        candidates: (..., k) the polished roots found at every point, certified or not (at an
-            unknown point: the best guess, which may miss roots further right).
-        diagnosis: (...) '' where certified, else ``'<reason>: <detail>'`` with reason one of
-            line, missed-root, cluster, overflow, residual, no-candidate, not-verified.
-    """
-
-    taus: np.ndarray
-    roots: np.ndarray
-    nu: np.ndarray
-    verified: np.ndarray
-    multiple: np.ndarray
-    residual: np.ndarray
-    order: np.ndarray
-    certificate_line: np.ndarray
-    candidates: np.ndarray = None
-    diagnosis: np.ndarray = None
-
-    def to_json(self) -> list:
-        """One dict per point (C order), what ``jaxctcr roots --json`` prints: see
-        :func:`jaxctcr._results.roots_json`."""
-        return roots_json(self)
-
-    @property
-    def rightmost(self) -> np.ndarray:
-        return self.roots[..., 0]
-
-
-
-def _gamma(re, verified):
-    re = np.asarray(re, dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        g = np.where(re < 0, -1.0 / np.where(re < 0, re, -1.0), np.inf)
-    return np.where(np.asarray(verified, dtype=bool) & np.isfinite(re), g, np.nan)
+# (The result, RightmostRoots, and its base CertifiedPoints live in jaxctcr._results: the neutral
+# driver's NeutralRightmostRoots extends it there without importing this module.)
 
 
 # --------------------------------------------------------------------------------------------

@@ -56,7 +56,11 @@ class _Engine:
             return np.zeros((0, self.count), complex), np.zeros(0, bool)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            res = rightmost_roots(self.system, pad_rows(pts, bucket(P, _BUCKETS)), count=self.count, progress=False)
+            # the quasi-polynomial path: padded to a few static sizes (nothing recompiles); the
+            # matrix path pays per point (a repeated row would cost as much as a new one) and
+            # buckets its own batches
+            batch = pts if self.matrix else pad_rows(pts, bucket(P, _BUCKETS))
+            res = rightmost_roots(self.system, batch, count=self.count, progress=False)
         self.points += P
         ver = np.asarray(res.verified[:P])
         self.uncertified += int((~ver).sum())

@@ -353,3 +353,21 @@ def test_cli_schedule_bad_input(capsys):
                    "--uncertainty", "-0.001", "0.001"])
     assert rc == 2
     assert ">= 0" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_schedule_on_the_matrix_path_equals_the_expansion_path():
+    """A state-space system past MATRIX_MIN_STATES (the platoon, N = 4, n = 8) schedules on the
+    matrix path (det Delta by LU, no expansion; the engine sends its points unpadded there): the
+    same delay and the same certified Re(s_dom) as the same system given as its expanded
+    quasi-polynomial (the second method)."""
+    from jaxctcr import _matrix
+    from jaxctcr._system import as_linear_dde, to_quasi_polynomial
+
+    plat = jaxctcr.platoon(4)
+    assert _matrix.uses_matrix_path(as_linear_dde(plat))
+    kw = dict(inherent=(0.1, 0.1), window=[(0.1, 0.5), (0.1, 0.5)], step=0.01, grid=8, starts=1)
+    a = jaxctcr.schedule(plat, **kw)
+    b = jaxctcr.schedule(to_quasi_polynomial(jaxctcr.platoon(4)), **kw)
+    np.testing.assert_allclose(a.tau, b.tau, atol=1e-12)
+    assert abs(a.rightmost.real - b.rightmost.real) < 1e-9 and a.rightmost.real < 0
