@@ -63,25 +63,28 @@ def _scaled_jac(arrs, x, wscale):
     return J * D[None, :], D
 
 
+def _gauss_newton_step(arrs, x, wscale):
+    """One minimum-norm Gauss-Newton step towards CE = 0 in scaled (omega/wscale, phi) coordinates,
+    its scaled length capped at 0.5: (the new x, or x where the step is not finite; the step was
+    finite; its scaled length before the cap; the scale D)."""
+    F = _F(arrs, x)
+    J, D = _scaled_jac(arrs, x, wscale)
+    dy = -J.T @ _solve2(J @ J.T, F)
+    dx = D * dy
+    ok = jnp.all(jnp.isfinite(dx))
+    lim = 0.5
+    nrm = jnp.linalg.norm(dy)
+    dx = jnp.where(nrm > lim, dx * lim / jnp.maximum(nrm, 1e-300), dx)
+    return jnp.where(ok, x + dx, x), ok, nrm, D
+
+
 def _project_point(arrs, x0, wscale, iterations: int = 8):
     """Minimum-norm Gauss-Newton onto the curve CE = 0 in scaled (omega/wscale, phi) coordinates.
 
     Returns (x, relative residual, sigma_min(J)/scale): the last is small at a singular point of the
     curve (a self-intersection or a multiple root) and, for one free delay (square J), at a tangency.
     """
-
-    def body(_, x):
-        F = _F(arrs, x)
-        J, D = _scaled_jac(arrs, x, wscale)
-        dy = -J.T @ _solve2(J @ J.T, F)
-        dx = D * dy
-        ok = jnp.all(jnp.isfinite(dx))
-        lim = 0.5
-        nrm = jnp.linalg.norm(dy)
-        dx = jnp.where(nrm > lim, dx * lim / jnp.maximum(nrm, 1e-300), dx)
-        return jnp.where(ok, x + dx, x)
-
-    x = jax.lax.fori_loop(0, iterations, body, x0)
+    x = jax.lax.fori_loop(0, iterations, lambda _, x: _gauss_newton_step(arrs, x, wscale)[0], x0)
     res, sing = _residual_point(arrs, x, wscale)
     return x, res, sing
 

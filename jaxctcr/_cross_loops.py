@@ -14,7 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._cross_kernels import TWO_PI, _F, _affine_kernel2_batch, _ce, _padded, _residual_point, _scaled_jac, _solve2
+from ._cross_kernels import (TWO_PI, _F, _affine_kernel2_batch, _ce, _gauss_newton_step, _padded, _residual_point,
+                             _scaled_jac, _solve2)
 from ._cache import CachedKernel
 from ._cross_problem import Reduced
 from ._pencil import SEED_NEAR_MISS
@@ -36,16 +37,9 @@ def _project_point_converged(arrs, x0, wscale, iterations: int = 8):
     Returns (x, relative residual, sigma_min(J)/scale) as the fixed-step kernel."""
 
     def step(x):
-        F = _F(arrs, x)
-        J, D = _scaled_jac(arrs, x, wscale)
-        dy = -J.T @ _solve2(J @ J.T, F)
-        dx = D * dy
-        ok = jnp.all(jnp.isfinite(dx))
-        lim = 0.5
-        nrm = jnp.linalg.norm(dy)
-        dx = jnp.where(nrm > lim, dx * lim / jnp.maximum(nrm, 1e-300), dx)
+        x_new, ok, nrm, D = _gauss_newton_step(arrs, x, wscale)
         scale = jnp.maximum(1.0, jnp.linalg.norm(x / D))
-        return jnp.where(ok, x + dx, x), ok & (nrm <= CONVERGED_STEP * scale)
+        return x_new, ok & (nrm <= CONVERGED_STEP * scale)
 
     def cond(st):
         i, _, done = st

@@ -175,21 +175,11 @@ def newton_point_converged(M: MatrixArrays, s0, tau, iterations: int):
     neighbouring point's root, converges in a few steps; one that has not is rejected, not
     returned half-polished)."""
     require_f64(M.A0, tau)
-
-    def small(s, last):
-        return last <= CONVERGED_STEP * jnp.maximum(1.0, jnp.abs(s))
-
-    def body(c):
-        i, s, _ = c
-        st = _newton_step(M, s, tau)
-        return i + 1, s - st, jnp.abs(st)
-
-    # stops at convergence (a batch runs until its last lane has converged or run out)
-    _, s, last = jax.lax.while_loop(
-        lambda c: (c[0] < iterations) & ~small(c[1], c[2]), body,
-        (jnp.asarray(0), jnp.asarray(s0, dtype=jnp.complex128), jnp.asarray(jnp.inf, dtype=jnp.float64)))
+    # stops at convergence (a batch runs until its last lane has converged or run out; a lane
+    # gone non-finite stops too, and is rejected below)
+    s, last = _newton_until(M, s0, tau, iterations, CONVERGED_STEP)
     s, resid, mult = _finish(M, s, tau)
-    done = small(s, last)
+    done = last <= CONVERGED_STEP * jnp.maximum(1.0, jnp.abs(s))
     return s, jnp.where(done, resid, jnp.inf), mult
 
 

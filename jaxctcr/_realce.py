@@ -42,15 +42,9 @@ def _sincos(x):
 
 def _horner_real(row, x, y):
     """p(s) and p'(s) at s = x + iy in real arithmetic (Horner); row: coefficients, highest first.
-    Returns (pr, pi, dr, di)."""
-    pr = jnp.zeros_like(x)
-    pi = jnp.zeros_like(x)
-    dr = jnp.zeros_like(x)
-    di = jnp.zeros_like(x)
-    for c in row:
-        dr, di = dr * x - di * y + pr, dr * y + di * x + pi
-        pr, pi = pr * x - pi * y + c, pr * y + pi * x
-    return pr, pi, dr, di
+    Returns (pr, pi, dr, di) (:func:`_horner_real2` without the second derivative, which the
+    compiler drops: the same operations)."""
+    return _horner_real2(row, x, y)[:4]
 
 
 def _ce_ds(coeffs, h, x, y):
