@@ -18,6 +18,7 @@ from ._cross_kernels import (TWO_PI, _F, _affine_kernel2_batch, _ce, _gauss_newt
                              _scaled_jac, _solve2)
 from ._cache import CachedKernel
 from ._cross_problem import Reduced
+from ._memo import Memo
 from ._pencil import SEED_NEAR_MISS
 
 
@@ -248,18 +249,15 @@ def _seeds_general(red: Reduced, omega_max, n_omega: int, n_theta: int, wscale):
     return X[ok], w, column_has
 
 
-_LOOP_CACHE: dict = {}
+_LOOP_CACHE = Memo(65)
 
 
 def _loops_general(red: Reduced, omega_max, n_omega: int = 768, n_theta: int = 256,
                    hmax: float = 0.02, maxp: int = 16384):
     """General path (memoised on the reduced coefficients): see :func:`_loops_general_uncached`."""
     key = red.key() + (float(omega_max), n_omega, n_theta, hmax, maxp)
-    if key not in _LOOP_CACHE:
-        if len(_LOOP_CACHE) > 64:
-            _LOOP_CACHE.clear()
-        _LOOP_CACHE[key] = _loops_general_uncached(red, omega_max, n_omega, n_theta, hmax, maxp)
-    loops, wscale = _LOOP_CACHE[key]
+    loops, wscale = _LOOP_CACHE.get_or_make(
+        key, lambda: _loops_general_uncached(red, omega_max, n_omega, n_theta, hmax, maxp))
     return [_Loop(L.X.copy(), L.closed, L.winding.copy(), L.bad.copy()) for L in loops], wscale
 
 

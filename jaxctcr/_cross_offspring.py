@@ -17,6 +17,7 @@ from ._cross_kernels import TWO_PI, _padded, _project_face, _residual_batch
 from ._cross_loops import _Loop, _project_converged
 from ._cross_problem import RESIDUAL_TOL, Reduced, WindowError
 from ._cross_results import Curve
+from ._memo import Memo
 from ._pencil import MatrixReduced
 from ._tendency import proposition2, tendencies
 
@@ -227,9 +228,9 @@ def _edge_point(Yin, Yout, lo, hi):
 #: Memo of :func:`_pieces_2d` and :func:`_finalize` (a stability map repeats the crossing_curves
 #: call of the same window: the grid's own window, for its ``curves``); keyed by the reduced
 #: problem, the loops' contents, the window and the settings. The cached pieces are read-only.
-_PIECES_CACHE: dict = {}
-_FINAL_CACHE: dict = {}
 _CACHE_MAX = 8
+_FINAL_CACHE = Memo(4 * _CACHE_MAX)
+_PIECES_CACHE = Memo(_CACHE_MAX, on_full=_FINAL_CACHE.clear)    # finished curves hang off their pieces
 
 
 def _loops_digest(loops) -> bytes:
@@ -250,16 +251,15 @@ def _pieces_2d(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
     (memoised: :data:`_PIECES_CACHE`; the same list object for the same arguments)."""
     lo, hi = np.asarray(win_free_lo, float), np.asarray(win_free_hi, float)
     key = (red.key(), _loops_digest(loops), lo.tobytes(), hi.tobytes(), float(wscale), int(ndiv))
-    if key not in _PIECES_CACHE:
-        if len(_PIECES_CACHE) >= _CACHE_MAX:
-            _PIECES_CACHE.clear()
-            _FINAL_CACHE.clear()
+
+    def make():
         pieces = _pieces_2d_uncached(red, loops, lo, hi, wscale, ndiv)
         for X, B, _ in pieces:
             X.setflags(write=False)
             B.setflags(write=False)
-        _PIECES_CACHE[key] = pieces
-    return _PIECES_CACHE[key]
+        return pieces
+
+    return _PIECES_CACHE.get_or_make(key, make)
 
 
 def _pieces_2d_uncached(red: Reduced, loops, win_free_lo, win_free_hi, wscale, ndiv):
@@ -320,12 +320,11 @@ def _finalize(red: Reduced, pieces, wscale):
     if key is None:
         return _finalize_uncached(red, pieces, wscale)
     key = key + (float(wscale), _finalize_key(red))
-    if key not in _FINAL_CACHE:
-        _FINAL_CACHE[key] = _finalize_uncached(red, pieces, wscale)
+    final = _FINAL_CACHE.get_or_make(key, lambda: _finalize_uncached(red, pieces, wscale))
     return [dataclasses.replace(c, **{f.name: np.array(getattr(c, f.name), copy=True)
                                       for f in dataclasses.fields(c)
                                       if isinstance(getattr(c, f.name), np.ndarray)})
-            for c in _FINAL_CACHE[key]]
+            for c in final]
 
 
 def _finalize_key(red) -> tuple:

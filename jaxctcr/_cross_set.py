@@ -15,6 +15,7 @@ import numpy as np
 from ._cross_kernels import (TWO_PI, _affine_margin_batch, _fold_batch, _padded, _root_tools, _scatter,
                              _z_last_roots)
 from ._cross_problem import N_OMEGA, N_OMEGA_1D, RESIDUAL_TOL, Reduced
+from ._memo import Memo
 from ._pencil import MatrixReduced
 
 
@@ -134,17 +135,13 @@ def _crossing_points_general1(red: Reduced, omega_max, n_omega):
     return np.stack([pts, pts], axis=1), touches
 
 
-_SET_CACHE: dict = {}
+_SET_CACHE = Memo(257)
 
 
 def _slice_crossing_set(red: Reduced, omega_max, n_omega, method):
     """Crossing set of the reduced problem (memoised on its coefficients). Returns (intervals, exact)."""
     key = red.key() + (float(omega_max), int(n_omega), method if method == "general" else "auto")
-    if key not in _SET_CACHE:
-        if len(_SET_CACHE) > 256:
-            _SET_CACHE.clear()
-        _SET_CACHE[key] = _slice_crossing_set_uncached(red, omega_max, n_omega, method)
-    iv, exact = _SET_CACHE[key]
+    iv, exact = _SET_CACHE.get_or_make(key, lambda: _slice_crossing_set_uncached(red, omega_max, n_omega, method))
     return (None if iv is None else iv.copy()), exact
 
 
@@ -196,7 +193,7 @@ def _loop_intervals(red: Reduced, loops, wscale):
     return _merge_intervals([[w[2 * i], w[2 * i + 1]] for i in range(len(loops))])
 
 
-_FULL_SET_CACHE: dict = {}
+_FULL_SET_CACHE = Memo(17)
 
 #: The near-root test of the sampled torus sweep (min |log |z|| below it marks a frequency).
 FULL_SET_NEAR = 1e-3
@@ -206,11 +203,8 @@ def _sampled_full_set(red_full: Reduced, omega_max, n_omega=512, n_theta=64, n_h
     """m >= 3, non-affine: crossing evidence on a sampled torus (theta_1..theta_{m-2} on a grid);
     memoised on the reduced problem (a 2-D slice's curves and map both ask for it)."""
     key = red_full.key() + (float(omega_max), int(n_omega), int(n_theta), int(n_head))
-    if key not in _FULL_SET_CACHE:
-        if len(_FULL_SET_CACHE) > 16:
-            _FULL_SET_CACHE.clear()
-        _FULL_SET_CACHE[key] = _sampled_full_set_uncached(red_full, omega_max, n_omega, n_theta, n_head)
-    return _FULL_SET_CACHE[key].copy()
+    return _FULL_SET_CACHE.get_or_make(
+        key, lambda: _sampled_full_set_uncached(red_full, omega_max, n_omega, n_theta, n_head)).copy()
 
 
 def _sampled_full_set_uncached(red_full: Reduced, omega_max, n_omega, n_theta, n_head):
