@@ -83,8 +83,18 @@ def _tangent(arrs, x, wscale, tref):
     return jnp.where(jnp.dot(t, tref) < 0, -t, t)
 
 
-@functools.partial(jax.jit, static_argnames=("maxp",))
 def _trace(arrs, x0, tdir, wscale, hmax, maxp: int):
+    """:func:`_trace_arrays` under jit, traced and lowered once per signature and buffer size
+    across processes (:class:`jaxctcr._cache.CachedKernel`)."""
+    return _trace_kernel(int(maxp))(arrs, x0, tdir, wscale, hmax)
+
+
+@functools.lru_cache(maxsize=None)
+def _trace_kernel(maxp: int):
+    return CachedKernel(_trace_arrays, (("maxp", maxp),))
+
+
+def _trace_arrays(arrs, x0, tdir, wscale, hmax, *, maxp: int):
     """Trace the curve CE(i omega; phi) = 0 in (omega, phi1, phi2) from x0 in direction tdir (scaled
     coordinates) until it closes on the torus (phases mod 2 pi), the step collapses, or maxp points.
 

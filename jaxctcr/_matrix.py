@@ -75,6 +75,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._batching import bucket, pad_rows, pow2_bucket
+from ._cache import CachedKernel
 from ._charfun import require_f64
 
 #: State-space systems with at least this many states use the matrix path (below it the
@@ -586,7 +587,11 @@ def tendency_point(M: MatrixArrays, w, tau):
     return -num / den, mult, S[-1] / scale
 
 
-_tendency_jit = jax.jit(jax.vmap(tendency_point, in_axes=(None, 0, 0)))
+def _tendency_arrays(M, omega, taus):
+    return jax.vmap(tendency_point, in_axes=(None, 0, 0))(M, omega, taus)
+
+
+_tendency_jit = CachedKernel(_tendency_arrays)
 
 
 def tendency_batch(M: MatrixArrays, omega, taus):
