@@ -113,7 +113,9 @@ def enable_when_jax_loads() -> None:
 # jaxlib and Python versions, the backend, the kernel's module and name, its static arguments,
 # the shapes and dtypes of its arguments, a digest of the package's source files and of the
 # constants of the modules the kernel uses. A changed kernel, constant or JAX version therefore
-# never loads a stale file. Files are written to a temporary name and renamed into place (two
+# never loads a stale file; a file name also carries the package source's digest, and exporting a
+# kernel removes that kernel's files of other sources (so the folder does not grow with every
+# upgrade). Files are written to a temporary name and renamed into place (two
 # processes may share the folder); a file whose header, key or payload digest does not match,
 # or that does not deserialize, is ignored and rebuilt, never trusted.
 # ``JAXCTCR_EXPORT=off`` (or the cache off) runs the kernels under plain ``jax.jit``.
@@ -343,6 +345,23 @@ def _write_exported(path: str, key: str, payload: bytes) -> None:
             pass
 
 
+def _prune_stale(folder: str, name: str, stamp: str) -> None:
+    """Remove this kernel's files written by other package sources (another version, or an edited
+    tree): their keys can never match again, and without this the folder grows with every upgrade.
+    A file of another kernel, or of this source, is left alone; errors are ignored (a process of
+    another version sharing the folder just exports its kernel again)."""
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return
+    for f in names:
+        if f.startswith(name + "-") and f.endswith(".bin") and not f.startswith(stamp):
+            try:
+                os.remove(os.path.join(folder, f))
+            except OSError:
+                pass
+
+
 class CachedKernel:
     """``fn(*args, **static)`` under ``jax.jit``, traced and lowered at most once per argument
     signature across processes (see the section comment): call it with the positional arrays.
@@ -404,7 +423,9 @@ class CachedKernel:
             key = kernel_key(self.fn, self.static, sig)
         except Exception:
             return None
-        path = os.path.join(folder, f"{getattr(self.fn, '__name__', 'kernel')}-{key}.bin")
+        name = getattr(self.fn, "__name__", "kernel")
+        stamp = f"{name}-{_source_digest()[:12]}-"
+        path = os.path.join(folder, f"{stamp}{key}.bin")
         exp = _read_exported(path, key)
         if exp is None:
             try:
@@ -422,6 +443,7 @@ class CachedKernel:
             except Exception:                      # not exportable: plain jit
                 return None
             _write_exported(path, key, payload)
+            _prune_stale(folder, name, stamp)
 
         def call(*a):
             return exp.call(*a)

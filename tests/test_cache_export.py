@@ -204,3 +204,19 @@ def test_pytree_arguments_are_exported_and_the_tree_is_in_the_key(folder, monkey
         ref2 = jax.jit(K._residual_arrays)(arrs, X, ws)
         assert _same(_cache.CachedKernel(K._residual_arrays)(arrs, X, ws), ref2)
         assert len(_files(folder)) == 2
+
+
+def test_files_of_other_sources_are_pruned_when_a_kernel_is_exported(folder):
+    """A kernel's files from another package source (an upgrade: keys that can never match again)
+    are removed when it is exported anew; other kernels' files and this source's stay."""
+    folder.mkdir(parents=True)
+    stale = folder / "_line_batch-000000000000-deadbeef.bin"
+    older = folder / "_line_batch-0123456789abcdef.bin"          # the format before the source stamp
+    other = folder / "_walk_batch-000000000000-deadbeef.bin"
+    for f in (stale, older, other):
+        f.write_bytes(b"x")
+    with x64():
+        _kernel()(jnp.asarray(ROOTS))
+    names = _files(folder)
+    assert stale.name not in names and older.name not in names and other.name in names
+    assert [n for n in names if n.startswith("_line_batch-" + _cache._source_digest()[:12] + "-")]
