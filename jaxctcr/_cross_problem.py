@@ -15,7 +15,8 @@ import numpy as np
 
 from ._charfun import qp_arrays
 from ._cross_kernels import _scatter, _seed_grid
-from ._errors import JaxctcrError
+from ._grid import check_fix  # noqa: F401  (one check of fix=, shared with the delay grids)
+from ._errors import JaxctcrError, WindowError  # noqa: F401  (WindowError re-exported)
 from ._pencil import absent_matrix_delays, full_taus, reduce_matrix, state_space_omega_bound
 from ._system import (DelaySystem, NeutralSystemError, QuasiPolynomial, as_linear_dde, is_neutral, max_expansion_states,
                       to_quasi_polynomial)
@@ -27,10 +28,6 @@ RESIDUAL_TOL = 1e-10
 N_OMEGA = 1 << 17
 #: The sweep with one free delay (isolated crossing frequencies), unless n_omega is given.
 N_OMEGA_1D = 1 << 13
-
-
-class WindowError(JaxctcrError, ValueError):
-    """A delay window that is empty, negative, not finite, or of the wrong size."""
 
 
 #: State-space systems with at least this many states run CTCR on the matrices (:mod:`jaxctcr._pencil`);
@@ -67,24 +64,6 @@ def n_delays_of(system) -> int:
 # --------------------------------------------------------------------------------------------
 # Windows and fixed delays
 # --------------------------------------------------------------------------------------------
-
-def check_fix(fix: Mapping[int, float] | None, m: int) -> dict[int, float]:
-    """``fix`` as {J: seconds} with 1-based J; validated."""
-    out: dict[int, float] = {}
-    for j, v in dict(fix or {}).items():
-        if isinstance(j, bool) or not isinstance(j, (int, np.integer)) or not 1 <= int(j) <= m:
-            raise WindowError(f"fix: delay index {j!r} must be an integer in 1..{m} (1-based, as in --fix J=VALUE)")
-        try:
-            v = float(v)
-        except (TypeError, ValueError):
-            raise WindowError(f"fix: tau{j} = {v!r} must be a number of seconds") from None
-        if not math.isfinite(v) or v < 0:
-            raise WindowError(f"fix: tau{j} = {v!r} must be a finite delay >= 0 seconds")
-        out[int(j)] = v
-    if len(out) >= m:
-        raise WindowError(f"fix: at most {m - 1} of the {m} delays may be fixed; leave at least one free")
-    return out
-
 
 def check_window(window, m: int, fix: Mapping[int, float] | None = None):
     """Validate a delay window. Returns (win (m, 2) seconds, free (0-based tuple), fix {J: s}).

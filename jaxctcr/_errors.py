@@ -69,3 +69,7 @@ def reason_codes(diagnosis):
     d = np.asarray(diagnosis, dtype=object)
     flat = [REASON_CODES.get(str(v).split(":", 1)[0] if v else "", 7) for v in d.reshape(-1)]
     return np.asarray(flat, dtype=np.uint8).reshape(d.shape)
+
+
+class WindowError(JaxctcrError, ValueError):
+    """A delay window that is empty, negative, not finite, or of the wrong size."""

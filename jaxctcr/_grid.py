@@ -3,10 +3,12 @@ request with these before anything heavy is imported)."""
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 
+from ._errors import WindowError
 from ._system import as_linear_dde, check_taus, max_expansion_states
 
 if TYPE_CHECKING:  # annotations only
@@ -26,6 +28,24 @@ MAP_MODES = ("auto", "robust", "fast", "certified")
 AUTO_ROBUST_MAX_POINTS = 64
 
 
+def check_fix(fix: Mapping[int, float] | None, m: int) -> dict[int, float]:
+    """``fix`` as {J: seconds} with 1-based J; validated."""
+    out: dict[int, float] = {}
+    for j, v in dict(fix or {}).items():
+        if isinstance(j, bool) or not isinstance(j, (int, np.integer)) or not 1 <= int(j) <= m:
+            raise WindowError(f"fix: delay index {j!r} must be an integer in 1..{m} (1-based, as in --fix J=VALUE)")
+        try:
+            v = float(v)
+        except (TypeError, ValueError):
+            raise WindowError(f"fix: tau{j} = {v!r} must be a number of seconds") from None
+        if not math.isfinite(v) or v < 0:
+            raise WindowError(f"fix: tau{j} = {v!r} must be a finite delay >= 0 seconds")
+        out[int(j)] = v
+    if len(out) >= m:
+        raise WindowError(f"fix: at most {m - 1} of the {m} delays may be fixed; leave at least one free")
+    return out
+
+
 def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
                fix: Mapping[int, float] | None = None) -> tuple[np.ndarray, tuple[int, int]]:
     """Delay points (n1, n2, m) for a 2-D map, and the 1-based indices of its two axes.
@@ -33,12 +53,7 @@ def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
     ``tau1``/``tau2`` are the grids of the first and second *free* delay; ``fix`` maps a 1-based
     delay index J to its fixed value (seconds), e.g. ``{3: 0.05}`` maps (tau1, tau2) at tau3 = 50 ms.
     """
-    fix = dict(fix or {})
-    for j, v in fix.items():
-        if not isinstance(j, (int, np.integer)) or not 1 <= j <= n_delays:
-            raise ValueError(f"fix: delay index {j!r} must be an integer in 1..{n_delays} (1-based)")
-        if not np.isfinite(v) or v < 0:
-            raise ValueError(f"fix: tau{j} = {v!r} must be a finite delay >= 0 seconds")
+    fix = check_fix(fix, n_delays) if fix else {}
     free = [j for j in range(1, n_delays + 1) if j not in fix]
     if len(free) != 2:
         raise ValueError(

@@ -4,6 +4,8 @@ subclassed before (``except ValueError`` code keeps working); every public warni
 
 from __future__ import annotations
 
+import pytest
+
 import jaxctcr
 import jaxctcr_rig
 from jaxctcr import cli, hw
@@ -64,3 +66,19 @@ def test_a_stability_map_error_is_still_an_internal_error_of_the_cli():
     assert not cli._user_error(StabilityMapError("counts disagree"))
     assert cli._user_error(jaxctcr.UncertifiedError("x")) and cli._user_error(hw.RigRefused("no"))
     assert cli._user_error(jaxctcr.WindowError("bad")) and not cli._user_error(RuntimeError("bug"))
+
+
+def test_fix_is_checked_once_with_one_rule():
+    """fix= has one check (jaxctcr._grid.check_fix) for the CTCR windows and the map grids: the same
+    error type and message for a bad index (0, a bool), a non-number, a negative delay."""
+    from jaxctcr._cross_problem import check_window
+    from jaxctcr._grid import delay_grid
+
+    for bad in ({0: 0.1}, {True: 0.1}, {1: "x"}, {1: -1.0}):
+        errs = []
+        for call in (lambda: delay_grid(3, [0.0, 0.1], [0.0, 0.1], fix=bad),
+                     lambda: check_window([(0.0, 0.1), (0.0, 0.1)], 3, fix=bad)):
+            with pytest.raises(jaxctcr.WindowError) as e:
+                call()
+            errs.append(str(e.value))
+        assert errs[0] == errs[1] and errs[0].startswith("fix: ")
