@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._batching import bucket, pad_rows
+from ._cache import CachedKernel
 from ._charfun import qp_arrays, root_sensitivity, x64
 from ._roots import rightmost_roots
 from ._system import as_linear_dde
@@ -24,11 +25,14 @@ _BUCKETS = (8, 16, 128, 1024)
 # The engine: certified roots and their delay sensitivities at batches of points
 # --------------------------------------------------------------------------------------------
 
-@jax.jit
-def _sensitivity_batch(qp, roots, taus):
+def _sensitivity_arrays(qp, roots, taus):
     """ds_i/dtau_j at roots (P, K) of CE(.; taus[p]) (P, m) -> (P, K, m) complex."""
     per_point = jax.vmap(root_sensitivity, in_axes=(None, 0, None))
     return jax.vmap(per_point, in_axes=(None, 0, 0))(qp, roots, taus)
+
+
+#: Jitted, exported once per signature across processes (:class:`jaxctcr._cache.CachedKernel`).
+_sensitivity_batch = CachedKernel(_sensitivity_arrays)
 
 
 class _Engine:
