@@ -53,6 +53,12 @@ class _Engine:
         self.points = 0
         self.uncertified = 0
 
+    def _padded(self, rows):
+        """The quasi-polynomial path: rows padded to a few static sizes (nothing recompiles). The
+        matrix path pays per row (a repeated row costs as much as a new one) and sizes its own
+        batches: rows as they are."""
+        return rows if self.matrix else pad_rows(rows, bucket(rows.shape[0], _BUCKETS))
+
     def roots(self, pts):
         pts = np.asarray(pts, dtype=np.float64).reshape(-1, self.m)
         P = pts.shape[0]
@@ -60,11 +66,7 @@ class _Engine:
             return np.zeros((0, self.count), complex), np.zeros(0, bool)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            # the quasi-polynomial path: padded to a few static sizes (nothing recompiles); the
-            # matrix path pays per point (a repeated row would cost as much as a new one) and
-            # buckets its own batches
-            batch = pts if self.matrix else pad_rows(pts, bucket(P, _BUCKETS))
-            res = rightmost_roots(self.system, batch, count=self.count, progress=False)
+            res = rightmost_roots(self.system, self._padded(pts), count=self.count, progress=False)
         self.points += P
         ver = np.asarray(res.verified[:P])
         self.uncertified += int((~ver).sum())
@@ -87,12 +89,11 @@ class _Engine:
             return np.zeros((0, roots.shape[1], self.m), complex)
         good = np.isfinite(roots)
         safe = np.where(good, roots, 0.0)
-        B = bucket(P, _BUCKETS)
         fn = _sensitivity_batch
         if self.matrix:
             from ._matrix import sensitivity_batch as fn
         with x64():
-            S = np.array(fn(self.qp, jnp.asarray(pad_rows(safe, B)), jnp.asarray(pad_rows(pts, B))))[:P]
+            S = np.array(fn(self.qp, jnp.asarray(self._padded(safe)), jnp.asarray(self._padded(pts))))[:P]
         S[~good] = np.nan
         return S
 
