@@ -179,31 +179,11 @@ def _describe(rec) -> str:
     return ""
 
 
-def check_log(path: str | os.PathLike, key: bytes | None = None, *, _recover: bool = False) -> dict:
-    """Verify the log ``path`` with its old segments and its head record; the report as a dict.
-
-    Raises :class:`LogVerifyError` naming the first bad record (file and line) on a cut, edited,
-    reordered, forged or missing record. With ``key`` every record's and the head's HMAC is checked;
-    without it only the hash chain and the head's (unauthenticated) numbers are.
-
-    The report: ``records``, ``files`` (in chain order), ``segment`` (the live segment),
-    ``sealed`` (lines covered by the head), ``unsealed`` (authentic records written after the last
-    head update), ``authenticated`` (MACs checked), ``notes``, and the state needed to continue the
-    chain: ``last`` (sha256 of the last line), ``lines`` and ``size`` of the live file.
-    """
-    path = os.fspath(path)
-    head = read_head(path, key)
-    archives = _archives(path)
-    live_exists = os.path.exists(path)
-    notes: list[str] = []
-    if os.path.isdir(path):
-        raise LogVerifyError(f"{path} is a directory, not an audit log", path)
-    if not live_exists and not archives and head is None:
-        raise LogVerifyError(f"{path}: no such log file", path)
-
-    # which files, in chain order
+def _chain_files(path, head, archives, live_lines):
+    """The log's files in chain order: the old segments (every one the rotation keeps must be
+    there, numbered without gaps, below the live file's) and the live file. Returns (the live
+    segment's number, [(segment, file)])."""
     live_seg = None
-    live_lines = _lines(path) if live_exists else []
     if live_lines:
         try:
             first = json.loads(live_lines[0])
@@ -243,8 +223,14 @@ def check_log(path: str | os.PathLike, key: bytes | None = None, *, _recover: bo
         raise LogVerifyError(f"{miss}: this segment of the log is missing (the rig keeps {head['keep']} old "
                              "segments): it was deleted or moved", miss)
     files = [(n, archives[n]) for n in old] + [(live_seg, path)]
+    return live_seg, files
 
-    # walk the chain
+
+def _walk_chain(path, files, live_lines, head, key, notes):
+    """Every record of every file in chain order: ends of line, JSON objects, MACs (with ``key``),
+    segment records, the hash chain, and the record the head seals. Returns (sha256 of the last
+    line, records, whether records carry MACs, (file index, line) of the sealed record or None,
+    {segment: lines}, {segment: number of lines})."""
     prev = None
     count = 0
     macs = False  # seen a record with a mac
@@ -312,8 +298,12 @@ def check_log(path: str | os.PathLike, key: bytes | None = None, *, _recover: bo
                     raise LogVerifyError(
                         f"{where}{_describe(rec)}: the record differs from the one the head record {head_path(path)} "
                         "sealed: it was edited (or the log replaced)", fp, i)
+    return prev, count, macs, sealed_at, lines_of, pos
 
-    # the head: the tail must reach it
+
+def _check_head(path, head, files, count, macs, sealed_at, lines_of, pos, key, notes, recover):
+    """The head record against the walked chain: the tail must reach the sealed record, whose file
+    part must have the sealed size. Returns (records sealed, records after the seal)."""
     unsealed = 0
     if head is None:
         if macs:
@@ -348,9 +338,38 @@ def check_log(path: str | os.PathLike, key: bytes | None = None, *, _recover: bo
         if after:
             if key is None:
                 notes.append(f"{after} record(s) after the head record, not authenticated without the key")
-            elif not _recover:
+            elif not recover:
                 notes.append(f"{after} record(s) written after the last head update (the rig is running, "
                              "or it stopped without sealing them)")
+    return sealed, unsealed
+
+
+def check_log(path: str | os.PathLike, key: bytes | None = None, *, _recover: bool = False) -> dict:
+    """Verify the log ``path`` with its old segments and its head record; the report as a dict.
+
+    Raises :class:`LogVerifyError` naming the first bad record (file and line) on a cut, edited,
+    reordered, forged or missing record. With ``key`` every record's and the head's HMAC is checked;
+    without it only the hash chain and the head's (unauthenticated) numbers are.
+
+    The report: ``records``, ``files`` (in chain order), ``segment`` (the live segment),
+    ``sealed`` (lines covered by the head), ``unsealed`` (authentic records written after the last
+    head update), ``authenticated`` (MACs checked), ``notes``, and the state needed to continue the
+    chain: ``last`` (sha256 of the last line), ``lines`` and ``size`` of the live file.
+    """
+    path = os.fspath(path)
+    head = read_head(path, key)
+    archives = _archives(path)
+    live_exists = os.path.exists(path)
+    notes: list[str] = []
+    if os.path.isdir(path):
+        raise LogVerifyError(f"{path} is a directory, not an audit log", path)
+    if not live_exists and not archives and head is None:
+        raise LogVerifyError(f"{path}: no such log file", path)
+
+    live_lines = _lines(path) if live_exists else []
+    live_seg, files = _chain_files(path, head, archives, live_lines)
+    prev, count, macs, sealed_at, lines_of, pos = _walk_chain(path, files, live_lines, head, key, notes)
+    sealed, unsealed = _check_head(path, head, files, count, macs, sealed_at, lines_of, pos, key, notes, _recover)
     return dict(
         records=count, files=[fp for _, fp in files], segment=live_seg, sealed=sealed, unsealed=unsealed,
         authenticated=key is not None and macs, notes=notes, last=prev or "",

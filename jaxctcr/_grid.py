@@ -3,19 +3,16 @@ request with these before anything heavy is imported)."""
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 
-from ._errors import WindowError
-from ._system import as_linear_dde, check_taus, max_expansion_states
+from ._system import as_linear_dde, max_expansion_states
+from ._validate import MAP_MODES, check_fix, check_mode, check_taus  # noqa: F401  (re-exported)
 
 if TYPE_CHECKING:  # annotations only
     from numpy.typing import ArrayLike
 
-#: The values of ``dominant_map(mode=...)`` / ``jaxctcr map --mode``.
-MAP_MODES = ("auto", "robust", "fast", "certified")
 
 #: mode="auto" runs the robust per-point path on grids of at most this many points and the fast
 #: grid plus its certificate ("certified") on larger ones. Measured on the rig window (2-core x86_64,
@@ -26,24 +23,6 @@ MAP_MODES = ("auto", "robust", "fast", "certified")
 #: points the two are level (robust ahead within a process); from ~100 on the certified grid wins,
 #: and ever more so (the shared machine's noise is ~0.5 s on the fresh-process figures).
 AUTO_ROBUST_MAX_POINTS = 64
-
-
-def check_fix(fix: Mapping[int, float] | None, m: int) -> dict[int, float]:
-    """``fix`` as {J: seconds} with 1-based J; validated."""
-    out: dict[int, float] = {}
-    for j, v in dict(fix or {}).items():
-        if isinstance(j, bool) or not isinstance(j, (int, np.integer)) or not 1 <= int(j) <= m:
-            raise WindowError(f"fix: delay index {j!r} must be an integer in 1..{m} (1-based, as in --fix J=VALUE)")
-        try:
-            v = float(v)
-        except (TypeError, ValueError):
-            raise WindowError(f"fix: tau{j} = {v!r} must be a number of seconds") from None
-        if not math.isfinite(v) or v < 0:
-            raise WindowError(f"fix: tau{j} = {v!r} must be a finite delay >= 0 seconds")
-        out[int(j)] = v
-    if len(out) >= m:
-        raise WindowError(f"fix: at most {m - 1} of the {m} delays may be fixed; leave at least one free")
-    return out
 
 
 def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
@@ -72,12 +51,6 @@ def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
     pts[..., free[0] - 1] = g1[:, None]
     pts[..., free[1] - 1] = g2[None, :]
     return pts, tuple(free)
-
-
-def check_mode(mode) -> str:
-    if mode not in MAP_MODES:
-        raise ValueError(f"mode must be 'auto', 'robust', 'fast' or 'certified'; got {mode!r}")
-    return mode
 
 
 def needs_matrix_path(system) -> bool:

@@ -56,7 +56,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._system import NeutralSystemError, QuasiPolynomial, as_linear_dde, check_taus, to_quasi_polynomial
+from ._system import NeutralSystemError, QuasiPolynomial, as_linear_dde, to_quasi_polynomial
+from ._validate import check_taus
 from ._system import is_neutral, refuse_neutral as refuse  # noqa: F401  (re-exported; they live low in the graph)
 from ._batching import pad_rows as _pad_rows, pow2_bucket as _pow2_bucket
 from ._polish import ORDER_LADDER, _fold_and_dedupe, _polish_batch, _weights, report_uncertified

@@ -34,6 +34,7 @@ import math
 import numpy as np
 
 from ._system import DelaySystem
+from ._validate import integer
 
 #: Orosz, Wilson & Stepan (2010): kappa = V'(h*) = v_max pi / (2 (h_go - h_st)) at h* = (h_st + h_go)/2.
 KAPPA = 30.0 * math.pi / (2.0 * 30.0)
@@ -53,9 +54,7 @@ def platoon(n_vehicles: int = 10, *, alpha: float = 0.6, beta: float = 0.9, gamm
         kappa: V'(h*), the slope of the range policy at the equilibrium headway, 1/s.
         Each gain is a number or one value per vehicle (heterogeneous drivers).
     """
-    if isinstance(n_vehicles, bool) or not isinstance(n_vehicles, (int, np.integer)) or n_vehicles < 1:
-        raise ValueError(f"n_vehicles must be an integer >= 1; got {n_vehicles!r}")
-    N = int(n_vehicles)
+    N = integer(n_vehicles, "n_vehicles")
     gains = {}
     for name, v in (("alpha", alpha), ("beta", beta), ("gamma", gamma), ("kappa", kappa)):
         try:

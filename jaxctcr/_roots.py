@@ -49,7 +49,8 @@ from ._results import CertifiedPoints, RightmostRoots, _gamma, roots_json  # noq
 from ._polish import (MULTIPLE_TOL, ORDER_LADDER, RESIDUAL_TOL, _fold_and_dedupe, _is_real,  # noqa: F401
                       _polish_arrays, _polish_batch, _polish_kernel, _weights, report_uncertified)
 from ._spectral import rightmost_eigenvalues
-from ._system import as_linear_dde, check_taus
+from ._system import as_linear_dde
+from ._validate import check_taus, integer
 
 #: The matrix path (state-space systems of >= MATRIX_MIN_STATES states, where the eig of the
 #: n(N+1) collocation matrix dominates a point's cost) first tries this order when no order is
@@ -487,6 +488,197 @@ def _certify(be, taus, roots, mult, flag, rres, count, cand_s, cand_r, cand_d, h
 # The public driver
 # --------------------------------------------------------------------------------------------
 
+def _ladder_plan(dde, be, order, verify: bool, chunk: int):
+    """The order ladder of one call, cut to the memory limit before anything runs: each order's
+    LAPACK batch is cut to what fits (the results do not depend on it); the first order must fit
+    in a batch of 8, orders that do not are dropped. Returns (ladder, levels, fits, dropped):
+    ``levels`` are (level, N) pairs, the matrix path's cheap candidate eig as level -1."""
+    ladder = [N for N in ORDER_LADDER if order is None or N >= order]
+    if order is not None and order not in ladder:
+        ladder = [int(order)] + ladder
+    if not verify:
+        ladder = ladder[:1]
+    lim = _limits.resolve()
+    fits = {N: _limits.fit_eig_chunk(dde.n, N, chunk, lim) for N in ladder + [MATRIX_CANDIDATE_ORDER]}
+    if fits[ladder[0]] == 0:
+        raise _limits.LimitError("rightmost_roots: " + _limits.eig_refusal(dde.n, ladder[0], lim))
+    dropped = [N for N in ladder if fits[N] == 0]
+    ladder = [N for N in ladder if fits[N] > 0]
+    levels = list(enumerate(ladder))
+    if verify and order is None and be.kind == "matrix":
+        levels.insert(0, (-1, MATRIX_CANDIDATE_ORDER))      # a cheap first try (pre-level)
+    return ladder, levels, fits, dropped
+
+
+class _RootsRun:
+    """One :func:`rightmost_roots` call, staged: the **ladder** (eig -> polish -> certificate,
+    climbing the orders with the failures) and, on the matrix path for many points, the
+    **continuation** (the ladder on seed points, Newton from the nearest certified seed for the
+    others, one walk per box of points). Each stage fills the result arrays in place through
+    :meth:`store`; :meth:`result` assembles the :class:`RightmostRoots`."""
+
+    def __init__(self, dde, be, flat, count, *, order, candidates, verify, chunk, bar):
+        self.dde, self.be, self.flat, self.count = dde, be, flat, count
+        self.verify, self.chunk, self.bar = verify, chunk, bar
+        self.ladder, self.levels, self.fits, self.dropped = _ladder_plan(dde, be, order, verify, chunk)
+        self.n_cand0 = int(candidates) if candidates is not None else 2 * count + 10
+        self.A0, self.A = jnp.asarray(dde.A0), jnp.asarray(dde.A)
+        self.E = jnp.asarray(dde.E, dtype=jnp.float64)
+        self.E_np = np.asarray(dde.E, dtype=np.float64)
+        P = flat.shape[0]
+        self.cand = np.full((P, count), np.nan + 0j)
+        self.nu = np.full(P, np.nan)
+        self.ver = np.zeros(P, dtype=bool)
+        self.mult = np.zeros((P, count), dtype=bool)
+        self.resid = np.full((P, count), np.nan)
+        self.order = np.zeros(P, dtype=np.int64)
+        self.line = np.full(P, np.nan)
+        self.diag = np.full(P, "" if verify else "not-verified: verify=False", dtype=object)
+        # continuation (matrix path, many points): the ladder runs on a subset of seed points;
+        # every other point starts Newton from its nearest certified seed's roots and is
+        # certified as usual; what that does not certify climbs the ladder like any point
+        self.warm = verify and order is None and be.kind == "matrix" and P >= WARM_MIN_POINTS
+        self.n_warm = count + WARM_EXTRA
+        self.seed_roots = np.full((P, self.n_warm), np.nan + 0j) if self.warm else None
+
+    def store(self, idx, roots, mult, flag, rres, good, lines, reason, accept, orders):
+        """Write the accepted points' results (certified or, at the last level, unknown)."""
+        kk = min(self.count, roots.shape[1])
+        sel = idx[accept]
+        self.cand[sel, :kk] = roots[accept, :kk]
+        self.mult[sel, :kk] = flag[accept, :kk]
+        self.resid[sel, :kk] = rres[accept, :kk]
+        self.order[sel] = orders[accept] if np.ndim(orders) else orders
+        ok = good[accept]
+        self.ver[sel] = ok
+        self.diag[sel] = np.where(ok, "", reason[accept])
+        with np.errstate(invalid="ignore"):
+            nu = np.sum(np.where(roots.real > 0, _weights(roots, mult), 0), axis=1)
+        self.nu[sel] = np.where(ok, nu[accept], np.nan)
+        self.line[sel] = np.where(ok, lines[accept], np.nan)
+        if self.seed_roots is not None:
+            w = min(self.n_warm, roots.shape[1])
+            self.seed_roots[idx[good], :w] = roots[good, :w]
+        self.bar.update(int(accept.sum()))
+
+    def _level(self, idx, level, N, pre: bool, last: bool):
+        """One chunk at one order: eig candidates, polish, certificate; stores what it accepts
+        and returns the points left for the next order."""
+        be, count = self.be, self.count
+        ck = max(1, min(self.chunk, self.fits[N]))
+        n_cand = min(self.n_cand0 * (1 + level), self.dde.n * (N + 1))
+        pts = jnp.asarray(pad_rows(self.flat[idx], pow2_bucket(idx.size, ck)))
+        ev = rightmost_eigenvalues(self.A0, self.A, self.E, pts, N, n_cand)
+        s, resid, dmeas = (np.asarray(v)[:idx.size] for v in be.polish(ev, pts))
+        roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)
+        if self.verify:
+            # a missed root is first looked for at higher orders (cheap); the count-guided
+            # search joins from the third level on, and always at the last
+            good, roots, mult, flag, rres, lines, reason = _certify(
+                be, self.flat[idx], roots, mult, flag, rres, count, s, resid, dmeas,
+                hunt=(level >= 2 or last) and not pre, passes=QUICK_PASSES if pre else CERTIFICATE_PASSES)
+        else:
+            good = np.zeros(idx.size, dtype=bool)
+            lines = np.full(idx.size, np.nan)
+            reason = np.full(idx.size, "not-verified: verify=False", dtype=object)
+        kk = min(count, roots.shape[1])
+        if pre:                     # the pre-level keeps only complete certified answers
+            good = good & (kk == count) & np.isfinite(roots[:, kk - 1])
+        accept = good | last | (not self.verify)
+        if self.dropped and last:
+            reason = np.array([r + f"; orders N >= {self.dropped[0]} do not fit in the memory limit "
+                               f"({_limits.ENV_MEMORY})" if r else r for r in reason], dtype=object)
+        self.store(idx, roots, mult, flag, rres, good, lines, reason, accept, N)
+        return idx[~accept]
+
+    def run_ladder(self, todo):
+        """Every point of ``todo`` up the order ladder until certified (or unknown at the top)."""
+        for level, N in self.levels:
+            if todo.size == 0:
+                break
+            pre = level < 0
+            level = max(level, 0)
+            last = level == len(self.ladder) - 1 and not pre
+            ck = max(1, min(self.chunk, self.fits[N]))
+            failed = [self._level(todo[start:start + ck], level, N, pre, last)
+                      for start in range(0, todo.size, ck)]
+            todo = np.concatenate(failed) if failed else np.array([], dtype=np.int64)
+
+    def run_warm(self, rest):
+        """Newton from the nearest certified seed's roots, then the certificate; returns the
+        points it did not certify."""
+        be, count, flat, chunk = self.be, self.count, self.flat, self.chunk
+        seeds = np.nonzero(self.ver)[0]
+        if seeds.size == 0 or rest.size == 0:
+            return rest
+        from scipy.spatial import cKDTree
+        _, nn = cKDTree(flat[seeds]).query(flat[rest])
+        src = seeds[np.asarray(nn, dtype=np.int64)]
+        failed = []
+        for start in range(0, rest.size, chunk):
+            idx, sx = rest[start:start + chunk], src[start:start + chunk]
+            b = pow2_bucket(idx.size, chunk)
+            pts = jnp.asarray(pad_rows(flat[idx], b))
+            cands = jnp.asarray(pad_rows(self.seed_roots[sx], b))
+            s, resid, dmeas = (np.asarray(v)[:idx.size] for v in _matrix.polish_lanes(
+                be.M, cands, pts, WARM_ITERATIONS, tol=_matrix.CONVERGED_STEP, phases=WARM_PHASES, converged=True))
+            roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)
+            # one walk for each box of nearby points, then the usual certificate for the rest
+            good, lines = _ball_certify(be, flat[idx], roots, mult, count, self.E_np, passes=QUICK_PASSES)
+            reason = np.full(idx.size, "", dtype=object)
+            rest_b = np.nonzero(~good)[0]
+            if rest_b.size:
+                g2, r2, m2, f2, q2, l2, reason2 = _certify(
+                    be, flat[idx[rest_b]], roots[rest_b], mult[rest_b], flag[rest_b], rres[rest_b], count,
+                    s[rest_b], resid[rest_b], dmeas[rest_b], hunt=False, passes=QUICK_PASSES)
+                good[rest_b], lines[rest_b], reason[rest_b] = g2, l2, reason2
+            kk = min(count, roots.shape[1])
+            good = good & (kk == count) & np.isfinite(roots[:, kk - 1])
+            self.store(idx, roots, mult, flag, rres, good, lines, reason, good, self.order[sx])
+            failed.append(idx[~good])
+        return np.concatenate(failed) if failed else np.array([], dtype=np.int64)
+
+    def run_continuation(self):
+        """Seeds spread over the batch whatever its layout (a fixed draw: reproducible) through the
+        ladder; a large batch has fewer (WARM_SEEDS_LARGE), and one point in WARM_STRIDE (the next
+        of the draw) continues from them first, so that the others start next to a certified
+        point; points certified in a round seed the next; the rest climb the ladder."""
+        P = self.flat.shape[0]
+        perm = np.random.default_rng(0).permutation(P)
+        n1 = -(-P // WARM_STRIDE)
+        n0 = n1 if P <= WARM_LARGE else max(WARM_SEEDS_LARGE, -(-P // WARM_STRIDE ** 2))
+        if n0 > 8:          # a power of two: the eig batch is not padded with repeated points
+            n0 = 1 << (n0.bit_length() - 1)
+        self.run_ladder(np.sort(perm[:n0]))
+        stages = [np.sort(perm[n0:n1])] if n1 > n0 else []
+        stages.append(np.sort(perm[n1:]))
+        left = np.array([], dtype=np.int64)
+        for stage in stages:
+            rest = np.union1d(left, stage)
+            for _ in range(WARM_ROUNDS):
+                left = self.run_warm(rest)
+                if left.size == rest.size:
+                    break
+                rest = left
+            left = rest
+        self.run_ladder(left)
+
+    def run(self):
+        if self.warm:
+            self.run_continuation()
+        else:
+            self.run_ladder(np.arange(self.flat.shape[0]))
+
+    def result(self, taus, batch) -> RightmostRoots:
+        roots = np.where(self.ver[:, None] | (not self.verify), self.cand, np.nan + 0j)
+        shape = lambda a, extra=(): a.reshape(batch + extra)  # noqa: E731
+        return RightmostRoots(
+            taus=taus, roots=shape(roots, (self.count,)), nu=shape(self.nu), verified=shape(self.ver),
+            multiple=shape(self.mult, (self.count,)), residual=shape(self.resid, (self.count,)),
+            order=shape(self.order), certificate_line=shape(self.line),
+            candidates=shape(self.cand, (self.count,)), diagnosis=shape(self.diag))
+
+
 @with_x64
 def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
                     candidates: int | None = None, verify: bool = True, chunk: int = 1024,
@@ -512,186 +704,25 @@ def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
     Every returned root has a backward error below 1e-10 after Newton polish (accurate to ~1e-12
     relative away from multiple roots; `multiple` flags the rest).
     """
-    if not isinstance(count, (int, np.integer)) or isinstance(count, bool) or count < 1:
-        raise ValueError(f"count must be a positive integer; got {count!r}")
-    if order is not None and (not isinstance(order, (int, np.integer)) or order < 4):
-        raise ValueError(f"order must be an integer >= 4; got {order!r}")
+    count = integer(count, "count")
+    if order is not None:
+        order = integer(order, "order", 4)
     dde = as_linear_dde(system)
     if dde.is_neutral:                  # the essential spectrum first: jaxctcr._neutral
         from . import _neutral
         return _neutral.rightmost_roots(system, taus, count, order=order, candidates=candidates, verify=verify,
                                         chunk=chunk, progress=progress, strict=strict)
     taus = check_taus(taus, dde.n_delays)
-    batch = taus.shape[:-1]
     flat = taus.reshape(-1, dde.n_delays)
     P = flat.shape[0]
-    ladder = [N for N in ORDER_LADDER if order is None or N >= order]
-    if order is not None and order not in ladder:
-        ladder = [int(order)] + ladder
-    if not verify:
-        ladder = ladder[:1]
-    n_cand0 = int(candidates) if candidates is not None else 2 * count + 10
-    be = characteristic_backend(dde)
-    A0 = jnp.asarray(dde.A0)
-    A = jnp.asarray(dde.A)
-    E = jnp.asarray(dde.E, dtype=jnp.float64)
-    E_np = np.asarray(dde.E, dtype=np.float64)
-
-    res_roots = np.full((P, count), np.nan + 0j)
-    res_cand = np.full((P, count), np.nan + 0j)
-    res_nu = np.full(P, np.nan)
-    res_ver = np.zeros(P, dtype=bool)
-    res_mult = np.zeros((P, count), dtype=bool)
-    res_resid = np.full((P, count), np.nan)
-    res_order = np.zeros(P, dtype=np.int64)
-    res_line = np.full(P, np.nan)
-    res_diag = np.full(P, "not-verified: verify=False", dtype=object) if not verify else np.full(P, "", dtype=object)
-
-    n_chunks = max(1, -(-P // chunk))
-    bar = progress_bar(progress, n_chunks > 20, total=P, desc="rightmost roots", unit="pt", unit_scale=True)
-    # memory before anything runs: each order's LAPACK batch is cut to what fits (the results do
-    # not depend on it); the first order must fit in a batch of 8, orders that do not are dropped
-    lim = _limits.resolve()
-    fits = {N: _limits.fit_eig_chunk(dde.n, N, chunk, lim) for N in ladder + [MATRIX_CANDIDATE_ORDER]}
-    if fits[ladder[0]] == 0:
-        raise _limits.LimitError("rightmost_roots: " + _limits.eig_refusal(dde.n, ladder[0], lim))
-    dropped = [N for N in ladder if fits[N] == 0]
-    ladder = [N for N in ladder if fits[N] > 0]
-    levels = list(enumerate(ladder))
-    if verify and order is None and be.kind == "matrix":
-        levels.insert(0, (-1, MATRIX_CANDIDATE_ORDER))      # a cheap first try (pre-level)
-    # continuation (matrix path, many points): the ladder runs on a subset of seed points; every
-    # other point starts Newton from its nearest certified seed's roots and is certified as usual;
-    # what that does not certify climbs the ladder like any point
-    warm = verify and order is None and be.kind == "matrix" and P >= WARM_MIN_POINTS
-    n_warm = count + WARM_EXTRA
-    seed_roots = np.full((P, n_warm), np.nan + 0j) if warm else None
-
-    def store(idx, roots, mult, flag, rres, good, lines, reason, accept, orders):
-        kk = min(count, roots.shape[1])
-        sel = idx[accept]
-        res_cand[sel, :kk] = roots[accept, :kk]
-        res_mult[sel, :kk] = flag[accept, :kk]
-        res_resid[sel, :kk] = rres[accept, :kk]
-        res_order[sel] = orders[accept] if np.ndim(orders) else orders
-        ok = good[accept]
-        res_ver[sel] = ok
-        res_diag[sel] = np.where(ok, "", reason[accept])
-        with np.errstate(invalid="ignore"):
-            nu = np.sum(np.where(roots.real > 0, _weights(roots, mult), 0), axis=1)
-        res_nu[sel] = np.where(ok, nu[accept], np.nan)
-        res_line[sel] = np.where(ok, lines[accept], np.nan)
-        if seed_roots is not None:
-            w = min(n_warm, roots.shape[1])
-            seed_roots[idx[good], :w] = roots[good, :w]
-        bar.update(int(accept.sum()))
-
-    def run_ladder(todo):
-        for level, N in levels:
-            if todo.size == 0:
-                break
-            pre = level < 0
-            level = max(level, 0)
-            n_cand = min(n_cand0 * (1 + level), dde.n * (N + 1))
-            last = level == len(ladder) - 1 and not pre
-            failed = []
-            ck = max(1, min(chunk, fits[N]))
-            for start in range(0, todo.size, ck):
-                idx = todo[start:start + ck]
-                pts = jnp.asarray(pad_rows(flat[idx], pow2_bucket(idx.size, ck)))
-                ev = rightmost_eigenvalues(A0, A, E, pts, N, n_cand)
-                s, resid, dmeas = (np.asarray(v)[:idx.size] for v in be.polish(ev, pts))
-                roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)
-                if verify:
-                    # a missed root is first looked for at higher orders (cheap); the count-guided
-                    # search joins from the third level on, and always at the last
-                    good, roots, mult, flag, rres, lines, reason = _certify(
-                        be, flat[idx], roots, mult, flag, rres, count, s, resid, dmeas,
-                        hunt=(level >= 2 or last) and not pre,
-                        passes=QUICK_PASSES if pre else CERTIFICATE_PASSES)
-                else:
-                    good = np.zeros(idx.size, dtype=bool)
-                    lines = np.full(idx.size, np.nan)
-                    reason = np.full(idx.size, "not-verified: verify=False", dtype=object)
-                kk = min(count, roots.shape[1])
-                if pre:                     # the pre-level keeps only complete certified answers
-                    good = good & (kk == count) & np.isfinite(roots[:, kk - 1])
-                accept = good | last | (not verify)
-                if dropped and last:
-                    reason = np.array([r + f"; orders N >= {dropped[0]} do not fit in the memory limit "
-                                       f"({_limits.ENV_MEMORY})" if r else r for r in reason], dtype=object)
-                store(idx, roots, mult, flag, rres, good, lines, reason, accept, N)
-                failed.append(idx[~accept])
-            todo = np.concatenate(failed) if failed else np.array([], dtype=np.int64)
-
-    def run_warm(rest):
-        """Newton from the nearest certified seed's roots, then the certificate; returns the
-        points it did not certify."""
-        seeds = np.nonzero(res_ver)[0]
-        if seeds.size == 0 or rest.size == 0:
-            return rest
-        from scipy.spatial import cKDTree
-        _, nn = cKDTree(flat[seeds]).query(flat[rest])
-        src = seeds[np.asarray(nn, dtype=np.int64)]
-        failed = []
-        for start in range(0, rest.size, chunk):
-            idx, sx = rest[start:start + chunk], src[start:start + chunk]
-            b = pow2_bucket(idx.size, chunk)
-            pts = jnp.asarray(pad_rows(flat[idx], b))
-            cands = jnp.asarray(pad_rows(seed_roots[sx], b))
-            s, resid, dmeas = (np.asarray(v)[:idx.size] for v in _matrix.polish_lanes(
-                be.M, cands, pts, WARM_ITERATIONS, tol=_matrix.CONVERGED_STEP, phases=WARM_PHASES, converged=True))
-            roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)
-            # one walk for each box of nearby points, then the usual certificate for the rest
-            good, lines = _ball_certify(be, flat[idx], roots, mult, count, E_np, passes=QUICK_PASSES)
-            reason = np.full(idx.size, "", dtype=object)
-            rest_b = np.nonzero(~good)[0]
-            if rest_b.size:
-                g2, r2, m2, f2, q2, l2, reason2 = _certify(
-                    be, flat[idx[rest_b]], roots[rest_b], mult[rest_b], flag[rest_b], rres[rest_b], count,
-                    s[rest_b], resid[rest_b], dmeas[rest_b], hunt=False, passes=QUICK_PASSES)
-                good[rest_b], lines[rest_b], reason[rest_b] = g2, l2, reason2
-            kk = min(count, roots.shape[1])
-            good = good & (kk == count) & np.isfinite(roots[:, kk - 1])
-            store(idx, roots, mult, flag, rres, good, lines, reason, good, res_order[sx])
-            failed.append(idx[~good])
-        return np.concatenate(failed) if failed else np.array([], dtype=np.int64)
-
+    bar = progress_bar(progress, -(-P // chunk) > 20, total=P, desc="rightmost roots", unit="pt", unit_scale=True)
     try:
-        if warm:
-            # seeds spread over the batch whatever its layout (a fixed draw: reproducible); a large
-            # batch has fewer (WARM_SEEDS_LARGE), and one point in WARM_STRIDE (the next of the
-            # draw) continues from them first, so that the others start next to a certified point
-            perm = np.random.default_rng(0).permutation(P)
-            n1 = -(-P // WARM_STRIDE)
-            n0 = n1 if P <= WARM_LARGE else max(WARM_SEEDS_LARGE, -(-P // WARM_STRIDE ** 2))
-            if n0 > 8:          # a power of two: the eig batch is not padded with repeated points
-                n0 = 1 << (n0.bit_length() - 1)
-            seeds = np.sort(perm[:n0])
-            run_ladder(seeds)
-            stages = [np.sort(perm[n0:n1])] if n1 > n0 else []
-            stages.append(np.sort(perm[n1:]))
-            left = np.array([], dtype=np.int64)
-            for stage in stages:
-                rest = np.union1d(left, stage)
-                for _ in range(WARM_ROUNDS):        # points certified in a round seed the next one
-                    left = run_warm(rest)
-                    if left.size == rest.size:
-                        break
-                    rest = left
-                left = rest
-            run_ladder(left)
-        else:
-            run_ladder(np.arange(P))
+        run = _RootsRun(dde, characteristic_backend(dde), flat, count, order=order, candidates=candidates,
+                        verify=verify, chunk=chunk, bar=bar)
+        run.run()
     finally:
         bar.close()
-    res_roots = np.where(res_ver[:, None] | (not verify), res_cand, np.nan + 0j)
-    shape = lambda a, extra=(): a.reshape(batch + extra)  # noqa: E731
-    result = RightmostRoots(
-        taus=taus, roots=shape(res_roots, (count,)), nu=shape(res_nu), verified=shape(res_ver),
-        multiple=shape(res_mult, (count,)), residual=shape(res_resid, (count,)),
-        order=shape(res_order), certificate_line=shape(res_line),
-        candidates=shape(res_cand, (count,)), diagnosis=shape(res_diag))
+    result = run.result(taus, taus.shape[:-1])
     if verify:
-        report_uncertified(result, res_ver, res_diag, ladder[-1], strict, stacklevel=2)
+        report_uncertified(result, run.ver, run.diag, run.ladder[-1], strict, stacklevel=2)
     return result

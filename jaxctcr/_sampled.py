@@ -53,7 +53,7 @@ import scipy.linalg
 from ._progress import progress_bar
 from ._results import FieldsJson
 from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
-from ._system import check_taus, whole_steps
+from ._validate import check_taus, whole_steps
 
 if TYPE_CHECKING:  # annotations only
     from numpy.typing import ArrayLike

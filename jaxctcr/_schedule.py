@@ -67,7 +67,8 @@ from ._sched_engine import ROOTS_PER_POINT, _Engine
 from ._sched_local import (_active_set, _box_grid, _decay_model_fn, _distinct_pieces, _robust_model_fn,
                            _trust_region, _worst_case)
 from ._sched_margin import _margin
-from ._system import as_linear_dde, check_taus
+from ._system import as_linear_dde
+from ._validate import check_taus, integer
 from ._tolerances import steps_from, steps_up_to, whole_multiple
 
 if TYPE_CHECKING:  # annotations only
@@ -625,6 +626,100 @@ def _first_verified(eng, system, refined, objective, delta):
     return None, None, notes
 
 
+def _local_stage(eng, objective, glob, starts, lower, upper, delta, tol, max_iter):
+    """Stage 2: a trust-region refinement from each pocket's best grid local minima; returns the
+    refined candidates, best first, and the number of pockets."""
+    start_list, n_pockets = _local_minima_starts(glob.values, glob.candidates, glob.labels, starts,
+                                                 glob.values.shape)
+    model_at = _decay_model_fn(eng, lower, upper) if objective == "decay" else _robust_model_fn(eng, delta)
+    refined = []
+    for pocket, ix, v in start_list:
+        tau0 = glob.mesh[ix]
+        mdl, radius, hist, nev = _trust_region(model_at, tau0, lower, upper, 0.5 * float(np.min(glob.spacing)),
+                                               tol, max_iter)
+        refined.append({"pocket": pocket, "start": tau0, "start_value": v, "model": mdl, "radius": radius,
+                        "steps": len(hist) - 1, "evaluations": nev})
+    refined.sort(key=lambda r: r["model"].value)
+    return refined, n_pockets
+
+
+class _Optimum(NamedTuple):
+    """What the chosen candidate's model says about the optimum (its active pieces and bounds)."""
+
+    nonsmooth: bool
+    active_roots: np.ndarray
+    active_offsets: np.ndarray
+    active_bounds: np.ndarray
+    slope: float
+    notes: list
+
+
+def _optimum(chosen, objective, lower, upper, tol) -> _Optimum:
+    """The active set at the chosen optimum (the roots or (root, box point) pieces that share the
+    worst real part), the steepest descent rate left, and the notes a user should read."""
+    notes = []
+    best = chosen["model"]
+    gmax = float(np.max(np.abs(best.grads))) if best.grads.size else 0.0
+    eps = 2.0 * gmax * max(chosen["radius"], tol) + 1e-9 * max(1.0, abs(best.value))
+    near, slope, duals = _active_set(best, lower, upper, eps)
+    distinct = _distinct_pieces(best, near, duals)
+    nonsmooth = bool(distinct.size > 1)
+    active_roots = best.roots[distinct]
+    active_bounds = np.where(best.tau <= lower + 1e-10, -1, np.where(best.tau >= upper - 1e-10, 1, 0))
+    if nonsmooth:
+        what = "roots" if objective == "decay" else "pieces (root, box point)"
+        notes.append(
+            f"non-smooth optimum: {distinct.size} {what} share the worst real part "
+            f"{best.value:.6f} 1/s (spread {np.ptp(best.values[distinct]):.1e} 1/s; "
+            f"{np.round(best.tau * 1e3, 4).tolist()} ms): ("
+            + ", ".join(f"{z.real:.5f}{z.imag:+.4f}i" for z in active_roots)
+            + "); Re(s_dom) has no gradient there, so the local stage minimised the max of their "
+              f"linearisations (trust-region LP bundle steps); steepest descent rate left {slope:.3g} (1/s)/s")
+    if best.sampling:
+        notes.append("s_dom is a multiple root at the optimum: the local stage used gradient sampling there")
+    others = np.concatenate([best.roots, np.conj(best.roots)])
+    gap = np.abs(others - best.roots[0]) if best.roots.size else np.zeros(0)
+    gap = gap[gap > 0]
+    near_multiple = bool(best.roots.size and gap.size and gap.min() < 0.05 * abs(best.roots[0]))
+    if near_multiple:
+        notes.append(f"s_dom = {best.roots[0]:.5g} is nearly a multiple root at the optimum (nearest other root "
+                     f"{gap.min():.3g} 1/s away): Re(s_dom) is not Lipschitz there (a root pair splits), so "
+                     "its sensitivities are large and the optimum is located to about sqrt(eps) relative")
+    if slope > 1e-3 * max(1.0, gmax) and not near_multiple:
+        notes.append(f"the local stage stopped before stationarity (descent rate {slope:.3g} (1/s)/s); "
+                     f"raise max_iter or lower tol")
+    return _Optimum(nonsmooth, active_roots, best.offsets[distinct], active_bounds, float(slope), notes)
+
+
+def _final_margins(eng, system, tau_final, win, delta, m, notes):
+    """The final certification at the chosen point and its distance to the nearest crossing
+    (the margin, and the box margin with an uncertainty); appends notes. Raises ScheduleError
+    when the point is not stable on re-verification. Returns (s_dom, margin, point, method,
+    box margin)."""
+    roots, ver = eng.roots(tau_final[None])
+    s_dom = complex(roots[0, 0])
+    if not ver[0]:
+        notes.append("the argument-principle certificate did not confirm the rightmost root at tau")
+    if not s_dom.real < 0:
+        raise ScheduleError(f"the chosen point {tau_final.tolist()} s is not stable on re-verification "
+                            f"(Re s_dom = {s_dom.real:.6g}); refine the global grid (grid=)")
+    cache = {}
+    margin, mpoint, mmethod, mreason = _margin(eng, system, tau_final, win, None, cache)
+    box_margin = None
+    if delta is not None and np.any(delta > 0):
+        if np.all(delta > 0) and np.allclose(delta, delta[0]):
+            box_margin = margin / delta[0]
+        elif np.all(delta > 0):
+            box_margin = _margin(eng, system, tau_final, win, delta, cache)[0]
+        if box_margin is not None and not box_margin > 1:
+            notes.append(f"the box touches a crossing curve ({mmethod}: box margin {box_margin:.3f} <= 1) although "
+                         "the dense grid check passed: a thin sliver of instability lies inside it")
+    if mmethod == "spectral-rays":
+        notes.append("margin from the spectral ray fallback (distance to the nearest Re(s_dom) >= 0 along "
+                     f"{4 * 8 if m == 2 else 'face'} rays plus a fan, bisected to 1e-7 s): {mreason}")
+    return s_dom, margin, mpoint, mmethod, box_margin
+
+
 @with_x64
 def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window: ArrayLike, objective: str = "decay",
              uncertainty: ArrayLike | None = None, step: float | None = None,
@@ -657,10 +752,8 @@ def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window:
     model="sampled" without the sampled-data model.
     """
     m, inh, win, delta, step = _check_inputs(system, inherent, window, objective, uncertainty, step, model)
-    if not (isinstance(grid, (int, np.integer)) and grid >= 3):
-        raise ValueError(f"grid must be an integer >= 3 (points per axis of the global stage); got {grid!r}")
-    if not (isinstance(starts, (int, np.integer)) and starts >= 1):
-        raise ValueError(f"starts must be a positive integer; got {starts!r}")
+    grid = integer(grid, "grid", 3, "points per axis of the global stage")
+    starts = integer(starts, "starts", 1, "local refinements per pocket")
     sampled_fn = None
     if model == "sampled":
         sampled_fn, step = _check_sampled(system, step)
@@ -668,64 +761,19 @@ def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window:
     notes = []
     eng = _Engine(system)
 
-    # ---- 1. global
+    # ---- 1. global, 2. local, 3. verification of the best refined candidates
     glob, glob_notes = _global_stage(system, objective, inh, win, delta, grid, lower, upper)
     notes += glob_notes
-    axes, spacing, dmap, mesh, stable = glob.axes, glob.spacing, glob.dmap, glob.mesh, glob.stable
-    start_list, n_pockets = _local_minima_starts(glob.values, glob.candidates, glob.labels, starts,
-                                                 glob.values.shape)
-
-    # ---- 2. local
-    if objective == "decay":
-        model_at = _decay_model_fn(eng, lower, upper)
-    else:
-        model_at = _robust_model_fn(eng, delta)
-    refined = []
-    for pocket, ix, v in start_list:
-        tau0 = mesh[ix]
-        mdl, radius, hist, nev = _trust_region(model_at, tau0, lower, upper, 0.5 * float(np.min(spacing)),
-                                               tol, max_iter)
-        refined.append({"pocket": pocket, "start": tau0, "start_value": v, "model": mdl, "radius": radius,
-                        "steps": len(hist) - 1, "evaluations": nev})
-    refined.sort(key=lambda r: r["model"].value)
-
-    # ---- 3. verification of the best refined candidates
+    dmap = glob.dmap
+    refined, n_pockets = _local_stage(eng, objective, glob, starts, lower, upper, delta, tol, max_iter)
     chosen, box_check, verify_notes = _first_verified(eng, system, refined, objective, delta)
     notes += verify_notes
     if chosen is None:
         what = "box" if objective == "robust" else "point"
         raise ScheduleError(f"no refined {what} is stable and certified; refine the global grid (grid=) or widen the window")
     best = chosen["model"]
-    gmax = float(np.max(np.abs(best.grads))) if best.grads.size else 0.0
-    eps = 2.0 * gmax * max(chosen["radius"], tol) + 1e-9 * max(1.0, abs(best.value))
-    near, slope, duals = _active_set(best, lower, upper, eps)
-    distinct = _distinct_pieces(best, near, duals)
-    nonsmooth = bool(distinct.size > 1)
-    active_roots = best.roots[distinct]
-    active_offsets = best.offsets[distinct]
-    active_bounds = np.where(best.tau <= lower + 1e-10, -1, np.where(best.tau >= upper - 1e-10, 1, 0))
-    if nonsmooth:
-        what = "roots" if objective == "decay" else "pieces (root, box point)"
-        notes.append(
-            f"non-smooth optimum: {distinct.size} {what} share the worst real part "
-            f"{best.value:.6f} 1/s (spread {np.ptp(best.values[distinct]):.1e} 1/s; "
-            f"{np.round(best.tau * 1e3, 4).tolist()} ms): ("
-            + ", ".join(f"{z.real:.5f}{z.imag:+.4f}i" for z in active_roots)
-            + "); Re(s_dom) has no gradient there, so the local stage minimised the max of their "
-              f"linearisations (trust-region LP bundle steps); steepest descent rate left {slope:.3g} (1/s)/s")
-    if best.sampling:
-        notes.append("s_dom is a multiple root at the optimum: the local stage used gradient sampling there")
-    others = np.concatenate([best.roots, np.conj(best.roots)])
-    gap = np.abs(others - best.roots[0]) if best.roots.size else np.zeros(0)
-    gap = gap[gap > 0]
-    near_multiple = bool(best.roots.size and gap.size and gap.min() < 0.05 * abs(best.roots[0]))
-    if near_multiple:
-        notes.append(f"s_dom = {best.roots[0]:.5g} is nearly a multiple root at the optimum (nearest other root "
-                     f"{gap.min():.3g} 1/s away): Re(s_dom) is not Lipschitz there (a root pair splits), so "
-                     "its sensitivities are large and the optimum is located to about sqrt(eps) relative")
-    if slope > 1e-3 * max(1.0, gmax) and not near_multiple:
-        notes.append(f"the local stage stopped before stationarity (descent rate {slope:.3g} (1/s)/s); "
-                     f"raise max_iter or lower tol")
+    opt = _optimum(chosen, objective, lower, upper, tol)
+    notes += opt.notes
     cont_tau, cont_value = best.tau.copy(), best.value
     worst_tau = best.worst.copy()
 
@@ -743,33 +791,13 @@ def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window:
                      f"(continuous optimum {cont_value:.6f} 1/s)")
     elif model == "sampled":
         tau_final, value_final, worst_tau, sampled_rate, sampled_worst, bc2, note = _sampled_selection(
-            eng, system, sampled_fn, objective, cont_tau, step, lower, upper, delta, axes, stable, partial)
+            eng, system, sampled_fn, objective, cont_tau, step, lower, upper, delta, glob.axes, glob.stable, partial)
         if bc2 is not None:
             box_check = bc2
         notes.append(note)
 
     # ---- final certification and margin
-    roots, ver = eng.roots(tau_final[None])
-    s_dom = complex(roots[0, 0])
-    if not ver[0]:
-        notes.append("the argument-principle certificate did not confirm the rightmost root at tau")
-    if not s_dom.real < 0:
-        raise ScheduleError(f"the chosen point {tau_final.tolist()} s is not stable on re-verification "
-                            f"(Re s_dom = {s_dom.real:.6g}); refine the global grid (grid=)")
-    cache = {}
-    margin, mpoint, mmethod, mreason = _margin(eng, system, tau_final, win, None, cache)
-    box_margin = None
-    if delta is not None and np.any(delta > 0):
-        if np.all(delta > 0) and np.allclose(delta, delta[0]):
-            box_margin = margin / delta[0]
-        elif np.all(delta > 0):
-            box_margin = _margin(eng, system, tau_final, win, delta, cache)[0]
-        if box_margin is not None and not box_margin > 1:
-            notes.append(f"the box touches a crossing curve ({mmethod}: box margin {box_margin:.3f} <= 1) although "
-                         "the dense grid check passed: a thin sliver of instability lies inside it")
-    if mmethod == "spectral-rays":
-        notes.append("margin from the spectral ray fallback (distance to the nearest Re(s_dom) >= 0 along "
-                     f"{4 * 8 if m == 2 else 'face'} rays plus a fan, bisected to 1e-7 s): {mreason}")
+    s_dom, margin, mpoint, mmethod, box_margin = _final_margins(eng, system, tau_final, win, delta, m, notes)
     if eng.uncertified:
         notes.append(f"{eng.uncertified} of {eng.points} local evaluations could not be certified by the "
                      "argument principle (their values were used as computed)")
@@ -786,8 +814,8 @@ def schedule(system: DelaySystem | QuasiPolynomial, inherent: ArrayLike, window:
         window=win, uncertainty=delta, worst_case_re=worst_re,
         worst_case_tau=None if delta is None else np.asarray(worst_tau),
         margin=float(margin), margin_method=mmethod, margin_point=mpoint, box_margin=box_margin,
-        box_check=box_check, nonsmooth=nonsmooth, active_roots=active_roots, active_offsets=active_offsets,
-        stationarity=float(slope), active_bounds=active_bounds, continuous_tau=cont_tau,
+        box_check=box_check, nonsmooth=opt.nonsmooth, active_roots=opt.active_roots,
+        active_offsets=opt.active_offsets, stationarity=opt.slope, active_bounds=opt.active_bounds, continuous_tau=cont_tau,
         continuous_value=float(cont_value), step=step, sampled_rate=sampled_rate,
         sampled_worst_rate=sampled_worst, pockets=n_pockets, candidates=cands, global_map=dmap,
         evaluations=eng.points, notes=tuple(notes))

@@ -69,7 +69,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -80,7 +80,7 @@ from ._progress import progress_bar
 from ._rig import SAMPLE_PERIOD, CartPendulum, cart_pendulum
 from ._sim_kernel import _Config, _Params, _compiled, _initial_carry
 from ._sim_metrics import _decay_and_settling
-from ._system import check_taus, whole_steps
+from ._validate import check_taus, integer, number, whole_steps
 from ._tolerances import whole_multiple
 
 if TYPE_CHECKING:  # annotations only
@@ -493,6 +493,107 @@ def _summary(carry, t, dev, dist, h, record_every, settle_floor):
     return rms, stable, exceed_t, rates, settle
 
 
+class _Run(NamedTuple):
+    """One simulation's checked inputs: the delays and their steps, the sample period h and the
+    integration step dt, the disturbances, the sensor and actuator settings and the bounds."""
+
+    taus: np.ndarray
+    d: np.ndarray
+    controller: str
+    digital: bool
+    h: float
+    dt: float
+    duration: float
+    n_samples: int
+    buffer: int
+    dist: list
+    x_res: float
+    th_res: float
+    wc: float | None
+    vlim: float | None
+    bounds: dict
+    x0: np.ndarray
+
+
+def _checked_run(rig, taus, duration, disturbances, linear, controller, x0, amplitude, omega, x_resolution,
+                 theta_resolution, velocity_bandwidth, voltage_limit, substeps, sample_period, record_every,
+                 bounds, max_delay) -> _Run:
+    """Every input of :func:`simulate` checked (each error names the argument and what it takes),
+    the delays converted to whole samples or integration steps and the delay buffer sized."""
+    if not isinstance(rig, CartPendulum):
+        raise TypeError(f"rig must be a CartPendulum (jaxctcr.cart_pendulum()); got {type(rig).__name__}")
+    taus = check_taus(taus, 2)
+    controller = ("continuous" if linear else "digital") if controller is None else controller
+    if controller not in ("digital", "continuous"):
+        raise ValueError(f"controller must be 'digital' or 'continuous'; got {controller!r}")
+    digital = controller == "digital"
+    h = number(sample_period, "sample_period", positive=True, unit="seconds")
+    integer(substeps, "substeps", 1, "RK4 steps per sample")
+    integer(record_every, "record_every", 1, "samples per recorded point")
+    dur = number(duration, "duration", positive=True, unit="seconds")
+    n_samples, whole = whole_multiple(dur, h)
+    if not whole or n_samples < 1:
+        raise ValueError(f"duration {dur:g} s is not a whole number of samples (h = {h * 1e3:g} ms)")
+    dt = h / substeps
+    d = _delay_steps(taus, h, "samples") if digital else _delay_steps(taus, dt, "integration steps")
+
+    dist = _checked_disturbances(disturbances, dur)
+    x_res, th_res, wc, vlim = _sensor_settings(digital, x_resolution, theta_resolution, velocity_bandwidth,
+                                               voltage_limit)
+    bnd = _checked_bounds(bounds)
+    x0 = np.zeros(4) if x0 is None else np.asarray(x0, dtype=np.float64)
+    if x0.shape != (4,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"x0 must be a finite (x, theta, x', theta') state of shape (4,); got {x0!r}")
+    number(amplitude, "amplitude", unit="metres")
+    number(omega, "omega", unit="rad/s")
+
+    step = h if digital else dt
+    if max_delay is not None:
+        dm = _delay_steps(np.asarray([float(max_delay)]), step, "samples" if digital else "integration steps")[0]
+        if d.size and d.max() > dm:
+            raise ValueError(f"max_delay = {max_delay:g} s is below the largest delay given ({d.max() * step:g} s)")
+    else:
+        dm = int(d.max()) if d.size else 0
+    return _Run(taus=taus, d=d, controller=controller, digital=digital, h=h, dt=dt, duration=dur,
+                n_samples=int(n_samples), buffer=int(64 * math.ceil((dm + 2) / 64)), dist=dist, x_res=x_res,
+                th_res=th_res, wc=wc, vlim=vlim, bounds=bnd, x0=x0)
+
+
+def _run_config(inp: _Run, linear, friction, stiction, substeps, record_every):
+    """The kernel's static configuration: about one second of samples per compiled segment.
+    Returns (config, recorded blocks, segments)."""
+    seg_blocks_target = max(1, int(round(1.0 / (inp.h * record_every))))
+    n_blocks = -(-inp.n_samples // record_every)
+    seg_blocks = min(n_blocks, seg_blocks_target)
+    n_seg = -(-n_blocks // seg_blocks)
+    cfg = _Config(linear=bool(linear), digital=inp.digital, substeps=int(substeps), record_every=int(record_every),
+                  seg_blocks=int(seg_blocks), buffer=inp.buffer, n_dist=len(inp.dist), runs=2,
+                  filtered=inp.digital and inp.wc is not None, limited=inp.vlim is not None,
+                  friction=bool(friction) and not linear, stiction=bool(stiction))
+    return cfg, n_blocks, n_seg
+
+
+def _kernel_params(rig, inp: _Run, K, amplitude, omega) -> _Params:
+    """The kernel's float64 parameters: Table I, the gains, the reference, the sensors, the
+    disturbances and the bounds (inside ``x64()``)."""
+    p, h, dt, dist, bnd = rig.params, inp.h, inp.dt, inp.dist, inp.bounds
+    f64 = lambda v: jnp.asarray(v, dtype=jnp.float64)  # noqa: E731
+    return _Params(
+        M=f64(p.M), m=f64(p.m), l=f64(p.l), J=f64(p.I + p.m * p.l ** 2), g=f64(p.g),
+        alpha=f64(p.alpha), beta=f64(p.beta), b=f64(p.b), b0=f64(p.b_0), c=f64(p.c), c0=f64(p.c_0),
+        A=f64(rig.A), B=f64(rig.B), K=f64(K), h=f64(h), dt=f64(dt), amp=f64(amplitude),
+        omega=f64(omega), res=f64([inp.x_res, inp.th_res]), wc=f64(inp.wc if inp.wc is not None else 1.0),
+        vlim=f64(inp.vlim if inp.vlim is not None else np.inf), veps=f64(STICK_VELOCITY),
+        tau_stick=f64(5 * dt),
+        dist_k=jnp.asarray([int(round(z.time / h)) for z in dist], dtype=jnp.int64).reshape(-1),
+        dist_pend=f64([1.0 if z.kind == "pendulum" else 0.0 for z in dist]).reshape(-1),
+        dist_size=f64([z.size for z in dist]).reshape(-1),
+        k_rms0=jnp.asarray(int(round(RMS_SKIP / h)), dtype=jnp.int64),
+        n_total=jnp.asarray(inp.n_samples, dtype=jnp.int64),
+        x_bound=f64(bnd["tracking_error_m"]), th_bound=f64(bnd["theta_rad"]),
+    )
+
+
 def simulate(taus: ArrayLike, duration: float = 20.0, *, disturbances: Sequence = (), linear: bool = False,
              controller: str | None = None, rig: CartPendulum | None = None, x0: ArrayLike | None = None,
              amplitude: float = REFERENCE_AMPLITUDE, omega: float = REFERENCE_FREQUENCY,
@@ -548,106 +649,41 @@ def simulate(taus: ArrayLike, duration: float = 20.0, *, disturbances: Sequence 
     """
     # ---- validation (before any tracing) ----
     rig = cart_pendulum() if rig is None else rig
-    if not isinstance(rig, CartPendulum):
-        raise TypeError(f"rig must be a CartPendulum (jaxctcr.cart_pendulum()); got {type(rig).__name__}")
-    taus = check_taus(taus, 2)
-    controller = ("continuous" if linear else "digital") if controller is None else controller
-    if controller not in ("digital", "continuous"):
-        raise ValueError(f"controller must be 'digital' or 'continuous'; got {controller!r}")
-    digital = controller == "digital"
-    h = float(sample_period)
-    if not (math.isfinite(h) and h > 0):
-        raise ValueError(f"sample_period must be a positive number of seconds; got {sample_period!r}")
-    if not isinstance(substeps, (int, np.integer)) or substeps < 1:
-        raise ValueError(f"substeps must be a positive integer (RK4 steps per sample); got {substeps!r}")
-    if not isinstance(record_every, (int, np.integer)) or record_every < 1:
-        raise ValueError(f"record_every must be a positive integer number of samples; got {record_every!r}")
-    dur = float(duration)
-    if not (math.isfinite(dur) and dur > 0):
-        raise ValueError(f"duration must be a positive number of seconds; got {duration!r}")
-    n_samples, whole = whole_multiple(dur, h)
-    if not whole or n_samples < 1:
-        raise ValueError(f"duration {dur:g} s is not a whole number of samples (h = {h * 1e3:g} ms)")
-    dt = h / substeps
-    d = _delay_steps(taus, h, "samples") if digital else _delay_steps(taus, dt, "integration steps")
-
-    dist = _checked_disturbances(disturbances, dur)
-    x_res, th_res, wc, vlim = _sensor_settings(digital, x_resolution, theta_resolution, velocity_bandwidth,
-                                               voltage_limit)
-    bnd = _checked_bounds(bounds)
-    x0 = np.zeros(4) if x0 is None else np.asarray(x0, dtype=np.float64)
-    if x0.shape != (4,) or not np.all(np.isfinite(x0)):
-        raise ValueError(f"x0 must be a finite (x, theta, x', theta') state of shape (4,); got {x0!r}")
-    for name, v in (("amplitude", amplitude), ("omega", omega)):
-        if not math.isfinite(float(v)):
-            raise ValueError(f"{name} must be finite; got {v!r}")
-
-    step = h if digital else dt
-    if max_delay is not None:
-        dm = _delay_steps(np.asarray([float(max_delay)]), step, "samples" if digital else "integration steps")[0]
-        if d.size and d.max() > dm:
-            raise ValueError(f"max_delay = {max_delay:g} s is below the largest delay given ({d.max() * step:g} s)")
-    else:
-        dm = int(d.max()) if d.size else 0
-    L = int(64 * math.ceil((dm + 2) / 64))
-
-    batch_shape = taus.shape[:-1]
-    flat_taus = taus.reshape(-1, 2)
-    flat_d = d.reshape(-1, 2)
-    N = flat_taus.shape[0]
-    runs = 2
-    ss_start = not dist
-    seg_blocks_target = max(1, int(round(1.0 / (h * record_every))))   # about one second per segment
-    n_blocks = -(-n_samples // record_every)
-    seg_blocks = min(n_blocks, seg_blocks_target)
-    n_seg = -(-n_blocks // seg_blocks)
-
-    cfg = _Config(linear=bool(linear), digital=digital, substeps=int(substeps), record_every=int(record_every),
-                  seg_blocks=int(seg_blocks), buffer=L, n_dist=len(dist), runs=runs,
-                  filtered=digital and wc is not None, limited=vlim is not None,
-                  friction=bool(friction) and not linear, stiction=bool(stiction))
-    p = rig.params
+    inp = _checked_run(rig, taus, duration, disturbances, linear, controller, x0, amplitude, omega,
+                       x_resolution, theta_resolution, velocity_bandwidth, voltage_limit, substeps,
+                       sample_period, record_every, bounds, max_delay)
+    cfg, n_blocks, n_seg = _run_config(inp, linear, friction, stiction, substeps, record_every)
     K = np.stack([rig.K1, rig.K2]) if control else np.zeros((2, 4))
-    settle_floor = 2.0 * math.hypot(x_res, p.l * th_res)
+    settle_floor = 2.0 * math.hypot(inp.x_res, rig.params.l * inp.th_res)
+    flat_taus, flat_d = inp.taus.reshape(-1, 2), inp.d.reshape(-1, 2)
+    h, dt = inp.h, inp.dt
 
+    # ---- the kernel, segment by segment ----
     with x64():
-        f64 = lambda v: jnp.asarray(v, dtype=jnp.float64)
-        prm = _Params(
-            M=f64(p.M), m=f64(p.m), l=f64(p.l), J=f64(p.I + p.m * p.l ** 2), g=f64(p.g),
-            alpha=f64(p.alpha), beta=f64(p.beta), b=f64(p.b), b0=f64(p.b_0), c=f64(p.c), c0=f64(p.c_0),
-            A=f64(rig.A), B=f64(rig.B), K=f64(K), h=f64(h), dt=f64(dt), amp=f64(amplitude),
-            omega=f64(omega), res=f64([x_res, th_res]), wc=f64(wc if wc is not None else 1.0),
-            vlim=f64(vlim if vlim is not None else np.inf), veps=f64(STICK_VELOCITY),
-            tau_stick=f64(5 * dt),
-            dist_k=jnp.asarray([int(round(z.time / h)) for z in dist], dtype=jnp.int64).reshape(-1),
-            dist_pend=f64([1.0 if z.kind == "pendulum" else 0.0 for z in dist]).reshape(-1),
-            dist_size=f64([z.size for z in dist]).reshape(-1),
-            k_rms0=jnp.asarray(int(round(RMS_SKIP / h)), dtype=jnp.int64),
-            n_total=jnp.asarray(n_samples, dtype=jnp.int64),
-            x_bound=f64(bnd["tracking_error_m"]), th_bound=f64(bnd["theta_rad"]),
-        )
-        carry = _initial_carry(cfg, rig, flat_taus, flat_d, x0, amplitude, omega, h, dt, K, ss_start,
-                               (x_res, th_res))
-        large = N * n_samples * (1 if digital else 2) > 3_000_000
+        prm = _kernel_params(rig, inp, K, amplitude, omega)
+        carry = _initial_carry(cfg, rig, flat_taus, flat_d, inp.x0, amplitude, omega, h, dt, K, not inp.dist,
+                               (inp.x_res, inp.th_res))
+        large = flat_taus.shape[0] * inp.n_samples * (1 if inp.digital else 2) > 3_000_000
         carry, state, V, dev = _run_segments(cfg, prm, carry, flat_d, n_seg, n_blocks, h, progress, large)
     t = np.arange(n_blocks) * record_every * h
     x_d = amplitude * np.sin(omega * t)
 
-    rms, stable, exceed_t, rates, settle = _summary(carry, t, dev, dist, h, record_every, settle_floor)
-
+    # ---- metrics ----
+    rms, stable, exceed_t, rates, settle = _summary(carry, t, dev, inp.dist, h, record_every, settle_floor)
     settings = {
-        "model": "linear" if linear else "nonlinear", "controller": controller, "duration": dur,
+        "model": "linear" if linear else "nonlinear", "controller": inp.controller, "duration": inp.duration,
         "sample_period": h, "substeps": int(substeps), "record_every": int(record_every),
-        "disturbances": [z.spec() for z in dist], "x0": x0.tolist(), "amplitude": float(amplitude),
+        "disturbances": [z.spec() for z in inp.dist], "x0": inp.x0.tolist(), "amplitude": float(amplitude),
         "omega": float(omega), "friction": bool(friction) and not linear, "stiction": bool(stiction),
-        "control": bool(control), "x_resolution": x_res, "theta_resolution": th_res,
-        "velocity_bandwidth": wc, "voltage_limit": vlim, "bounds": bnd, "settle_floor": settle_floor,
-        "K1": rig.K1.tolist(), "K2": rig.K2.tolist(),
+        "control": bool(control), "x_resolution": inp.x_res, "theta_resolution": inp.th_res,
+        "velocity_bandwidth": inp.wc, "voltage_limit": inp.vlim, "bounds": inp.bounds,
+        "settle_floor": settle_floor, "K1": rig.K1.tolist(), "K2": rig.K2.tolist(),
     }
-    shp = lambda a: np.asarray(a).reshape(batch_shape + np.asarray(a).shape[1:])
+    batch_shape = inp.taus.shape[:-1]
+    shp = lambda a: np.asarray(a).reshape(batch_shape + np.asarray(a).shape[1:])  # noqa: E731
     return SimulationResult(
-        taus=taus, t=t, x_d=x_d, state=shp(state), V=shp(V), deviation=shp(dev), stable=shp(stable),
+        taus=inp.taus, t=t, x_d=x_d, state=shp(state), V=shp(V), deviation=shp(dev), stable=shp(stable),
         rms_tracking_error_m=shp(rms), max_abs_theta_rad=shp(carry.max_th), settling_time_s=shp(settle),
-        decay_rate=shp(rates), saturation=shp(carry.n_sat / n_samples), exceed_time_s=shp(exceed_t),
+        decay_rate=shp(rates), saturation=shp(carry.n_sat / inp.n_samples), exceed_time_s=shp(exceed_t),
         settings=settings,
     )

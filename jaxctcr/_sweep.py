@@ -43,6 +43,7 @@ from ._io import ResultFileError, atomic_h5, map_arrays, map_from_arrays, write_
 from ._grid import delay_grid, resolve_mode
 from ._progress import progress_bar
 from ._system import as_linear_dde
+from ._validate import integer
 
 if TYPE_CHECKING:  # annotations only
     from numpy.typing import ArrayLike
@@ -316,8 +317,7 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
         raise ValueError("mesh= needs mode='auto', 'fast' or 'certified' (the robust path runs per point "
                          "on the default device)")
     link = _Link(_multiprocess(mesh))
-    if not isinstance(tile_rows, (int, np.integer)) or isinstance(tile_rows, bool) or tile_rows < 1:
-        raise ValueError(f"tile_rows must be a positive integer; got {tile_rows!r}")
+    integer(tile_rows, "tile_rows", 1, "grid rows per tile")
     dde = as_linear_dde(system)
     tau1 = np.asarray(tau1, dtype=np.float64).reshape(-1)
     tau2 = np.asarray(tau2, dtype=np.float64).reshape(-1)

@@ -22,7 +22,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ._errors import JaxctcrError, JaxctcrWarning
-from ._tolerances import whole_multiple
+from ._validate import check_taus, parse_grid, whole_steps  # noqa: F401  (re-exported)
 
 
 class SystemError_(JaxctcrError, ValueError):
@@ -508,61 +508,7 @@ def zero_delay_matrix(system: System) -> np.ndarray:
 # Delays: validation at the entry of every public function
 # --------------------------------------------------------------------------------------------
 
-def check_taus(taus: Any, m: int, name: str = "taus") -> np.ndarray:
-    """Delay points as a float64 array (..., m): finite, non-negative, in seconds."""
-    try:
-        arr = np.asarray(taus, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a numeric array of delays in seconds, shape (..., {m})") from None
-    if arr.ndim == 0 or arr.shape[-1] != m:
-        if m == 1 and arr.ndim == 0:
-            arr = arr.reshape(1)
-        else:
-            raise ValueError(
-                f"{name} must have a last axis of length {m} (one delay per tau_j); got shape {arr.shape}"
-            )
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} contains NaN or inf; every delay must be a finite number of seconds")
-    if np.any(arr < 0):
-        raise ValueError(f"{name} contains a negative delay ({arr.min():g} s); delays must be >= 0")
-    return arr
-
-
-def whole_steps(taus, step: float, what: str = "samples", name: str = "taus") -> np.ndarray:
-    """Delays (seconds, already checked) as whole numbers of ``step``; refuses off-grid delays with
-    the two neighbouring grid values in the message."""
-    taus = np.asarray(taus, dtype=np.float64)
-    d, ok = whole_multiple(taus, step)
-    bad = ~np.asarray(ok)
-    if np.any(bad):
-        t = float(taus[bad].flat[0])
-        lo, hi = np.floor(t / step) * step, np.ceil(t / step) * step
-        raise ValueError(
-            f"{name} contains {t:.6g} s, which is not a whole number of {what} ({step * 1e3:g} ms): "
-            f"delays are held in whole-{what.rstrip('s')} ring buffers; round it to {lo:.6g} or {hi:.6g} s"
-        )
-    return np.asarray(d, dtype=np.int64)
-
-
-def parse_grid(text: str, name: str = "grid") -> np.ndarray:
-    """START:STOP:NUM, both ends included (numpy.linspace), in seconds."""
-    parts = str(text).split(":")
-    if len(parts) != 3:
-        raise ValueError(f"{name} must be START:STOP:NUM (seconds, both ends included); got {text!r}")
-    try:
-        start, stop = float(parts[0]), float(parts[1])
-        num = int(parts[2])
-    except ValueError:
-        raise ValueError(f"{name} must be START:STOP:NUM with numbers, NUM an integer; got {text!r}") from None
-    if not (math.isfinite(start) and math.isfinite(stop)):
-        raise ValueError(f"{name}: START and STOP must be finite; got {text!r}")
-    if num < 1:
-        raise ValueError(f"{name}: NUM must be >= 1; got {num}")
-    if start < 0 or stop < 0:
-        raise ValueError(f"{name}: delays must be >= 0 seconds; got {text!r}")
-    if stop < start:
-        raise ValueError(f"{name}: STOP must be >= START (an empty window); got {text!r}")
-    return np.linspace(start, stop, num)
+# check_taus, whole_steps and parse_grid live in jaxctcr._validate (re-exported here).
 
 
 # --------------------------------------------------------------------------------------------

@@ -138,3 +138,27 @@ def test_no_module_is_too_long():
     lengths = {p.name: len(p.read_text(encoding="utf-8").splitlines()) for p in PACKAGE.glob("*.py")}
     long = {k: v for k, v in lengths.items() if v > MAX_LINES}
     assert not long, f"modules over {MAX_LINES} lines: {long}"
+
+
+#: The longest function (or method) of jaxctcr/ and hw/ may have this many lines, docstring included.
+#: Session 5 staged the drivers that had grown past it: _roots.rightmost_roots 207 -> 46 (_RootsRun),
+#: _schedule.schedule 165 -> 98, _simulate.simulate 158 -> 93, hw/_audit.check_log 177 -> 31; the
+#: longest is then _regions.stability_map (112, half of it the docstring).
+MAX_FUNCTION_LINES = 120
+
+
+def _function_lengths():
+    root = PACKAGE.parent
+    out = {}
+    for path in list(PACKAGE.glob("*.py")) + list((root / "hw").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                out[f"{path.relative_to(root)}:{node.name}:{node.lineno}"] = node.end_lineno - node.lineno + 1
+    return out
+
+
+def test_no_function_is_too_long():
+    lengths = _function_lengths()
+    assert len(lengths) > 500                             # it saw the package and the rig side
+    long = {k: v for k, v in lengths.items() if v > MAX_FUNCTION_LINES}
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (stage them): {long}"
