@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import contextvars
 import json
 import math
 import os
@@ -63,9 +64,15 @@ def _limits(args):
                    getattr(args, "max_memory", None))
 
 
-def _hold(args, cm):
+#: The contexts (output locks) the running command holds; main() opens and closes it, so nothing
+#: rides on the argparse namespace.
+_COMMAND_CONTEXTS: contextvars.ContextVar[contextlib.ExitStack | None] = contextvars.ContextVar(
+    "jaxctcr_command_contexts", default=None)
+
+
+def _hold(cm):
     """Enter a context (an output lock) for the rest of the command; main() releases it."""
-    stack = getattr(args, "_stack", None)
+    stack = _COMMAND_CONTEXTS.get()
     if stack is None:                   # called outside main(): held until the process ends
         return cm.__enter__()
     return stack.enter_context(cm)
@@ -161,11 +168,11 @@ def _check_outputs(args, kind, *, result=None, plot=None, partial=False):
     if result is not None:
         from ._files import check_folder
         check_folder(result, "--out")
-        _hold(args, output_lock(result, kind))
+        _hold(output_lock(result, kind))
         check_result_target(result, "--out", overwrite)
         remove_stale_temporaries(result)             # what a killed writer of it left
     if plot is not None:
-        _hold(args, output_lock(plot, "figure"))
+        _hold(output_lock(plot, "figure"))
         remove_stale_temporaries(plot)
     return fmt
 
@@ -983,7 +990,7 @@ def main(argv=None) -> int:
     verb = args.verb
     with warnings.catch_warnings(), contextlib.ExitStack() as stack:
         warnings.showwarning = _warning_line(verb)
-        args._stack = stack
+        token = _COMMAND_CONTEXTS.set(stack)
         try:
             return int(args.func(args) or 0)
         except KeyboardInterrupt as exc:
@@ -1008,6 +1015,8 @@ def main(argv=None) -> int:
             print(f"jaxctcr {verb}: internal error ({type(exc).__name__}: {_one_line(exc)[:300]}); this is a "
                   f"bug in jaxctcr, please report it: {where}{tail}", file=sys.stderr)
             return INTERNAL_ERROR_STATUS
+        finally:
+            _COMMAND_CONTEXTS.reset(token)
 
 
 

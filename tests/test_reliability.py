@@ -480,3 +480,27 @@ def test_usage_errors_are_one_line(capsys):
             cli.main(argv)
         assert e.value.code == 2
         one_line(capsys.readouterr().err)
+
+
+def test_command_contexts_live_for_one_command(tmp_path, capsys):
+    """The output locks a command holds ride on a context variable main() sets and resets (not on
+    the argparse namespace): a lock entered through cli._hold is released when the command ends,
+    also when it ends in an error."""
+    import contextlib
+
+    from jaxctcr import cli
+    from jaxctcr._files import output_lock
+
+    target = tmp_path / "r.h5"
+    with contextlib.ExitStack() as stack:
+        token = cli._COMMAND_CONTEXTS.set(stack)
+        try:
+            cli._hold(output_lock(target, "map"))
+            assert (tmp_path / "r.h5.lock").exists()
+        finally:
+            cli._COMMAND_CONTEXTS.reset(token)
+    assert not (tmp_path / "r.h5.lock").exists()
+    rc = cli.main(["map", str(tmp_path / "missing.json"), "--tau1", "0:0.1:3", "--tau2", "0:0.1:3",
+                   "--out", str(target)])
+    assert rc == 2 and "missing.json" in capsys.readouterr().err
+    assert cli._COMMAND_CONTEXTS.get() is None and not (tmp_path / "r.h5.lock").exists()
