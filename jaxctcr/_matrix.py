@@ -563,10 +563,18 @@ def sensitivity_point(M: MatrixArrays, s, tau):
 
 
 @jax.jit
-def sensitivity_batch(M: MatrixArrays, roots, taus):
-    """ds_i/dtau_j at roots (P, K) of det Delta(.; taus[p]) -> (P, K, m)."""
+def _sensitivity_arrays(M: MatrixArrays, roots, taus):
     per_point = jax.vmap(sensitivity_point, in_axes=(None, 0, None))
     return jax.vmap(per_point, in_axes=(None, 0, 0))(M, roots, taus)
+
+
+_SENSITIVITY_KERNEL = CachedKernel(_sensitivity_arrays)
+
+
+def sensitivity_batch(M: MatrixArrays, roots, taus):
+    """ds_i/dtau_j at roots (P, K) of det Delta(.; taus[p]) -> (P, K, m), compiled once per shape
+    (it ran op by op before: the schedule's LP gradients at large n)."""
+    return _SENSITIVITY_KERNEL(M, jnp.asarray(roots, dtype=jnp.complex128), jnp.asarray(taus, dtype=jnp.float64))
 
 
 def tendency_point(M: MatrixArrays, w, tau):
