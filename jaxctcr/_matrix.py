@@ -345,32 +345,56 @@ def walk_count(M: MatrixArrays, tau, sigma, omega_max, state):
 # Batched entry points
 # --------------------------------------------------------------------------------------------
 
-@functools.partial(jax.jit, static_argnames=("iterations",))
-def polish_batch(M: MatrixArrays, cands, taus, iterations: int = 30):
+@functools.lru_cache(maxsize=None)
+def _kernel(fn, static: tuple = ()):
+    """One :class:`~jaxctcr._cache.CachedKernel` per (array function, static arguments): traced,
+    lowered and exported once across processes (they were plain ``jax.jit``, traced per process)."""
+    return CachedKernel(fn, static)
+
+
+def _polish_arrays(M, cands, taus, *, iterations: int):
     f = jax.vmap(jax.vmap(lambda s, t: newton_point(M, s, t, iterations), in_axes=(0, None)))
     return f(cands, taus)
 
 
-@functools.partial(jax.jit, static_argnames=("iterations",))
-def polish_converged_batch(M: MatrixArrays, cands, taus, iterations: int = 10):
+def _polish_converged_arrays(M, cands, taus, *, iterations: int):
     f = jax.vmap(jax.vmap(lambda s, t: newton_point_converged(M, s, t, iterations), in_axes=(0, None)))
     return f(cands, taus)
 
 
-@functools.partial(jax.jit, static_argnames=("iterations",))
-def _until_batch(M: MatrixArrays, cands, taus, tol, iterations: int):
+def _until_arrays(M, cands, taus, tol, *, iterations: int):
     f = jax.vmap(jax.vmap(lambda s, t: _newton_until(M, s, t, iterations, tol), in_axes=(0, None)))
     return f(cands, taus)
 
 
-@functools.partial(jax.jit, static_argnames=("iterations",))
-def _until_flat(M: MatrixArrays, s, taus, tol, iterations: int):
+def _until_flat_arrays(M, s, taus, tol, *, iterations: int):
     return jax.vmap(lambda s, t: _newton_until(M, s, t, iterations, tol))(s, taus)
 
 
-@jax.jit
-def _finish_batch(M: MatrixArrays, s, taus):
+def _finish_arrays(M, s, taus):
     return jax.vmap(jax.vmap(lambda s, t: _finish(M, s, t), in_axes=(0, None)))(s, taus)
+
+
+def polish_batch(M: MatrixArrays, cands, taus, iterations: int = 30):
+    """Newton from every candidate (P, C) at its point (P, m), ``iterations`` steps."""
+    return _kernel(_polish_arrays, (("iterations", int(iterations)),))(M, cands, taus)
+
+
+def polish_converged_batch(M: MatrixArrays, cands, taus, iterations: int = 10):
+    """As :func:`polish_batch`, the backward error +inf where the last step did not converge."""
+    return _kernel(_polish_converged_arrays, (("iterations", int(iterations)),))(M, cands, taus)
+
+
+def _until_batch(M: MatrixArrays, cands, taus, tol, iterations: int):
+    return _kernel(_until_arrays, (("iterations", int(iterations)),))(M, cands, taus, jnp.float64(tol))
+
+
+def _until_flat(M: MatrixArrays, s, taus, tol, iterations: int):
+    return _kernel(_until_flat_arrays, (("iterations", int(iterations)),))(M, s, taus, jnp.float64(tol))
+
+
+def _finish_batch(M: MatrixArrays, s, taus):
+    return _kernel(_finish_arrays)(M, s, taus)
 
 
 #: Newton lanes (one candidate at one point) still moving after the first steps are gathered into
@@ -416,37 +440,55 @@ def polish_lanes(M: MatrixArrays, cands, taus, iterations: int, *, tol: float, p
     return s_out, resid, mult
 
 
-@jax.jit
-def _start_batch(M, taus, sigma):
+def _start_arrays(M, taus, sigma):
     return jax.vmap(lambda t, sg: walk_start(M, t, sg))(taus, sigma)
 
 
-@functools.partial(jax.jit, static_argnames=("steps",))
-def _steps_batch(M, taus, sigma, omega_max, state, steps: int):
+def _steps_arrays(M, taus, sigma, omega_max, state, *, steps: int):
     return jax.vmap(lambda t, sg, om, *st: walk_steps(M, t, sg, om, st, steps))(taus, sigma, omega_max, *state)
 
 
-@jax.jit
-def _ball_start_batch(M, taus, sigma, delta):
+def _ball_start_arrays(M, taus, sigma, delta):
     return jax.vmap(lambda t, sg, d: walk_start(M, t, sg, d))(taus, sigma, delta)
 
 
-@functools.partial(jax.jit, static_argnames=("steps",))
-def _ball_steps_batch(M, taus, sigma, omega_max, state, delta, steps: int):
+def _ball_steps_arrays(M, taus, sigma, omega_max, state, delta, *, steps: int):
     return jax.vmap(lambda t, sg, om, d, *st: walk_steps(M, t, sg, om, st, steps, d))(
         taus, sigma, omega_max, delta, *state)
 
 
-@jax.jit
-def _count_batch(M, taus, sigma, omega_max, state):
+def _count_arrays(M, taus, sigma, omega_max, state):
     return jax.vmap(lambda t, sg, om, *st: walk_count(M, t, sg, om, st))(taus, sigma, omega_max, *state)
 
 
-@jax.jit
-def scan_batch(M, taus, sigmas, omegas):
-    """Backward error on s = sigma + i w for every w of omegas (F, S), per point (F,)."""
+def _scan_arrays(M, taus, sigmas, omegas):
     return jax.vmap(lambda t, sg, ws: jax.vmap(lambda w: backward_error(M, sg + 1j * w, t))(ws))(
         taus, sigmas, omegas)
+
+
+def _start_batch(M, taus, sigma):
+    return _kernel(_start_arrays)(M, taus, sigma)
+
+
+def _steps_batch(M, taus, sigma, omega_max, state, steps: int):
+    return _kernel(_steps_arrays, (("steps", int(steps)),))(M, taus, sigma, omega_max, tuple(state))
+
+
+def _ball_start_batch(M, taus, sigma, delta):
+    return _kernel(_ball_start_arrays)(M, taus, sigma, delta)
+
+
+def _ball_steps_batch(M, taus, sigma, omega_max, state, delta, steps: int):
+    return _kernel(_ball_steps_arrays, (("steps", int(steps)),))(M, taus, sigma, omega_max, tuple(state), delta)
+
+
+def _count_batch(M, taus, sigma, omega_max, state):
+    return _kernel(_count_arrays)(M, taus, sigma, omega_max, tuple(state))
+
+
+def scan_batch(M, taus, sigmas, omegas):
+    """Backward error on s = sigma + i w for every w of omegas (F, S), per point (F,)."""
+    return _kernel(_scan_arrays)(M, jnp.asarray(taus), jnp.asarray(sigmas), jnp.asarray(omegas))
 
 
 def walk_counts(M: MatrixArrays, taus, sigma, *, max_passes: int = AP_MAX_PASSES, chunk: int = 256,
@@ -562,7 +604,6 @@ def sensitivity_point(M: MatrixArrays, s, tau):
     return -num / den
 
 
-@jax.jit
 def _sensitivity_arrays(M: MatrixArrays, roots, taus):
     per_point = jax.vmap(sensitivity_point, in_axes=(None, 0, None))
     return jax.vmap(per_point, in_axes=(None, 0, 0))(M, roots, taus)
