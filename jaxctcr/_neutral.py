@@ -51,6 +51,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from fractions import Fraction
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -63,6 +64,11 @@ from ._batching import pad_rows as _pad_rows, pow2_bucket as _pow2_bucket
 from ._polish import ORDER_LADDER, _fold_and_dedupe, _polish_batch, _weights, report_uncertified
 from ._results import FieldsJson, RightmostRoots
 from ._walk import AP_PASS_CAP, AP_STEPS, _abs_polys, _walk_batch
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+
+    from ._system import DelaySystem
 
 #: Distance of the lowest certificate line right of C_D, in units of 1/h_max (and at most |C_D|/2).
 NEUTRAL_MARGIN = 0.05
@@ -365,7 +371,7 @@ def _gamma0(E) -> float:
     return float(np.max(np.abs(np.linalg.eigvals(M))))
 
 
-def essential_spectrum_bound(system, taus) -> EssentialSpectrum:
+def essential_spectrum_bound(system: DelaySystem | QuasiPolynomial, taus: ArrayLike) -> EssentialSpectrum:
     """C_D(tau) and the nominal c_D(tau) of a (neutral) system at delay points (..., m); see the
     module docstring. A retarded system has no essential spectrum: -inf everywhere."""
     dde = as_linear_dde(system)

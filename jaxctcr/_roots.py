@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +52,11 @@ from ._polish import (MULTIPLE_TOL, ORDER_LADDER, RESIDUAL_TOL, _fold_and_dedupe
 from ._spectral import rightmost_eigenvalues
 from ._system import as_linear_dde
 from ._validate import check_taus, integer
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+
+    from ._system import DelaySystem, QuasiPolynomial
 
 #: The matrix path (state-space systems of >= MATRIX_MIN_STATES states, where the eig of the
 #: n(N+1) collocation matrix dominates a point's cost) first tries this order when no order is
@@ -680,7 +686,7 @@ class _RootsRun:
 
 
 @with_x64
-def rightmost_roots(system, taus, count: int = 1, *, order: int | None = None,
+def rightmost_roots(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, count: int = 1, *, order: int | None = None,
                     candidates: int | None = None, verify: bool = True, chunk: int = 1024,
                     progress: bool | None = None, strict: bool = False) -> RightmostRoots:
     """The `count` rightmost characteristic roots at delay points of any batch shape.
