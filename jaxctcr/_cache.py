@@ -14,6 +14,7 @@ before anything compiles.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 
@@ -317,9 +318,11 @@ def _read_exported(path: str, key: str):
     if k != key or hashlib.sha256(payload).hexdigest() != digest:
         return None
     try:
-        return _exported_from_payload(payload)
+        exp = _exported_from_payload(payload)
     except Exception:                          # a foreign or damaged file: rebuilt by the caller
         return None
+    _touch(path)
+    return exp
 
 
 def _write_exported(path: str, key: str, payload: bytes) -> None:
@@ -345,21 +348,54 @@ def _write_exported(path: str, key: str, payload: bytes) -> None:
             pass
 
 
+#: A kernel's files of this many package sources are kept, the most recently used first (this
+#: source's always): two versions or trees sharing the folder (a user's two environments, a
+#: developer's branches, CI beside a checkout) do not evict each other's kernels, and the folder
+#: still stops growing with upgrades. (Keeping only this source's made two trees that share the
+#: folder export every kernel again on each alternate run.)
+KEEP_SOURCES = 4
+
+
+def _touch(path: str) -> None:
+    """Mark a kernel file as used now (its age orders the sources :func:`_prune_stale` keeps)."""
+    try:
+        os.utime(path)
+    except OSError:
+        pass
+
+
 def _prune_stale(folder: str, name: str, stamp: str) -> None:
-    """Remove this kernel's files written by other package sources (another version, or an edited
-    tree): their keys can never match again, and without this the folder grows with every upgrade.
-    A file of another kernel, or of this source, is left alone; errors are ignored (a process of
-    another version sharing the folder just exports its kernel again)."""
+    """Remove this kernel's files of package sources other than the KEEP_SOURCES most recently
+    used (this one included; files of the old format without a source stamp always go): their keys
+    match only when that source runs again. A file of another kernel is left alone; errors are
+    ignored (a process of another version sharing the folder just exports its kernel again)."""
     try:
         names = os.listdir(folder)
     except OSError:
         return
+    mine = stamp[len(name) + 1:-1]
+    groups: dict = {}
     for f in names:
-        if f.startswith(name + "-") and f.endswith(".bin") and not f.startswith(stamp):
-            try:
-                os.remove(os.path.join(folder, f))
-            except OSError:
-                pass
+        if not (f.startswith(name + "-") and f.endswith(".bin")):
+            continue
+        parts = f[len(name) + 1:-4].split("-")
+        src = parts[0] if len(parts) == 2 and len(parts[0]) == len(mine) else None
+        if src == mine:
+            continue
+        try:
+            age = os.path.getmtime(os.path.join(folder, f))
+        except OSError:
+            continue
+        newest, files = groups.get(src, (-math.inf, []))
+        groups[src] = (max(newest, age), files + [f])
+    legacy = groups.pop(None, (0.0, []))[1]
+    ranked = sorted(groups.items(), key=lambda kv: kv[1][0], reverse=True)
+    drop = legacy + [f for _, (_, files) in ranked[KEEP_SOURCES - 1:] for f in files]
+    for f in drop:
+        try:
+            os.remove(os.path.join(folder, f))
+        except OSError:
+            pass
 
 
 class CachedKernel:

@@ -207,16 +207,36 @@ def test_pytree_arguments_are_exported_and_the_tree_is_in_the_key(folder, monkey
 
 
 def test_files_of_other_sources_are_pruned_when_a_kernel_is_exported(folder):
-    """A kernel's files from another package source (an upgrade: keys that can never match again)
-    are removed when it is exported anew; other kernels' files and this source's stay."""
+    """A kernel's files from package sources other than the KEEP_SOURCES most recently used (an
+    upgrade: keys that match only if that source runs again) are removed when it is exported anew;
+    the newer sources' files stay (two trees sharing the folder do not evict each other), as do
+    other kernels' files and this source's; the old format without a source stamp goes."""
+    import os
+
     folder.mkdir(parents=True)
-    stale = folder / "_line_batch-000000000000-deadbeef.bin"
+    K = _cache.KEEP_SOURCES
+    sources = [f"{i:012d}" for i in range(K + 1)]            # K + 1 other sources, oldest first
+    files = []
+    for age, src in enumerate(sources):
+        f = folder / f"_line_batch-{src}-deadbeef.bin"
+        f.write_bytes(b"x")
+        os.utime(f, (1e9 + age, 1e9 + age))
+        files.append(f)
     older = folder / "_line_batch-0123456789abcdef.bin"          # the format before the source stamp
     other = folder / "_walk_batch-000000000000-deadbeef.bin"
-    for f in (stale, older, other):
+    for f in (older, other):
         f.write_bytes(b"x")
     with x64():
         _kernel()(jnp.asarray(ROOTS))
     names = _files(folder)
-    assert stale.name not in names and older.name not in names and other.name in names
-    assert [n for n in names if n.startswith("_line_batch-" + _cache._source_digest()[:12] + "-")]
+    kept = [f.name for f in files if f.name in names]
+    # this source plus the K - 1 most recent others
+    assert kept == [f.name for f in files[-(K - 1):]], kept
+    assert older.name not in names and other.name in names
+    mine = [n for n in names if n.startswith("_line_batch-" + _cache._source_digest()[:12] + "-")]
+    assert mine
+    # reading a kernel file marks it used: it outranks a newer-written file of another source
+    path = folder / mine[0]
+    os.utime(path, (1e9, 1e9))
+    _cache._read_exported(str(path), mine[0][len("_line_batch-") + 13:-4])
+    assert os.path.getmtime(path) > 1e9 + K + 1
