@@ -24,7 +24,7 @@ from ._charfun import QPArrays, characteristic, qp_arrays, with_x64
 from ._realce import _ce_ds
 from . import _matrix, _neutral
 from ._walk import (AP_PASS_CAP, AP_ROUND, AP_SAFETY, AP_STEPS, AP_TUBE_CAP, _abs_polys,  # noqa: F401
-                    _line_factors, _step_length, _walk_batch, _walk_resume, _walk_step)
+                    _line_factors, _step_length, _walk_ball_batch, _walk_batch, _walk_resume, _walk_step)
 from ._system import as_linear_dde, check_taus
 
 #: Certificate: adaptive steps in the first pass (later passes grow 4x every two passes, up to
@@ -44,14 +44,18 @@ def _p0_roots(qp_np) -> jnp.ndarray:
     return to_device(np.roots(c).astype(np.complex128))
 
 
-def _dominance_radius(qp: QPArrays, tau, sigma, iterations: int = 60):
+def _dominance_radius(qp: QPArrays, tau, sigma, iterations: int = 60, delta=None):
     """A radius R >= 1 with |c_n| R^n > sum_{i<n} a_i R^i, where
     a_i = |c_{0,i}| + sum_{k>0} |c_{k,i}| e^{-sigma h_k}: for |s| >= R on Re s = sigma the
     delay-free term dominates every other term of CE. Bisection in log R (the upper end is
     returned, so any number of iterations gives a valid radius; 60 give the smallest to ~1e-12)
-    with Horner in u = 1/R."""
+    with Horner in u = 1/R. ``delta`` (K,): the radius for every delay point of the box
+    |h'_k - h_k| <= delta_k, h' >= 0 (the box's largest weights e^{-sigma h_k + |sigma| delta_k}
+    >= e^{-sigma h'_k}; :mod:`jaxctcr._walk`, "one walk for a box of delays")."""
     h = qp.exponents @ tau
     weights = jnp.exp(-sigma * h)                        # (K,), the k = 0 weight is 1
+    if delta is not None:
+        weights = jnp.exp(-sigma * h + jnp.abs(sigma) * delta).at[0].set(1.0)
     a = jnp.sum(jnp.abs(qp.coeffs[:, 1:]) * weights[:, None], axis=0)     # degrees n-1 .. 0
     cn = jnp.abs(qp.coeffs[0, 0])
 
@@ -75,16 +79,17 @@ def _dominance_radius(qp: QPArrays, tau, sigma, iterations: int = 60):
     return jnp.where(g(jnp.ones_like(hi)) > 0, 1.0, hi)
 
 
-def _walk_radius(coeffs, exponents, tau, sigma, iterations: int = 14):
+def _walk_radius(coeffs, exponents, tau, sigma, iterations: int = 14, delta=None):
     """:func:`jaxctcr._roots._dominance_radius` with 14 bisection steps (~0.3 % in R): any radius
     with the dominance property is valid, and the walk runs once per point."""
-    return _dominance_radius(QPArrays(coeffs, exponents), tau, sigma, iterations)
+    return _dominance_radius(QPArrays(coeffs, exponents), tau, sigma, iterations, delta)
 
 
-def _walk_start(coeffs, exponents, p0_roots, tau, sigma):
+def _walk_start(coeffs, exponents, p0_roots, tau, sigma, delta=None):
     """Where the walk along Re s = sigma stops (past it the delay-free term dominates), and the
-    walk's initial state (w = 0, phase 0, CE and dCE/ds at s = sigma)."""
-    R = _walk_radius(coeffs, exponents, tau, sigma)
+    walk's initial state (w = 0, phase 0, CE and dCE/ds at s = sigma). ``delta`` (K,): the box
+    walk's end (past it the delay-free term dominates at every point of the box)."""
+    R = _walk_radius(coeffs, exponents, tau, sigma, delta=delta)
     omega_max = jnp.maximum(1.05 * R, 1.05 * jnp.max(jnp.abs(p0_roots.imag), initial=0.0) + 1.0)
     fr, fi, gr, gi, _ = _ce_ds(coeffs, exponents @ tau, sigma, jnp.zeros_like(sigma))
     return omega_max, jnp.zeros((), jnp.complex128), jax.lax.complex(fr, fi), jax.lax.complex(gr, gi)
@@ -142,17 +147,38 @@ def _walk_start_batch(coeffs, exponents, p0_roots, taus, sigma):
     return jax.vmap(lambda t, sg: _walk_start(coeffs, exponents, p0_roots, t, sg))(taus, sigma)
 
 
+def _walk_ball_start_batch(coeffs, exponents, p0_roots, taus, sigma, delta):
+    return jax.vmap(lambda t, sg, d: _walk_start(coeffs, exponents, p0_roots, t, sg, d))(taus, sigma, delta)
+
+
 def _walk_count_batch(coeffs, exponents, p0_roots, taus, sigma, omega_max, z):
     return jax.vmap(lambda t, sg, om, zz: _walk_count_point(coeffs, exponents, p0_roots, t, sg, om, (zz,)))(
         taus, sigma, omega_max, z)
 
 
 def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
-                 steps: int = AP_STEPS, max_passes: int = AP_MAX_PASSES, bar=None):
+                 steps: int = AP_STEPS, max_passes: int = AP_MAX_PASSES, bar=None, ball=None):
     """Rigorous number of roots with Re s > sigma at each point (P, m); internal codes -1 where
     the walk failed (CE ~ 0 on the line) and -2 where it did not finish in `max_passes` x `steps`
     adaptive steps. Returns (counts int64, steps used). A neutral quasi-polynomial is counted by
-    :func:`jaxctcr._neutral.walk_counts` (a line right of the essential spectrum, another tail)."""
+    :func:`jaxctcr._neutral.walk_counts` (a line right of the essential spectrum, another tail).
+
+    ``ball`` (P, K) >= 0, K the quasi-polynomial's terms: each count holds for every delay point
+    tau' with h' = E tau' >= 0 and |h'_k - h_k| <= ball_k, h = E tau (E the exponents; column 0,
+    the delay-free term, is ignored); a walk that cannot prove it for the box fails (-1)
+    (:mod:`jaxctcr._walk`, "one walk for a box of delays"). Not for neutral quasi-polynomials
+    (their roots come from infinity): every count is then -1."""
+    if ball is not None:
+        ball = np.asarray(ball, dtype=np.float64)
+        if ball.shape != (np.asarray(taus).shape[0], qp_np.coeffs.shape[0]):
+            raise ValueError(f"ball must be (P, K) = {(np.asarray(taus).shape[0], qp_np.coeffs.shape[0])}; "
+                             f"got {ball.shape}")
+        if not np.all(np.isfinite(ball) & (ball >= 0)):
+            raise ValueError("ball must be finite and >= 0")
+        if np.any(np.asarray(qp_np.exponents)[0] != 0):
+            raise ValueError("the quasi-polynomial's first term must be delay-free")
+        if qp_np.is_neutral:
+            return np.full(np.asarray(taus).shape[0], -1, dtype=np.int64), 0
     if qp_np.is_neutral:
         return _neutral.walk_counts(qp_np, taus, sigma, max_steps=int(steps) * int(max_passes)), 0
     qp = qp_arrays(qp_np)
@@ -170,7 +196,11 @@ def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
     if idx.size == 0:
         return counts, 0
     t_, s_ = taus[idx], sigma[idx]
-    om, z, f, g = runner.run(_walk_start_batch, (qp.coeffs, qp.exponents, p0r), (t_, s_))
+    if ball is None:
+        om, z, f, g = runner.run(_walk_start_batch, (qp.coeffs, qp.exponents, p0r), (t_, s_))
+    else:
+        d_ = ball[idx]
+        om, z, f, g = runner.run(_walk_ball_start_batch, (qp.coeffs, qp.exponents, p0r), (t_, s_, d_))
     active = np.arange(idx.size)
     budget = int(steps) * int(max_passes)
     used, length, k = 0, int(steps), 0
@@ -180,8 +210,13 @@ def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
             # the walks least advanced first, so that a chunk's walks finish together and the
             # chunk stops early (:func:`_walk_batch`); points are independent, results unchanged
             active = active[np.argsort(z[active].real / om[active], kind="stable")]
-        zn, fn, gn = runner.run(_walk_batch, (qp.coeffs, qp.exponents, absp, np.int32(length)),
-                                (t_[active], s_[active], om[active], z[active], f[active], g[active]))
+        if ball is None:
+            zn, fn, gn = runner.run(_walk_batch, (qp.coeffs, qp.exponents, absp, np.int32(length)),
+                                    (t_[active], s_[active], om[active], z[active], f[active], g[active]))
+        else:
+            zn, fn, gn = runner.run(_walk_ball_batch, (qp.coeffs, qp.exponents, absp, np.int32(length)),
+                                    (t_[active], s_[active], d_[active], om[active], z[active], f[active],
+                                     g[active]))
         used += length
         k += 1
         if k % 2 == 0 and k >= AP_EVEN_PASSES:

@@ -20,6 +20,42 @@ bound of |CE''|, this takes ~45 % fewer steps on the rig's window.)
 
 The batch kernel :func:`_walk_batch` runs a pass of steps at every point of a batch; the state
 between passes is (z, CE, CE') with z = w + i * (signed crossings of the negative real axis).
+
+**One walk for a box of delays** (:func:`_walk_ball_batch`, ``ball=`` of
+:func:`jaxctcr._certificate._walk_counts`). Let h = E tau be the term delays at the walk's point
+(E = the exponents, h_0 = 0: the term p_0 is delay-free) and
+B = {tau' : h' = E tau' >= 0, |h'_k - h_k| <= delta_k (k >= 1)}, a convex (so connected) set of
+delay points. At s' = sigma + i w' and tau' in B, with d_k = h'_k - h_k,
+
+    CE(s'; tau') - CE(s'; tau) = sum_{k>=1} p_k(s') e^{-s' h_k} (e^{-s' d_k} - 1),
+
+and |e^{-s' h_k}| = e^{-sigma h_k} exactly (whatever the sign of sigma), |e^z - 1| <= e^{|z|} - 1,
+|p_k(s')| <= |p_k|(|s'|) (the polynomial of the absolute coefficients): on a step [w, w + t]
+(|s'| <= r = |sigma + i (w + t)|)
+
+    |CE(s'; tau') - CE(s'; tau)| <= E(r) := sum_{k>=1} e^{-sigma h_k} |p_k|(r) (e^{r delta_k} - 1),
+
+increasing in r. So CE(s'; tau') lies in the convex set T_B = T + disc(E(r)), T the set of the
+centre's step above. The box walk takes a step only when T_B misses 0, by the same two rules with
+the perturbation added: the disc rule |v| t + Mp t^2 / 2 + E(r) <= c |f| (T_B inside the disc of
+radius c |f| about f) or the ray rule Mp t^2 / 2 + E(r) <= c d (T_B inside the c d-neighbourhood
+of the ray f + v u, u >= 0, which misses 0 by d); the steps are computed as before with the budgets
+c |f| - E(r_cap) and c d - E(r_cap) at the step's cap (a step never passes its cap, so E(r) <=
+E(r_cap)); a budget <= 0 gives t = 0 and the walk fails (-1). T subset of T_B, so the centre's own
+phase is unwrapped exactly as before: the box walk's count is the centre's count.
+The walk ends at Omega_B >= 1.05 R_B, R_B the dominance radius with the box's largest weights
+e^{-sigma h'_k} <= e^{-sigma h_k + |sigma| delta_k} (from -sigma d_k <= |sigma| delta_k) in the
+coefficients a_i: for |s| >= R_B and Re s >= sigma, |e^{-s h'_k}| = e^{-Re s h'_k} <=
+e^{-sigma h'_k} (h'_k >= 0), so |p_0(s)| > sum_{k>=1} |p_k(s) e^{-s h'_k}| and CE(s; tau') != 0
+there, for every tau' in B (no root of any tau' in B lies right of the line beyond R_B: a retarded
+quasi-polynomial has no roots coming from infinity there). Hence on the contour made of the segment
+Re s = sigma, |Im s| <= R (R >= Omega_B), and the arc |s| = R, Re s >= sigma, CE(.; tau') != 0 for
+every tau' in B (the walk covers 0 <= Im s <= Omega_B, conjugate symmetry Im s < 0 - real
+coefficients, real delays - and dominance the rest). The argument-principle count on that contour
+is an integer, continuous in tau' (CE is continuous in (s, tau') and bounded away from 0 on the
+compact contour x B), so constant on the connected B: every delay point of B has the centre's
+number of roots right of the line. (Neutral quasi-polynomials are not covered: their roots do
+come from infinity; they stay on the per-point path.)
 """
 
 from __future__ import annotations
@@ -74,30 +110,52 @@ def _line_factors(coeffs, absp, h, weights):
     return scale, third
 
 
-def _step_length(third, sigma, w, a, b, q, dray):
+def _box_perturbation(absp, weights, delta, r):
+    """E(r) = sum_{k>=1} e^{-sigma h_k} |p_k|(r) (e^{r delta_k} - 1) (module docstring, "one walk
+    for a box of delays"): a bound on |CE(s'; tau') - CE(s'; tau)| over |s'| <= r on the line and
+    every tau' of the box |h'_k - h_k| <= delta_k (weights = e^{-sigma h})."""
+    e = jnp.zeros_like(r)
+    for k in range(1, absp.shape[1]):
+        e = e + weights[k] * _hpoly(absp[0, k], r) * jnp.expm1(r * delta[k])
+    return e
+
+
+def _step_length(third, sigma, w, a, b, q, dray, box=None):
     """The longer of the disc-rule and ray-rule steps of the module docstring (a = |CE|, b = |CE'|,
     q = |CE''| at w, dray the distance from 0 to the tangent ray less the rounding margin), each
     with M3 taken on [w, w + cap] and the step capped there (valid for any cap): first the cap
-    AP_TUBE_CAP a / b, then the geometric mean of that cap and the step it gave."""
+    AP_TUBE_CAP a / b, then the geometric mean of that cap and the step it gave.
+    ``box`` = (absp, weights, delta): the box walk's steps (module docstring): both budgets less
+    the perturbation bound E at the cap's |s| (0 where nothing is left: the walk then fails); a
+    third try at an 8x shorter cap (a smaller E)."""
     c = AP_SAFETY
 
     def rules(cap):
-        M3 = _hpoly(third, jnp.sqrt(sigma * sigma + (w + cap) * (w + cap)))
+        r = jnp.sqrt(sigma * sigma + (w + cap) * (w + cap))
+        M3 = _hpoly(third, r)
         Mp = q + M3 * cap / 3.0
-        t_disc = 2.0 * c * a / (b + jnp.sqrt(b * b + 2.0 * c * a * Mp))
-        t_ray = jnp.sqrt(2.0 * c * dray / Mp)
+        ca, cd = c * a, c * dray
+        if box is not None:
+            e = _box_perturbation(*box, r)
+            ca, cd = jnp.maximum(ca - e, 0.0), jnp.maximum(cd - e, 0.0)
+        t_disc = 2.0 * ca / (b + jnp.sqrt(b * b + 2.0 * ca * Mp))
+        t_ray = jnp.sqrt(2.0 * cd / Mp)
         return jnp.minimum(jnp.maximum(t_disc, t_ray), cap)
 
     cap = jnp.minimum(AP_TUBE_CAP * a / b, 0.5 * (1.0 + jnp.abs(sigma) + w))
     t = rules(cap)
-    return jnp.maximum(t, rules(jnp.sqrt(t * cap)))
+    t = jnp.maximum(t, rules(jnp.sqrt(t * cap)))
+    if box is not None:
+        t = jnp.maximum(t, rules(0.125 * cap))
+    return t
 
 
-def _walk_step(coeffs, h, weights, factors, sigma, omega_max, st):
+def _walk_step(coeffs, h, weights, factors, sigma, omega_max, st, box=None):
     """One rigorous adaptive step of the phase walk (module docstring; h: the term delays,
     weights: e^{-sigma h}, factors: :func:`_line_factors`); st = (z, CE, CE', CE'', scale) at w,
     z = w + i * (signed crossings of the negative real axis so far). A finished walk
-    (w = omega_max) or a failed one (w NaN) is left as it is."""
+    (w = omega_max) or a failed one (w NaN) is left as it is. ``box`` = (absp, delta): the box
+    walk's step (valid for every delay point of the box, module docstring)."""
     scale_poly, third = factors
     z, f, g, f2, sc = st
     w, ph = jnp.real(z), jnp.imag(z)
@@ -109,7 +167,8 @@ def _walk_step(coeffs, h, weights, factors, sigma, omega_max, st):
     ahead = vr * fr + vi * fi
     dray = jnp.where(ahead >= 0, a, jnp.abs(vr * fi - vi * fr) / b)
     dray = jnp.maximum(dray - AP_ROUND * sc, 0.0)
-    t = _step_length(third, sigma, w, a, b, jnp.abs(f2), dray)
+    t = _step_length(third, sigma, w, a, b, jnp.abs(f2), dray,
+                     None if box is None else (box[0], weights, box[1]))
     running = w < omega_max
     w_new = jnp.minimum(w + t, omega_max)
     nfr, nfi, ngr, ngi, nqr, nqi, nscale = _ce_ds2_line(coeffs, h, weights, scale_poly, sigma, w_new)
@@ -134,14 +193,16 @@ def _walk_resume(coeffs, h, weights, factors, sigma, z, f, g):
     return z, f, g, jax.lax.complex(qr, qi), sc
 
 
-def _walk_batch(coeffs, exponents, absp, steps, taus, sigma, omega_max, z, f, g):
-    """`steps` steps of :func:`_walk_step` at every point of the batch, stopping early once every
-    walk of the batch is finished or failed (the steps left would not change any state: the same
-    result as running them). steps is a traced scalar: one compilation serves every pass length."""
+def _walk_passes(coeffs, exponents, absp, steps, taus, sigma, omega_max, z, f, g, delta=None):
     h = jax.vmap(lambda t: exponents @ t)(taus)
     weights = jnp.exp(-sigma[:, None] * h)
     factors = jax.vmap(lambda hh, ww: _line_factors(coeffs, absp, hh, ww))(h, weights)
-    step = jax.vmap(lambda hh, ww, fa, sg, om, *st: _walk_step(coeffs, hh, ww, fa, sg, om, st))
+    if delta is None:
+        step = jax.vmap(lambda hh, ww, fa, sg, om, *st: _walk_step(coeffs, hh, ww, fa, sg, om, st))
+        extra = ()
+    else:
+        step = jax.vmap(lambda hh, ww, fa, sg, om, dd, *st: _walk_step(coeffs, hh, ww, fa, sg, om, st, (absp, dd)))
+        extra = (delta,)
     resume = jax.vmap(lambda hh, ww, fa, sg, zz, ff, gg: _walk_resume(coeffs, hh, ww, fa, sg, zz, ff, gg))
 
     def walking(c):
@@ -149,8 +210,21 @@ def _walk_batch(coeffs, exponents, absp, steps, taus, sigma, omega_max, z, f, g)
         return (c[0] < steps) & jnp.any(jnp.isfinite(w) & (w < omega_max))
 
     def body(c):
-        return (c[0] + 1, *step(h, weights, factors, sigma, omega_max, *c[1:]))
+        return (c[0] + 1, *step(h, weights, factors, sigma, omega_max, *extra, *c[1:]))
 
     st = resume(h, weights, factors, sigma, z, f, g)
     _, z, f, g, _, _ = jax.lax.while_loop(walking, body, (jnp.zeros((), jnp.asarray(steps).dtype), *st))
     return z, f, g
+
+
+def _walk_batch(coeffs, exponents, absp, steps, taus, sigma, omega_max, z, f, g):
+    """`steps` steps of :func:`_walk_step` at every point of the batch, stopping early once every
+    walk of the batch is finished or failed (the steps left would not change any state: the same
+    result as running them). steps is a traced scalar: one compilation serves every pass length."""
+    return _walk_passes(coeffs, exponents, absp, steps, taus, sigma, omega_max, z, f, g)
+
+
+def _walk_ball_batch(coeffs, exponents, absp, steps, taus, sigma, delta, omega_max, z, f, g):
+    """:func:`_walk_batch` for the box walk (module docstring, "one walk for a box of delays"):
+    delta (P, K) the box's half-widths in the term delays h_k (delta[:, 0] unused)."""
+    return _walk_passes(coeffs, exponents, absp, steps, taus, sigma, omega_max, z, f, g, delta)
