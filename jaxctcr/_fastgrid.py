@@ -21,7 +21,12 @@ stages:
    sampled. Past the dominance radius the delay-free term dominates and the rest of the phase
    change is closed-form (as in :func:`jaxctcr.count_right_roots`). A point is certified when
    the count equals the tracked roots right of sigma; every other point (a missed root, a line
-   too close to a root, a multiple root) is recomputed on the robust path.
+   too close to a root, a multiple root) is recomputed on the robust path. The points are first
+   grouped into boxes of GRID_BOX x GRID_BOX neighbours with one walk per box, at its centre and on
+   a line in the gap common to the box, that proves the count right of the line for every delay
+   point of the box (:mod:`jaxctcr._walk`, "one walk for a box of delays"); a point is certified
+   by it only where that count equals its own tracked roots right of the line and the line lies
+   below 0 and below its rightmost root; every other point is walked on its own.
 
 Every per-point kernel is a single-point function vmapped once and run in fixed-size chunks
 (static shapes, one compilation per chunk size), float64 / complex128 throughout. With
@@ -63,6 +68,11 @@ if TYPE_CHECKING:  # annotations only
 
 #: Certificate budget per grid point, in passes of 16 adaptive steps (1024 steps).
 GRID_AP_PASSES = 64
+#: The certificate walks once per box of GRID_BOX x GRID_BOX neighbouring grid points (at the box's
+#: centre, on a line common to the box; :meth:`_GridRun.box_certify`); boxes of fewer than
+#: GRID_BOX_MIN points to walk go the per-point way.
+GRID_BOX = 3
+GRID_BOX_MIN = 2
 #: Roots tracked per point (one member of each conjugate pair).
 DEFAULT_KEEP = 4
 #: Minimum number of coarse (eig) nodes per axis.
@@ -422,6 +432,8 @@ class _GridRun:
     diagnosis: np.ndarray = None
     lost_total: int = 0
     n_hard: int = 0
+    n_boxes: int = 0
+    n_box_points: int = 0
     timings: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
@@ -555,12 +567,108 @@ class _GridRun:
                     s2 //= 2
         self.timings["refine_s"] = time.perf_counter() - t0
 
+    def box_certify(self, todo, sig0, mesh, chunk):
+        """3a. one walk per box of GRID_BOX x GRID_BOX neighbouring grid points (those of ``todo``,
+        flat indices, with their per-point lines sig0), at the centre of the box's delays (the
+        middle of their range per axis), on a line common to the box: the middle of the highest gap
+        of the box's tracked roots (their real parts, all its points together) that is at least half
+        as wide as the widest, below T = min(0, every point's Re s_1) and above every point's lowest
+        tracked root (a line there stays far from every tracked root of the box); without one, the
+        middle of the gap common to the points' own gaps (or, with no root below them, the lowest
+        of their lines). delta_k = the largest |h_k - h_k(centre)| over the box
+        (:func:`_walk_counts` with ``ball=``: the count then holds for every delay point of the
+        box). A point is certified where that count equals its own tracked roots right of the line
+        and the line is below 0 and below its rightmost root (so that, as on the per-point path,
+        every root right of the line is tracked and NU is exact). Returns (certified, line) over
+        todo, and the walks' most steps."""
+        n1, n2 = self.roots.shape[:2]
+        K, B, m = self.keep, GRID_BOX, self.pts.shape[-1]
+        P = todo.size
+        good = np.zeros(P, dtype=bool)
+        line = np.full(P, np.nan)
+        if P == 0:
+            return good, line, 0
+        nb1, nb2 = -(-n1 // B), -(-n2 // B)
+        ii, jj = np.unravel_index(todo, (n1, n2))
+        bi, bj = ii // B, jj // B
+        E = np.asarray(self.qp_np.exponents, dtype=np.float64)
+        roots = self.roots.reshape(-1, K)[todo]
+        pts = self.pts.reshape(-1, m)[todo]
+        with np.errstate(invalid="ignore"):
+            re = np.where(np.isfinite(roots.real), roots.real, np.nan)
+            use = np.isfinite(sig0) & np.isfinite(re[:, 0])
+            s_ = np.where(use, sig0, np.nan)
+            below = np.fmax.reduce(np.where(re < s_[:, None], re, np.nan), axis=1)
+            above = np.minimum(np.fmin.reduce(np.where(re > s_[:, None], re, np.nan), axis=1), 0.0)
+            lowest = np.fmin.reduce(re, axis=1)
+        h = pts @ E.T
+        # every per-point feature of the box rule in one (nb1 B, nb2 B, F) grid (NaN: no point),
+        # reduced over each box by NaN-ignoring fmax / fmin
+        feats = [np.where(use, 1.0, np.nan), np.where(np.isnan(below), -np.inf, below), above, sig0,
+                 re[:, 0], lowest]
+        F0 = len(feats)
+        cols = np.column_stack(feats + [re[:, j] for j in range(K)] + [pts[:, j] for j in range(m)]
+                               + [h[:, j] for j in range(E.shape[0])])
+        cols[~use] = np.nan
+        g = np.full((nb1 * B, nb2 * B, cols.shape[1]), np.nan)
+        g[ii, jj] = cols
+        g = g.reshape(nb1, B, nb2, B, cols.shape[1])
+        gmax = np.fmax.reduce(np.fmax.reduce(g, axis=3), axis=1)          # (nb1, nb2, F)
+        gmin = np.fmin.reduce(np.fmin.reduce(g, axis=3), axis=1)
+        cnt = np.sum(np.isfinite(g[..., 0]), axis=(1, 3))
+        lo, hi, smin = gmax[..., 1], gmin[..., 2], gmin[..., 3]
+        with np.errstate(invalid="ignore"):
+            # the middle of the common gap; without a root below it, the lowest of the box's lines
+            # (below every point's next root above); no common gap: the box is not walked
+            sig_b = np.where(np.isfinite(lo), 0.5 * (lo + hi), smin)
+            walk = (lo < hi) & np.isfinite(sig_b) & (sig_b < hi)
+            # better, where there is one: the highest wide gap of the box's roots (docstring)
+            T = np.minimum(gmin[..., 4], 0.0)
+            L = gmax[..., 5]
+            R = g[..., F0:F0 + K].transpose(0, 2, 1, 3, 4).reshape(nb1, nb2, B * B * K)
+            R = np.where((R < T[..., None]) & (R >= L[..., None]), R, -np.inf)
+            vals = -np.sort(-np.concatenate([T[..., None], R], axis=-1), axis=-1)   # descending, T first
+            gaps = vals[..., :-1] - vals[..., 1:]
+        gaps = np.where(np.isfinite(gaps), gaps, -1.0)
+        widest = gaps.max(axis=-1)
+        pick = np.argmax(gaps >= 0.5 * widest[..., None], axis=-1)[..., None]
+        sig_g = 0.5 * (np.take_along_axis(vals, pick, -1) + np.take_along_axis(vals, pick + 1, -1))[..., 0]
+        has = widest > 0
+        sig_b = np.where(has, sig_g, sig_b)
+        walk = (cnt >= GRID_BOX_MIN) & np.where(has, np.isfinite(sig_b), walk)
+        # the box's centre (the middle of its delays' range) and half-widths in the term delays
+        # (h is linear in tau: its extremes over the box's points are those of the columns)
+        wi, wj = np.nonzero(walk)
+        pt0 = F0 + K
+        centre = 0.5 * (gmin[wi, wj, pt0:pt0 + m] + gmax[wi, wj, pt0:pt0 + m])
+        hc = centre @ E.T
+        delta = np.maximum(gmax[wi, wj, pt0 + m:] - hc, hc - gmin[wi, wj, pt0 + m:])
+        delta = np.maximum(delta, 0.0)
+        zb = np.full((nb1, nb2), -1, dtype=np.int64)
+        steps = 0
+        if wi.size:
+            zb[wi, wj], steps = _walk_counts(self.qp_np, centre, sig_b[wi, wj], mesh=mesh, chunk=chunk,
+                                             max_passes=GRID_AP_PASSES, ball=delta)
+        self.n_boxes = int(wi.size)
+        # each point's tracked roots right of its box's line (complex roots count twice, as in
+        # _gap_line)
+        lb, zp = sig_b[bi, bj], zb[bi, bj]
+        with np.errstate(invalid="ignore"):
+            is_real = np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))
+            right = np.isfinite(roots.real) & (roots.real > lb[:, None])
+            expected = np.sum(np.where(right, np.where(is_real, 1, 2), 0), axis=1)
+            good = use & (zp >= 0) & (zp == expected) & (lb < 0) & (lb < re[:, 0])
+        line[good] = lb[good]
+        return good, line, steps
+
     def certify(self, mesh, chunk):
-        """3. certificate. Walk 1 on a line below min(Re s_1, 0): certifies the rightmost root and
-        NU at once when the tracked roots are all the roots right of it. Where it does not, and the
-        point is unstable: walk A below s_1 (the rightmost root) and walk B on Re s = 0 (NU is its
-        count). Returns (certificate lines, NU, the walks' most steps, the points walked twice)
-        over the flattened grid, and the unconfirmed points' flat indices."""
+        """3. certificate. First one walk per box of neighbouring points (:meth:`box_certify`); the
+        points it does not certify are walked one by one: walk 1 on a line below min(Re s_1, 0)
+        certifies the rightmost root and NU at once when the tracked roots are all the roots right
+        of it. Where it does not, and the point is unstable: walk A below s_1 (the rightmost root)
+        and walk B on Re s = 0 (NU is its count). Returns (certificate lines, NU, the walks' most
+        steps, the points walked twice) over the flattened grid, and the unconfirmed points' flat
+        indices."""
         t0 = time.perf_counter()
         total = self.roots.shape[0] * self.roots.shape[1]
         flat_roots = self.roots.reshape(-1, self.keep)
@@ -569,11 +677,19 @@ class _GridRun:
         nu = _nu_numpy(flat_roots)
         todo = np.nonzero(~self.recomputed.reshape(-1))[0]
         sig0, exp0 = self.runner.run(_line_batch, (), (flat_roots[todo],), static=(("cut_at_zero", True),))
-        # a short budget: a point whose walk is hard is recomputed on the robust path anyway
-        z0, walk_steps = _walk_counts(self.qp_np, flat_pts[todo], sig0, mesh=mesh, chunk=chunk, bar=self.bar,
-                                      max_passes=GRID_AP_PASSES)
-        good = (z0 >= 0) & (z0 == exp0)
-        line_t = np.where(good, sig0, np.nan)
+        good, line_t, walk_steps = self.box_certify(todo, sig0, mesh, chunk)
+        self.n_box_points = int(good.sum())
+        self.timings["certificate_box_s"] = time.perf_counter() - t0
+        self.bar.update(self.n_box_points)
+        rest = np.nonzero(~good)[0]
+        if rest.size:
+            # a short budget: a point whose walk is hard is recomputed on the robust path anyway
+            z0, st1 = _walk_counts(self.qp_np, flat_pts[todo[rest]], sig0[rest], mesh=mesh, chunk=chunk,
+                                   bar=self.bar, max_passes=GRID_AP_PASSES)
+            ok0 = (z0 >= 0) & (z0 == exp0[rest])
+            good[rest] = ok0
+            line_t[rest] = np.where(ok0, sig0[rest], np.nan)
+            walk_steps = max(walk_steps, st1)
         nu_t = _nu_numpy(flat_roots[todo])
         retry = np.nonzero(~good & (flat_roots[todo, 0].real > 0))[0]
         if retry.size:
@@ -683,6 +799,8 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
         "full_refinements": int(run.n_hard),
         "certificate_max_steps": int(walk_steps),
         "certificate_second_walks": int(n_retry),
+        "certificate_boxes": int(run.n_boxes),
+        "certificate_box_points": int(run.n_box_points),
         "devices": int(run.runner.n_dev),
         "timings_s": {k: round(float(v), 4) for k, v in run.timings.items()},
     }
