@@ -70,7 +70,7 @@ if TYPE_CHECKING:  # annotations only
 GRID_AP_PASSES = 64
 #: The certificate walks once per box of GRID_BOX x GRID_BOX neighbouring grid points (at the box's
 #: centre, on a line common to the box; :meth:`_GridRun.box_certify`); boxes of fewer than
-#: GRID_BOX_MIN points to walk go the per-point way.
+#: GRID_BOX_MIN points to walk go the per-point way (GRID_BOX_MIN above GRID_BOX^2: no boxes).
 GRID_BOX = 3
 GRID_BOX_MIN = 2
 #: Roots tracked per point (one member of each conjugate pair).
@@ -571,11 +571,13 @@ class _GridRun:
         """3a. one walk per box of GRID_BOX x GRID_BOX neighbouring grid points (those of ``todo``,
         flat indices, with their per-point lines sig0), at the centre of the box's delays (the
         middle of their range per axis), on a line common to the box: the middle of the highest gap
-        of the box's tracked roots (their real parts, all its points together) that is at least half
-        as wide as the widest, below T = min(0, every point's Re s_1) and above every point's lowest
-        tracked root (a line there stays far from every tracked root of the box); without one, the
-        middle of the gap common to the points' own gaps (or, with no root below them, the lowest
-        of their lines). delta_k = the largest |h_k - h_k(centre)| over the box
+        of the box's tracked roots (their real parts, all its points together) that is at least 0.9
+        times as wide as the widest (deeper lines walk further and fail more often), below T = the lowest of the box's per-point lines (each below 0 and
+        below its point's Re s_1) and above every point's lowest tracked root (a line there stays
+        far from every tracked root of the box); without one, T itself. The line is never above a
+        point's own per-point line, so a point it certifies has every root right of its per-point
+        line tracked too: what the per-point walk would prove, and more. delta_k = the largest
+        |h_k - h_k(centre)| over the box
         (:func:`_walk_counts` with ``ball=``: the count then holds for every delay point of the
         box). A point is certified where that count equals its own tracked roots right of the line
         and the line is below 0 and below its rightmost root (so that, as on the per-point path,
@@ -589,61 +591,57 @@ class _GridRun:
         if P == 0:
             return good, line, 0
         nb1, nb2 = -(-n1 // B), -(-n2 // B)
-        ii, jj = np.unravel_index(todo, (n1, n2))
-        bi, bj = ii // B, jj // B
         E = np.asarray(self.qp_np.exponents, dtype=np.float64)
-        roots = self.roots.reshape(-1, K)[todo]
-        pts = self.pts.reshape(-1, m)[todo]
+        # per-point features on the whole grid, padded to whole boxes (NaN: no point to walk)
+        N1, N2 = nb1 * B, nb2 * B
+        sg = np.full(N1 * N2, np.nan)
+        ii, jj = np.unravel_index(todo, (n1, n2))
+        sg[ii * N2 + jj] = sig0
+        sg = sg.reshape(N1, N2)
+        roots = np.full((N1, N2, K), np.nan + 0j)
+        roots[:n1, :n2] = self.roots
+        pts = np.zeros((N1, N2, m))
+        pts[:n1, :n2] = self.pts
         with np.errstate(invalid="ignore"):
             re = np.where(np.isfinite(roots.real), roots.real, np.nan)
-            use = np.isfinite(sig0) & np.isfinite(re[:, 0])
-            s_ = np.where(use, sig0, np.nan)
-            below = np.fmax.reduce(np.where(re < s_[:, None], re, np.nan), axis=1)
-            above = np.minimum(np.fmin.reduce(np.where(re > s_[:, None], re, np.nan), axis=1), 0.0)
-            lowest = np.fmin.reduce(re, axis=1)
+            use = np.isfinite(sg) & np.isfinite(re[..., 0])
+            lowest = np.fmin.reduce(re, axis=-1)
         h = pts @ E.T
-        # every per-point feature of the box rule in one (nb1 B, nb2 B, F) grid (NaN: no point),
-        # reduced over each box by NaN-ignoring fmax / fmin
-        feats = [np.where(use, 1.0, np.nan), np.where(np.isnan(below), -np.inf, below), above, sig0,
-                 re[:, 0], lowest]
-        F0 = len(feats)
-        cols = np.column_stack(feats + [re[:, j] for j in range(K)] + [pts[:, j] for j in range(m)]
-                               + [h[:, j] for j in range(E.shape[0])])
-        cols[~use] = np.nan
-        g = np.full((nb1 * B, nb2 * B, cols.shape[1]), np.nan)
-        g[ii, jj] = cols
-        g = g.reshape(nb1, B, nb2, B, cols.shape[1])
-        gmax = np.fmax.reduce(np.fmax.reduce(g, axis=3), axis=1)          # (nb1, nb2, F)
-        gmin = np.fmin.reduce(np.fmin.reduce(g, axis=3), axis=1)
-        cnt = np.sum(np.isfinite(g[..., 0]), axis=(1, 3))
-        lo, hi, smin = gmax[..., 1], gmin[..., 2], gmin[..., 3]
+        nan = np.where(use, 0.0, np.nan)[..., None]                       # NaN where no point
+
+        def over_boxes(op, a):
+            """op (fmax / fmin: NaN-ignoring) over each box of the (N1, N2, F) grid a."""
+            out = a[0::B, 0::B]
+            for i in range(B):
+                for j in range(B):
+                    if i or j:
+                        out = op(out, a[i::B, j::B])
+            return out
+
+        up = over_boxes(np.fmax, np.concatenate([lowest[..., None], pts, h], axis=-1) + nan)
+        dn = over_boxes(np.fmin, np.concatenate([sg[..., None], pts, h], axis=-1) + nan)
+        cnt = sum(use[i::B, j::B].astype(np.int64) for i in range(B) for j in range(B))
+        L, smin = up[..., 0], dn[..., 0]
+        T = np.minimum(smin, 0.0)                 # the box's lowest line (each below 0 and its s_1)
         with np.errstate(invalid="ignore"):
-            # the middle of the common gap; without a root below it, the lowest of the box's lines
-            # (below every point's next root above); no common gap: the box is not walked
-            sig_b = np.where(np.isfinite(lo), 0.5 * (lo + hi), smin)
-            walk = (lo < hi) & np.isfinite(sig_b) & (sig_b < hi)
-            # better, where there is one: the highest wide gap of the box's roots (docstring)
-            T = np.minimum(gmin[..., 4], 0.0)
-            L = gmax[..., 5]
-            R = g[..., F0:F0 + K].transpose(0, 2, 1, 3, 4).reshape(nb1, nb2, B * B * K)
+            # the highest wide gap of the box's roots below T (docstring)
+            R = np.concatenate([np.where(use[i::B, j::B, None], re[i::B, j::B], np.nan)
+                                for i in range(B) for j in range(B)], axis=-1)
             R = np.where((R < T[..., None]) & (R >= L[..., None]), R, -np.inf)
             vals = -np.sort(-np.concatenate([T[..., None], R], axis=-1), axis=-1)   # descending, T first
             gaps = vals[..., :-1] - vals[..., 1:]
         gaps = np.where(np.isfinite(gaps), gaps, -1.0)
         widest = gaps.max(axis=-1)
-        pick = np.argmax(gaps >= 0.5 * widest[..., None], axis=-1)[..., None]
+        pick = np.argmax(gaps >= 0.9 * widest[..., None], axis=-1)[..., None]
         sig_g = 0.5 * (np.take_along_axis(vals, pick, -1) + np.take_along_axis(vals, pick + 1, -1))[..., 0]
-        has = widest > 0
-        sig_b = np.where(has, sig_g, sig_b)
-        walk = (cnt >= GRID_BOX_MIN) & np.where(has, np.isfinite(sig_b), walk)
+        sig_b = np.where(widest > 0, sig_g, smin)
+        walk = (cnt >= GRID_BOX_MIN) & np.isfinite(sig_b)
         # the box's centre (the middle of its delays' range) and half-widths in the term delays
         # (h is linear in tau: its extremes over the box's points are those of the columns)
         wi, wj = np.nonzero(walk)
-        pt0 = F0 + K
-        centre = 0.5 * (gmin[wi, wj, pt0:pt0 + m] + gmax[wi, wj, pt0:pt0 + m])
+        centre = 0.5 * (dn[wi, wj, 1:1 + m] + up[wi, wj, 1:1 + m])
         hc = centre @ E.T
-        delta = np.maximum(gmax[wi, wj, pt0 + m:] - hc, hc - gmin[wi, wj, pt0 + m:])
-        delta = np.maximum(delta, 0.0)
+        delta = np.maximum(np.maximum(up[wi, wj, 1 + m:] - hc, hc - dn[wi, wj, 1 + m:]), 0.0)
         zb = np.full((nb1, nb2), -1, dtype=np.int64)
         steps = 0
         if wi.size:
@@ -652,12 +650,14 @@ class _GridRun:
         self.n_boxes = int(wi.size)
         # each point's tracked roots right of its box's line (complex roots count twice, as in
         # _gap_line)
+        bi, bj = ii // B, jj // B
         lb, zp = sig_b[bi, bj], zb[bi, bj]
+        r = self.roots.reshape(-1, K)[todo]
         with np.errstate(invalid="ignore"):
-            is_real = np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))
-            right = np.isfinite(roots.real) & (roots.real > lb[:, None])
+            is_real = np.abs(r.imag) <= 1e-9 * np.maximum(1.0, np.abs(r))
+            right = np.isfinite(r.real) & (r.real > lb[:, None])
             expected = np.sum(np.where(right, np.where(is_real, 1, 2), 0), axis=1)
-            good = use & (zp >= 0) & (zp == expected) & (lb < 0) & (lb < re[:, 0])
+            good = use[ii, jj] & (zp >= 0) & (zp == expected) & (lb < 0) & (lb < r[:, 0].real)
         line[good] = lb[good]
         return good, line, steps
 
