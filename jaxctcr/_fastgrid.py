@@ -571,8 +571,9 @@ class _GridRun:
         """3a. one walk per box of GRID_BOX x GRID_BOX neighbouring grid points (those of ``todo``,
         flat indices, with their per-point lines sig0), at the centre of the box's delays (the
         middle of their range per axis), on a line common to the box: the middle of the highest gap
-        of the box's tracked roots (their real parts, all its points together) that is at least 0.9
-        times as wide as the widest (deeper lines walk further and fail more often), below T = the lowest of the box's per-point lines (each below 0 and
+        of the box's tracked roots (their real parts, all its points together) that scores at least
+        0.9 of the best, a gap's score its width over sqrt(1 + its depth below T) (deeper lines walk
+        further, and miss roots more often), below T = the lowest of the box's per-point lines (each below 0 and
         below its point's Re s_1) and above every point's lowest tracked root (a line there stays
         far from every tracked root of the box); without one, T itself. The line is never above a
         point's own per-point line, so a point it certifies has every root right of its per-point
@@ -630,11 +631,12 @@ class _GridRun:
             R = np.where((R < T[..., None]) & (R >= L[..., None]), R, -np.inf)
             vals = -np.sort(-np.concatenate([T[..., None], R], axis=-1), axis=-1)   # descending, T first
             gaps = vals[..., :-1] - vals[..., 1:]
-        gaps = np.where(np.isfinite(gaps), gaps, -1.0)
-        widest = gaps.max(axis=-1)
-        pick = np.argmax(gaps >= 0.9 * widest[..., None], axis=-1)[..., None]
-        sig_g = 0.5 * (np.take_along_axis(vals, pick, -1) + np.take_along_axis(vals, pick + 1, -1))[..., 0]
-        sig_b = np.where(widest > 0, sig_g, smin)
+            mids = 0.5 * (vals[..., :-1] + vals[..., 1:])
+            # a gap's width over the square root of its depth below T (1 + T - mid >= 1)
+            score = np.where(np.isfinite(gaps) & (gaps > 0), gaps / np.sqrt(1.0 + T[..., None] - mids), -1.0)
+        best = score.max(axis=-1)
+        pick = np.argmax(score >= 0.9 * best[..., None], axis=-1)[..., None]
+        sig_b = np.where(best > 0, np.take_along_axis(mids, pick, -1)[..., 0], smin)
         walk = (cnt >= GRID_BOX_MIN) & np.isfinite(sig_b)
         # the box's centre (the middle of its delays' range) and half-widths in the term delays
         # (h is linear in tau: its extremes over the box's points are those of the columns)

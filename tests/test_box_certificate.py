@@ -1,0 +1,177 @@
+"""One certificate walk for a box of delays (quasi-polynomial): jaxctcr._walk's "one walk for a box
+of delays", jaxctcr._certificate._walk_counts(ball=) and its use by the certified grid
+(jaxctcr._fastgrid._GridRun.box_certify).
+
+* the box walk's count equals the per-point walk's count at every point of the box (its grid
+  points and the corners of its h-box), on rig boxes and on random 2-delay quasi-polynomials, and
+  the per-point count agrees with an independent sampled count;
+* a box across which a root crosses the line fails (-1) (the count is not the same over the box);
+* the certified grid with boxes is identical (roots, NU, verified) to the per-point certificate
+  (boxes off), with info saying how many points the boxes certified, and both agree with the
+  robust per-point path on a sample."""
+
+import numpy as np
+import pytest
+
+import jaxctcr
+from jaxctcr import QuasiPolynomial, rightmost_roots
+from jaxctcr import _fastgrid as F
+from jaxctcr._certificate import _p0_roots, _sampled_counts
+from jaxctcr._certificate import _walk_counts as _walk_counts_raw
+from jaxctcr._charfun import qp_arrays, x64
+from jaxctcr._system import as_linear_dde
+
+SP = 0.18 / 999                      # the default 1000 x 1000 map's spacing of tau1 (tau2: 0.17 / 999)
+
+
+def _walk_counts(*args, **kwargs):
+    with x64():
+        return _walk_counts_raw(*args, **kwargs)
+
+
+def _boxes(rng, n, lo, hi, spacing):
+    """n boxes of 3 x 3 grid points with the given spacing, centres uniform in [lo, hi]^2: (centres
+    (n, 2), points (n, 9, 2))."""
+    c = rng.uniform(lo, hi, size=(n, 2))
+    off = np.array([[i, j] for i in (-1, 0, 1) for j in (-1, 0, 1)], dtype=float) * spacing
+    return c, c[:, None, :] + off[None]
+
+
+def _delta(qp, centres, members):
+    """The box half-widths in the term delays h = E tau over each box's points (the corners of a
+    3 x 3 box: h is linear)."""
+    E = np.asarray(qp.exponents, dtype=np.float64)
+    return np.abs(members @ E.T - (centres @ E.T)[:, None, :]).max(axis=1)
+
+
+def _check_boxes(qp, centres, members, sigma, min_ok):
+    """The box walk's count at every point of its box equals the per-point walk's count there."""
+    d = _delta(qp, centres, members)
+    zb, _ = _walk_counts(qp, centres, sigma, ball=d, max_passes=256)
+    zc, _ = _walk_counts(qp, centres, sigma, max_passes=256)
+    ok = zb >= 0
+    assert ok.mean() >= min_ok, ok.mean()
+    assert (zc[ok] == zb[ok]).all()                   # the box count is the centre's count
+    # every grid point of each box, and the corners of its h-box (h = E tau: the corners in tau of
+    # a box of points on the tau grid are its extreme points)
+    sp = np.ptp(members, axis=1) / 2
+    corners = centres[:, None, :] + np.array([[-1, -1], [-1, 1], [1, -1], [1, 1]])[None] * sp[:, None, :]
+    pts = np.concatenate([members, corners], axis=1)            # (n, 13, 2)
+    n, k = pts.shape[:2]
+    zp, _ = _walk_counts(qp, pts.reshape(-1, 2), np.repeat(sigma, k), max_passes=256)
+    zp = zp.reshape(n, k)
+    assert (zp[ok] >= 0).all()
+    assert (zp[ok] == zb[ok, None]).all()
+    return zb, zp
+
+
+def test_box_count_equals_point_counts_on_rig_boxes(rig):
+    qp = as_linear_dde(rig).qp
+    rng = np.random.default_rng(3)
+    centres, members = _boxes(rng, 48, SP, 0.17 - SP, SP)
+    sigma = rng.uniform(-4.0, -0.05, size=48)
+    zb, zp = _check_boxes(qp, centres, members, sigma, min_ok=0.6)
+    # an independent count (sampled phase, not the walk) at the centres
+    with x64():
+        qa = qp_arrays(qp)
+        ref = _sampled_counts(qa, _p0_roots(qp), centres, sigma)
+    ok = (zb >= 0) & (ref >= 0)
+    assert ok.sum() >= 30 and (ref[ok] == zb[ok]).all()
+    # boxes of the 1000-point map's spacing at the rig's window: distinct counts occur
+    assert len(np.unique(zb[zb >= 0])) >= 2
+
+
+def test_box_count_equals_point_counts_on_random_quasi_polynomials():
+    rng = np.random.default_rng(11)
+    checked = 0
+    for trial in range(3):
+        # s^3 + a2 s^2 + a1 s + a0 + (b1 s + b0) e^{-s tau1} + (c1 s + c0) e^{-s tau2}
+        #   (+ d0 e^{-s (tau1 + tau2)} in half of them)
+        p0 = [1.0, *rng.uniform(0.5, 4.0, 3)]
+        terms = [p0, list(rng.uniform(-2, 2, 2)), list(rng.uniform(-2, 2, 2))]
+        exps = [[0, 0], [1, 0], [0, 1]]
+        if trial % 2:
+            terms.append([rng.uniform(-1, 1)])
+            exps.append([1, 1])
+        qp = QuasiPolynomial(exps, terms)
+        centres, members = _boxes(rng, 16, 0.02, 0.8, 0.003)
+        sigma = rng.uniform(-1.5, 0.2, size=16)
+        zb, _ = _check_boxes(qp, centres, members, sigma, min_ok=0.5)
+        with x64():
+            ref = _sampled_counts(qp_arrays(qp), _p0_roots(qp), centres, sigma)
+        ok = (zb >= 0) & (ref >= 0)
+        assert (ref[ok] == zb[ok]).all()
+        checked += int(ok.sum())
+    assert checked >= 24
+
+
+def _crossing_box(rig):
+    """A rig box across which the rightmost root crosses the line: (qp, centre, corner, sigma, delta,
+    per-point counts at the centre and at the corner)."""
+    qp = as_linear_dde(rig).qp
+    centre = np.array([0.09, 0.085])
+    corner = centre + np.array([0.004, 0.004])
+    res = rightmost_roots(rig, np.stack([centre, corner]), count=1)
+    assert res.verified.all()
+    re_c, re_k = res.roots[:, 0].real
+    assert abs(re_c - re_k) > 1e-3                     # the root moves across the box
+    sigma = 0.5 * (re_c + re_k)                        # the line between its two positions
+    delta = _delta(qp, centre[None], np.stack([centre - (corner - centre), corner])[None])
+    z, _ = _walk_counts(qp, np.stack([centre, corner]), np.full(2, sigma))
+    assert (z >= 0).all() and z[0] != z[1]             # the counts differ inside the box
+    return qp, centre, corner, sigma, delta, z
+
+
+def test_box_walk_fails_where_a_root_crosses_the_line(rig):
+    qp, centre, corner, sigma, delta, z = _crossing_box(rig)
+    zb, _ = _walk_counts(qp, centre[None], np.array([sigma]), ball=delta)
+    # no count can hold for the whole box: the walk must fail (without the perturbation term in
+    # the step rules the box walk is the centre's walk and returns z[0], wrong at the corner)
+    assert zb[0] == -1
+    # the same box shrunk so that the root stays right of (or left of) the line: it certifies
+    zs, _ = _walk_counts(qp, centre[None], np.array([sigma]), ball=delta * 1e-3)
+    assert zs[0] == z[0]
+
+
+def test_box_walk_refuses_neutral_and_bad_boxes():
+    neutral = QuasiPolynomial([[0], [1]], [[1.0, 1.0], [0.5, 0.2]])          # s + 1 + (0.5 s + 0.2) e^{-s tau}
+    assert neutral.is_neutral
+    z, _ = _walk_counts(neutral, np.array([[0.5]]), np.array([-0.1]), ball=np.array([[0.0, 0.01]]))
+    assert (z == -1).all()
+    qp = QuasiPolynomial([[0], [1]], [[1.0, 1.0], [0.5]])
+    with pytest.raises(ValueError):
+        _walk_counts(qp, np.array([[0.5]]), np.array([-0.1]), ball=np.array([[0.01]]))       # not (P, K)
+    with pytest.raises(ValueError):
+        _walk_counts(qp, np.array([[0.5]]), np.array([-0.1]), ball=np.array([[0.0, -0.01]]))  # negative
+
+
+def test_certified_grid_with_boxes_equals_the_per_point_certificate(rig, monkeypatch):
+    # a 60 x 54 patch of the default 1000 x 1000 map (its spacing), at an unstable corner and a
+    # stable middle
+    g1, g2 = np.linspace(0, 0.18, 1000), np.linspace(0, 0.17, 1000)
+    for i0, j0 in ((0, 0), (430, 400)):
+        pts = jaxctcr.delay_grid(2, g1[i0:i0 + 60], g2[j0:j0 + 54])[0]
+        fb = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+        with monkeypatch.context() as mp:
+            mp.setattr(F, "GRID_BOX_MIN", F.GRID_BOX ** 2 + 1)         # no boxes: the per-point walks
+            fp = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+        assert fp.info["certificate_box_points"] == 0 and fp.info["certificate_boxes"] == 0
+        n_box = fb.info["certificate_box_points"]
+        assert n_box >= 0.4 * pts.shape[0] * pts.shape[1], n_box        # 100 % and 53 % when written
+        assert fb.info["certificate_boxes"] <= 20 * 18
+        for name in ("roots", "nu", "verified", "candidates", "recomputed"):
+            a, b = getattr(fb, name), getattr(fp, name)
+            assert np.array_equal(a, b, equal_nan=True), name
+        # a box line is never above the point's own per-point line
+        ok = fb.verified & ~fb.recomputed
+        assert (fb.certificate_line[ok] <= fp.certificate_line[ok]).all()
+        assert (fb.certificate_line[ok] < 0).all()
+        # the robust per-point path (eig + its own certificate) on a sample
+        rng = np.random.default_rng(i0)
+        flat = pts.reshape(-1, 2)
+        sample = rng.choice(flat.shape[0], 12, replace=False)
+        ref = rightmost_roots(rig, flat[sample], count=1)
+        assert ref.verified.all()
+        got = fb.roots.reshape(-1, fb.roots.shape[-1])[sample, 0]
+        assert np.max(np.abs(got - ref.roots[:, 0])) < 1e-8
+        assert np.array_equal(fb.nu.reshape(-1)[sample], ref.nu)
