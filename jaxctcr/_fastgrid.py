@@ -73,6 +73,9 @@ GRID_AP_PASSES = 64
 #: GRID_BOX_MIN points to walk go the per-point way (GRID_BOX_MIN above GRID_BOX^2: no boxes).
 GRID_BOX = 3
 GRID_BOX_MIN = 2
+#: The box walks' step budget (units of 16 steps; 128 steps: on the rig's 1000 x 1000 window a box
+#: walk that needs more nearly never finishes, and its points walk on their own anyway).
+GRID_BOX_PASSES = 8
 #: Roots tracked per point (one member of each conjugate pair).
 DEFAULT_KEEP = 4
 #: Minimum number of coarse (eig) nodes per axis.
@@ -648,7 +651,7 @@ class _GridRun:
         steps = 0
         if wi.size:
             zb[wi, wj], steps = _walk_counts(self.qp_np, centre, sig_b[wi, wj], mesh=mesh, chunk=chunk,
-                                             max_passes=GRID_AP_PASSES, ball=delta)
+                                             max_passes=GRID_BOX_PASSES, ball=delta)
         self.n_boxes = int(wi.size)
         # each point's tracked roots right of its box's line (complex roots count twice, as in
         # _gap_line)
