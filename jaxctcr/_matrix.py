@@ -36,11 +36,7 @@ here every quantity comes from an LU factorisation of the n x n matrix, O(n^3) a
   |mu_i| < 1 and |arg det(I + X(t'))| < pi on [0, t] (each term grows with t'): the step is the
   larger of the two. Past
   Omega = mu / TAIL_NUCLEAR, mu = ||A0||_* + sum_l ||A_l||_* e^{-sigma h_l} (and >= 1; it was 2 mu),
-  det Delta = s^n det(I - M/s) with ||M/s||_* <= mu / |s| <= TAIL_NUCLEAR = 0.9
-#: The ball walk (one count for all delays near a point): ||X||_F stays below this (< 1).
-BALL_NORM = 0.9
-#: Steps of one pass of walk_counts' batch (a lane whose walk ended is refilled between passes).
-WALK_PASS = 16 < 1: the eigenvalues
+  det Delta = s^n det(I - M/s) with ||M/s||_* <= mu / |s| <= TAIL_NUCLEAR = 0.9 < 1: the eigenvalues
   nu_i of M/s have sum |nu_i| <= 0.9, so det(I - M/s) = prod (1 - nu_i) never vanishes, its phase
   Im tr Log(I - M/s) (continuous while ||M/s||_2 < 1) is at most sum asin|nu_i| <= asin(0.9) < pi/2
   (asin convex on [0, 1], asin 0 = 0: superadditive) and tends to 0 as |s| -> inf: the rest of the
