@@ -13,6 +13,7 @@ Both the per-point path (:func:`jaxctcr.rightmost_roots`) and the grid path
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +27,11 @@ from . import _matrix, _neutral
 from ._walk import (AP_PASS_CAP, AP_ROUND, AP_SAFETY, AP_STEPS, AP_TUBE_CAP, _abs_polys,  # noqa: F401
                     _line_factors, _step_length, _walk_ball_batch, _walk_batch, _walk_resume, _walk_step)
 from ._system import as_linear_dde, check_taus
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+
+    from ._system import DelaySystem, QuasiPolynomial
 
 #: Certificate: adaptive steps in the first pass (later passes grow 4x every two passes, up to
 #: AP_PASS_CAP steps), and the budget AP_STEPS x AP_MAX_PASSES steps before a point is given up
@@ -260,7 +266,8 @@ def certify_counts(system, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK
 
 
 @with_x64
-def count_right_roots(system, taus, sigma=0.0, *, max_passes: int = AP_MAX_PASSES):  # noqa: D417
+def count_right_roots(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, sigma: ArrayLike = 0.0, *,  # noqa: D417
+                      max_passes: int = AP_MAX_PASSES) -> np.ndarray:
     """Number of characteristic roots with Re s > sigma at every delay point (argument principle,
     rigorous adaptive walk along Re s = sigma; see the module docstring).
 

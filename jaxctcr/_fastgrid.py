@@ -59,7 +59,8 @@ from ._charfun import qp_arrays, require_f64, with_x64
 from ._progress import progress_bar
 from ._realce import _ce_ds, _horner_real, _sincos
 from ._roots import ORDER_LADDER, RESIDUAL_TOL, rightmost_roots
-from ._system import as_linear_dde, check_taus
+from ._system import as_linear_dde
+from ._validate import check_taus, integer
 
 if TYPE_CHECKING:  # annotations only
     from numpy.typing import ArrayLike
@@ -754,8 +755,7 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
     _refuse_neutral(system, "fast_rightmost_grid")
     if mode not in ("fast", "certified"):
         raise ValueError(f"mode must be 'fast' or 'certified' here; got {mode!r}")
-    if not isinstance(keep, (int, np.integer)) or keep < 1:
-        raise ValueError(f"keep must be a positive integer; got {keep!r}")
+    keep = integer(keep, "keep", 1, "roots per point")
     dde = as_linear_dde(system)
     pts = check_taus(pts, dde.n_delays)
     if pts.ndim != 3:

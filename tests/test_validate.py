@@ -1,8 +1,8 @@
 """One validation module (issue 15): the argument checks live in jaxctcr._validate, with one rule for
 each kind of value, and the public functions refuse bad values before computing anything.
 
-Before the move the integer checks differed per function: ``schedule(starts=True)`` and
-``simulate(substeps=True)`` were taken as 1 while
+Before the move the integer checks differed per function: ``schedule(starts=True)``,
+``simulate(substeps=True)`` and ``fast_rightmost_grid(keep=True)`` were taken as 1 while
 ``rightmost_roots(count=True)`` was refused; ``simulate(duration="20")`` was read as a number. The
 tests below fail on that old behaviour."""
 
@@ -70,6 +70,7 @@ RIG_WINDOW = [(0.007, 0.1), (0.007, 0.1)]
     (lambda: jaxctcr.simulate([0.01, 0.01], 1.0, sample_period=True), "sample_period"),
     (lambda: jaxctcr.simulate([0.01, 0.01], 1.0, amplitude=float("nan")), "amplitude"),
     (lambda: jaxctcr.platoon(True), "n_vehicles"),
+    (lambda: jaxctcr.fast_rightmost_grid(jaxctcr.cart_pendulum(), np.full((3, 3, 2), 0.01), keep=True), "keep"),
 ])
 def test_public_functions_refuse_before_computing(call, name):
     with pytest.raises(ValueError, match=rf"^{name} must be "):
