@@ -45,6 +45,7 @@ def clear_caches():
     for name in ("_PIECES_CACHE", "_FINAL_CACHE"):
         getattr(_cross_offspring, name, {}).clear()
     getattr(_cross_set, "_FULL_SET_CACHE", {}).clear()
+    getattr(_cross_set, "_INTERVALS_CACHE", {}).clear()
 
 
 def dense3(n, seed=0):

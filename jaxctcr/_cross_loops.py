@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._cross_kernels import (TWO_PI, _F, _affine_kernel2_batch, _ce, _gauss_newton_step, _padded, _residual_point,
-                             _scaled_jac, _solve2)
+from ._cross_kernels import (TWO_PI, _F, _affine_kernel2_batch, _ce, _gauss_newton_step, _padded, _residual_batch,
+                             _residual_point, _scaled_jac, _solve2)
 from ._cache import CachedKernel
 from ._cross_problem import Reduced
 from ._memo import Memo
@@ -36,6 +36,15 @@ def _project_point_converged(arrs, x0, wscale, iterations: int = 8):
     step is quadratically small, so the steps left out would move the point by rounding only; a
     vmapped batch runs until its slowest row is done, each row keeping its own result.
     Returns (x, relative residual, sigma_min(J)/scale) as the fixed-step kernel."""
+    x, _, _ = _converged_steps(arrs, x0, wscale, jnp.int32(0), iterations)
+    res, sing = _residual_point(arrs, x, wscale)
+    return x, res, sing
+
+
+def _converged_steps(arrs, x0, wscale, i0, iterations: int):
+    """The Newton loop of :func:`_project_point_converged` from step i0 (steps i0 + 1 .. iterations):
+    (x, done, steps taken so far). Run in phases (:func:`_project_converged`), a row continued from
+    (x, i) after a phase takes exactly the steps it would have taken in one loop."""
 
     def step(x):
         x_new, ok, nrm, D = _gauss_newton_step(arrs, x, wscale)
@@ -51,9 +60,8 @@ def _project_point_converged(arrs, x0, wscale, iterations: int = 8):
         x, done = step(x)
         return i + 1, x, done
 
-    _, x, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), x0, jnp.bool_(False)))
-    res, sing = _residual_point(arrs, x, wscale)
-    return x, res, sing
+    i, x, done = jax.lax.while_loop(cond, body, (jnp.asarray(i0, dtype=jnp.int32), x0, jnp.bool_(False)))
+    return x, done, i
 
 
 def _project_converged_arrays(arrs, X, wscale):
@@ -63,21 +71,55 @@ def _project_converged_arrays(arrs, X, wscale):
 _project_converged_batch = CachedKernel(_project_converged_arrays)
 
 
+def _project_phase_arrays(arrs, X, i0, wscale, *, iterations: int):
+    return jax.vmap(_converged_steps, in_axes=(None, 0, None, 0, None))(arrs, X, wscale, i0, iterations)
+
+
+@functools.lru_cache(maxsize=None)
+def _project_phase_kernel(iterations: int):
+    return CachedKernel(_project_phase_arrays, (("iterations", int(iterations)),))
+
+
+#: Newton steps of the first phase of :func:`_project_converged` (all rows); the rows not converged
+#: by then go on, gathered, to the 8 steps of :func:`_project_point_converged`.
+PROJECT_PHASES = (3, 8)
+
+
 def _project_converged(red_arrs, X, wscale):
     """Project points X (P, 1+mf) onto CE = 0 with :func:`_project_point_converged` (padded batches,
-    as :func:`jaxctcr._cross_kernels._project`). Returns (X, residual, sing)."""
+    as :func:`jaxctcr._cross_kernels._project`). Returns (X, residual, sing).
+
+    In phases (PROJECT_PHASES): a vmapped while loop costs its slowest row's steps on every row, so
+    all rows take the first 3 steps together and only the rows not converged by then take the
+    rest, gathered into a smaller batch; then the residuals of all rows. Each row takes the same
+    steps from the same start as in the one-loop kernel, so its point is the same."""
     X = np.asarray(X, dtype=np.float64)
     if X.shape[0] == 0:
         return X, np.zeros(0), np.zeros(0)
-    return _padded(lambda a, x: _project_converged_batch(a, x, jnp.float64(wscale)), X.shape[0], (red_arrs,), (X,))
-
-
+    ws = jnp.float64(wscale)
+    x = X.copy()
+    done = np.zeros(X.shape[0], bool)
+    steps = np.zeros(X.shape[0], np.int32)
+    for it in PROJECT_PHASES:
+        todo = np.flatnonzero(~done & (steps < it))
+        if todo.size == 0:
+            break
+        kern = _project_phase_kernel(it)
+        xo, do, io = _padded(lambda a, xx, ii: kern(a, xx, ii, ws), todo.size, (red_arrs,), (x[todo], steps[todo]))
+        x[todo], done[todo], steps[todo] = xo, do, io
+    res, sing = _padded(lambda a, xx: _residual_batch(a, xx, ws), x.shape[0], (red_arrs,), (x,))
+    return x, res, sing
 # --------------------------------------------------------------------------------------------
 # Pseudo-arclength continuation of a kernel curve (two free delays, general path)
 # --------------------------------------------------------------------------------------------
 
 def _tangent(arrs, x, wscale, tref):
     J, D = _scaled_jac(arrs, x, wscale)
+    return _tangent_of(J, tref)
+
+
+def _tangent_of(J, tref):
+    """The unit tangent (scaled coordinates) of the curve with scaled Jacobian J, oriented along tref."""
     t = jnp.cross(J[0], J[1])
     t = t / jnp.maximum(jnp.linalg.norm(t), 1e-300)
     return jnp.where(jnp.dot(t, tref) < 0, -t, t)
@@ -105,16 +147,31 @@ def _trace_arrays(arrs, x0, tdir, wscale, hmax, *, maxp: int):
     buf = jnp.zeros((maxp, 3)).at[0].set(x0)
     hmin = hmax * 1e-6
 
-    def correct(y):
-        def body(_, y):
-            F = _F(arrs, y)
-            J, _ = _scaled_jac(arrs, y, wscale)
-            dy = -J.T @ _solve2(J @ J.T, F)
-            return jnp.where(jnp.all(jnp.isfinite(dy)), y + D * dy, y)
+    def newton(y):
+        F = _F(arrs, y)
+        J, _ = _scaled_jac(arrs, y, wscale)
+        return J, -J.T @ _solve2(J @ J.T, F)
 
-        y = jax.lax.fori_loop(0, 6, body, y)
+    def correct(y):
+        # at most 6 minimum-norm Newton steps, stopping once the step is below CONVERGED_STEP
+        # (scaled, as _project_point_converged) or not finite: the returned point is the last one
+        # F and J were evaluated at, so its residual and tangent cost no further Jacobian
+        def cond(st):
+            k, y, J, dy = st
+            fin = jnp.all(jnp.isfinite(dy))
+            small = jnp.linalg.norm(dy) <= CONVERGED_STEP * jnp.maximum(1.0, jnp.linalg.norm(y / D))
+            return (k < 6) & fin & ~small
+
+        def body(st):
+            k, y, _, dy = st
+            y = y + D * dy
+            J, dy = newton(y)
+            return k + 1, y, J, dy
+
+        J0, dy0 = newton(y)
+        _, y, J, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), y, J0, dy0))
         v, scale = _ce(arrs, y[0], y[1:])
-        return y, jnp.abs(v) / jnp.maximum(scale, 1e-300)
+        return y, jnp.abs(v) / jnp.maximum(scale, 1e-300), J
 
     def cond(st):
         i, x, t, h, steps, status, buf = st
@@ -123,8 +180,8 @@ def _trace_arrays(arrs, x0, tdir, wscale, hmax, *, maxp: int):
     def body(st):
         i, x, t, h, steps, status, buf = st
         y0 = x + h * D * t
-        y, res = correct(y0)
-        tn = _tangent(arrs, y, wscale, t)
+        y, res, Jy = correct(y0)
+        tn = _tangent_of(Jy, t)
         moved = jnp.linalg.norm((y - y0) / D)
         ok = (res < 1e-12) & (moved < 0.3 * h) & (jnp.dot(tn, t) > 0.97) & jnp.all(jnp.isfinite(y))
         ok &= y[0] > 0

@@ -176,15 +176,38 @@ def _merge_intervals(iv):
 
 def _fold_refine(red: Reduced, X0, wscale):
     """Refine the omega-extrema of traced kernel curves to the folds (the crossing-interval ends)."""
+    from ._batching import pad_rows, pow2_bucket, to_device
+
     X0 = np.asarray(X0, dtype=np.float64)
-    Y, res = _padded(lambda a, x: _fold_batch(a, x), X0.shape[0], (red.arrays(),), (X0,))
+    # a few points (two per loop): padded on the power-of-two ladder, not to the 256-row bucket
+    # (each row is the same single-point Newton, whatever the batch)
+    cap = 2048
+    parts = []
+    for c0 in range(0, X0.shape[0], cap):
+        x = X0[c0:c0 + cap]
+        out = _fold_batch(red.arrays(), to_device(pad_rows(x, pow2_bucket(x.shape[0], cap))))
+        parts.append([np.asarray(o)[:x.shape[0]] for o in out])
+    Y, res = (np.concatenate([p[i] for p in parts]) for i in range(2))
     ok = (res < RESIDUAL_TOL) & (np.abs(Y[:, 0] - X0[:, 0]) < 0.05 * np.maximum(1.0, X0[:, 0]))
     return np.where(ok, Y[:, 0], X0[:, 0])
 
 
+_INTERVALS_CACHE = Memo(65)
+
+
 def _loop_intervals(red: Reduced, loops, wscale):
+    """The crossing intervals of traced kernel loops: each loop's omega range, its ends refined to
+    the folds (memoised on the problem and the loops' contents: crossing_set, crossing_curves and
+    a stability map each ask for the same loops' intervals)."""
     if not loops:
         return np.zeros((0, 2))
+    from ._cross_offspring import _loops_digest
+
+    key = red.key() + (_loops_digest(loops), float(wscale))
+    return _INTERVALS_CACHE.get_or_make(key, lambda: _loop_intervals_uncached(red, loops, wscale)).copy()
+
+
+def _loop_intervals_uncached(red: Reduced, loops, wscale):
     ext = []
     for L in loops:
         ext.append(L.X[np.argmin(L.X[:, 0])])

@@ -245,8 +245,15 @@ class MatrixReduced:
             r = int(np.sum(S > 1e-13 * max(S.max(initial=0.0), 1e-300)))
             U = U[:, :r] * S[:r]
             Vh = Vh[:r]
+            # full rank: W' = M_0^{-1} M_1 = Vh^H W Vh is unitarily similar to W = Vh M_0^{-1} U (the
+            # same eigenvalues and the same ||W^k||_F, so the same proofs below) and saves the
+            # product Vh @ X (as costly as the solve at n = 50)
+            full = r == n
+            if full:
+                A1 = self.A[lin].sum(axis=0)
         else:
             r = n
+            full = False
         out = np.empty((w.size, r), dtype=np.complex128)
         skipped = np.zeros(w.size, bool)
         B = max(1, SEED_CHUNK_ELEMENTS // (n * n))
@@ -255,7 +262,9 @@ class MatrixReduced:
             ww = w[c0:c0 + B, None]
             e = np.exp(-1j * ww * self.hfix[None, :] - 1j * heads[c0:c0 + B] @ head_e.T)      # (b, L)
             M0 = 1j * ww[..., None] * eye - self.A0 - np.einsum("bl,lij->bij", e * ~lin, self.A)
-            if const1:
+            if const1 and full:
+                W = _solve(M0, np.broadcast_to(A1.astype(np.complex128), (M0.shape[0], n, n)))
+            elif const1:
                 X = _solve(M0, np.broadcast_to(U, (M0.shape[0], n, r)))
                 W = Vh @ X
             else:
