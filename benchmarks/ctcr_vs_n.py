@@ -42,7 +42,7 @@ def clear_caches():
 
     _cross_loops._LOOP_CACHE.clear()
     _cross_set._SET_CACHE.clear()
-    for name in ("_PIECES_CACHE", "_FINAL_CACHE"):
+    for name in ("_PIECES_CACHE", "_FINAL_CACHE", "_MIDPOINTS"):
         getattr(_cross_offspring, name, {}).clear()
     getattr(_cross_set, "_FULL_SET_CACHE", {}).clear()
     getattr(_cross_set, "_INTERVALS_CACHE", {}).clear()

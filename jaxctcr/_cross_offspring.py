@@ -83,9 +83,34 @@ def _densify(arrs, X, lo, hi, wscale, ndiv: int, bad, rounds: int = 30):
     return X, bad
 
 
-def _densify_many(arrs, Xs, bads, lo, hi, wscale, ndiv: int, rounds: int = 30):
+def _project_memo(arrs, M, wscale, memo):
+    """:func:`_project_chunked` of the rows of M, through ``memo`` (a dict from a row's bytes to its
+    projected row and residual): rows seen before are not projected again. A projection is a
+    function of its start row alone (each row the same single-point Newton, whatever the batch),
+    so a remembered row is the one a new projection would give."""
+    if memo is None:
+        P, res, _ = _project_chunked(arrs, M, wscale)
+        return P, res
+    M = np.ascontiguousarray(M, dtype=np.float64)
+    keys = [M[i].tobytes() for i in range(M.shape[0])]
+    new = [i for i, k in enumerate(keys) if k not in memo]
+    if new:
+        Pn, rn, _ = _project_chunked(arrs, M[new], wscale)
+        for j, i in enumerate(new):
+            memo[keys[i]] = (Pn[j], rn[j])
+    P = np.array([memo[k][0] for k in keys]).reshape(M.shape)
+    res = np.array([memo[k][1] for k in keys], dtype=np.float64)
+    return P, res
+
+
+def _densify_many(arrs, Xs, bads, lo, hi, wscale, ndiv: int, rounds: int = 30, memo=None):
     """:func:`_densify` of several polylines at once: each round projects the midpoints of all of
-    them in one batch (the same rule, rounds and projections per polyline as one at a time)."""
+    them in one batch (the same rule, rounds and projections per polyline as one at a time).
+
+    ``memo``: a dict of projected midpoints (:func:`_project_memo`) shared by the windows of one
+    problem (a stability map densifies the loops again for a window slightly larger than its
+    grid's, a schedule for two more): a midpoint met before, the same bytes, is not projected
+    again, and the result is the one without the memo."""
     span = hi - lo
     Xs, bads = list(Xs), list(bads)
     active = [i for i, X in enumerate(Xs) if X.shape[0] >= 2]
@@ -114,7 +139,7 @@ def _densify_many(arrs, Xs, bads, lo, hi, wscale, ndiv: int, rounds: int = 30):
         if not jobs:
             break
         active = [i for i, _, _ in jobs]
-        P_all, res_all, _ = _project_chunked(arrs, np.concatenate([m for _, _, m in jobs]), wscale)
+        P_all, res_all = _project_memo(arrs, np.concatenate([m for _, _, m in jobs]), wscale, memo)
         o = 0
         for i, idx, mid in jobs:
             X, bad = Xs[i], bads[i]
@@ -233,6 +258,10 @@ _FINAL_CACHE = Memo(4 * _CACHE_MAX)
 _PIECES_CACHE = Memo(_CACHE_MAX, on_full=_FINAL_CACHE.clear)    # finished curves hang off their pieces
 
 
+#: Projected densification midpoints per problem (:func:`_project_memo`), a few problems at a time.
+_MIDPOINTS = Memo(4)
+
+
 def _loops_digest(loops) -> bytes:
     import hashlib
 
@@ -266,7 +295,8 @@ def _pieces_2d_uncached(red: Reduced, loops, win_free_lo, win_free_hi, wscale, n
     arrs = red.arrays()
     lo, hi = np.asarray(win_free_lo, float), np.asarray(win_free_hi, float)
     raw = []          # (Y, bad, loop, s, e, pre, post)
-    Xd, Bd = _densify_many(arrs, [L.X for L in loops], [L.bad for L in loops], lo, hi, wscale, ndiv)
+    memo = _MIDPOINTS.get_or_make(red.key() + (float(wscale),), dict)
+    Xd, Bd = _densify_many(arrs, [L.X for L in loops], [L.bad for L in loops], lo, hi, wscale, ndiv, memo=memo)
     for li, loop in enumerate(loops):
         dense = _Loop(Xd[li], loop.closed, loop.winding, Bd[li])
         for Y, b in _offspring_polylines(dense, lo, hi):

@@ -43,10 +43,14 @@ def _sphere_directions(m, per_side):
     return np.unique(np.round(np.array(dirs), 12), axis=0)
 
 
-def _first_crossings(eng: _Engine, tau, dirs, scale, step, reach, tol):
+def _first_crossings(eng: _Engine, tau, dirs, scale, step, reach, tol, start=0.0):
     """Per ray tau + t * scale * d (|d|_inf = 1) the first t in (0, reach] with Re s_dom >= 0, to tol;
     inf where none (or where the ray leaves the orthant tau >= 0 first). Rays march in lockstep and
-    stop at the first step where any ray hits (the smaller hits cannot lie on the others)."""
+    stop at the first step where any ray hits (the smaller hits cannot lie on the others).
+
+    ``start``: a proven lower bound of every hit (no point with Re s_dom >= 0 within L-inf distance
+    ``start`` of tau, :func:`_margin`): the march begins at the last step k * step <= start, so the
+    steps before it, whose values cannot hit, are not evaluated; the result is the full march's."""
     dirs = np.asarray(dirs, dtype=np.float64)
     vec = dirs * scale
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -55,7 +59,8 @@ def _first_crossings(eng: _Engine, tau, dirs, scale, step, reach, tol):
     n_steps = int(math.ceil(reach / step))
     hit = np.full(dirs.shape[0], np.inf)
     lo = np.zeros(dirs.shape[0])
-    for k in range(1, n_steps + 1):
+    k0 = max(0, int(math.floor(max(float(start), 0.0) / step)))
+    for k in range(k0 + 1, n_steps + 1):
         t = np.minimum(k * step, limit)
         alive = (k - 1) * step < limit
         if not np.any(alive):
@@ -80,17 +85,20 @@ def _first_crossings(eng: _Engine, tau, dirs, scale, step, reach, tol):
     return hit
 
 
-def _spectral_margin(eng: _Engine, tau, scale=None, step=5e-4, reach=None, tol=1e-7, per_side=8):
+def _spectral_margin(eng: _Engine, tau, scale=None, step=5e-4, reach=None, tol=1e-7, per_side=8, start=0.0):
     """L-inf distance (scaled by `scale` per delay) from tau to the nearest point with
     Re s_dom >= 0, by ray marching and bisection, then a fan of rays around the nearest one.
 
     A fallback for the crossing curves: a crossing curve that only touches the imaginary axis
-    (tangency) and pieces thinner than the ray spacing can be missed."""
+    (tangency) and pieces thinner than the ray spacing can be missed. ``start``: a proven lower
+    bound of the distance (:func:`_first_crossings`)."""
     m = tau.size
     scale = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
     reach = 0.2 if reach is None else reach
     dirs = _sphere_directions(m, per_side)
-    hits = _first_crossings(eng, tau, dirs, scale, step, reach, tol)
+    if start >= reach:          # no hit within reach is possible: what the full march finds
+        return np.inf, None
+    hits = _first_crossings(eng, tau, dirs, scale, step, reach, tol, start)
     if not np.any(np.isfinite(hits)):
         return np.inf, None
     best = int(np.argmin(hits))
@@ -100,7 +108,7 @@ def _spectral_margin(eng: _Engine, tau, scale=None, step=5e-4, reach=None, tol=1
         dp = 8.0 / (4 * per_side)
         fan = p_all[best] + np.linspace(-dp, dp, 11)[1:-1]
         fan_dirs = _square_directions(fan)
-        fh = _first_crossings(eng, tau, fan_dirs, scale, step / 2, min(reach, margin + step), tol)
+        fh = _first_crossings(eng, tau, fan_dirs, scale, step / 2, min(reach, margin + step), tol, start)
         if np.any(fh < margin):
             k = int(np.argmin(fh))
             margin, where = fh[k], fan_dirs[k]
@@ -150,12 +158,39 @@ def _curve_margin(curves_obj, tau, scale):
     return best, where
 
 
+#: Seconds given up below the proven crossing-free radius (the polylines' chords lie within ~1e-6 s
+#: of the true curves; rounding).
+CLEAR_SLACK = 1e-5
+
+
+def _proven_clear(system, curves, d, inside, sc) -> float:
+    """A lower bound (scaled L-inf distance) of the distance from tau to the nearest point with
+    Re s_dom >= 0, from the crossing curves of a window that holds the ball of radius ``inside``
+    around tau (clipped at tau = 0): no curve polyline lies within d > inside, the true curves lie
+    within their chords' deviation (CLEAR_SLACK seconds) of the polylines, so no root reaches the imaginary
+    axis in the ball; tau is stable, so every point of the ball is (roots move continuously with
+    the delays of a retarded system and s = 0 is not a root everywhere: ``zero_root`` False).
+    0 (no bound) for a neutral system (roots can come from infinity), a zero root, or a window
+    whose curves are not complete (a non-exact crossing set)."""
+    from ._system import is_neutral
+
+    try:
+        if is_neutral(system) or bool(curves.zero_root) or not bool(curves.crossing_set_exact):
+            return 0.0
+    except Exception:
+        return 0.0
+    if not (np.isfinite(inside) and d > inside):
+        return 0.0
+    return max(0.0, float(inside) * (1.0 - 1e-6) - CLEAR_SLACK / float(np.min(sc)))
+
+
 def _margin(eng: _Engine, system, tau, win, scale=None, curves_cache=None):
     """(margin, nearest point, method). The crossing curves of :mod:`jaxctcr._crossing` give the
     exact distance when that module is present; otherwise the spectral ray fallback runs."""
     m = tau.size
     sc = np.ones(m) if scale is None else np.asarray(scale, dtype=np.float64)
     cc_fn = _crossing_curves_fn()
+    start = 0.0
     reason = ("the CTCR crossing curves (jaxctcr._crossing) are not available" if cc_fn is None
               else "crossing curves are used for two free delays only")
     if cc_fn is not None and m == 2:
@@ -179,6 +214,7 @@ def _margin(eng: _Engine, system, tau, win, scale=None, curves_cache=None):
                 return d, where, "crossing-curves", ""
             reason = (f"no crossing curve lies within {inside * 1e3:.3g} ms of tau inside the window searched "
                       "for curves, so the rays (not bounded by that window) measure it")
+            start = _proven_clear(system, curves, d, inside, sc)
         except Exception as exc:  # the CTCR module is young; say so and fall back
             warnings.warn(f"crossing_curves failed ({exc}); margin from the spectral ray fallback",
                           RuntimeWarning, stacklevel=3)
@@ -186,5 +222,5 @@ def _margin(eng: _Engine, system, tau, win, scale=None, curves_cache=None):
     reach = float(max(0.05, np.max(win[:, 1] - win[:, 0]))) / float(np.max(sc))
     step = 5e-4 / float(np.max(sc)) if scale is None else 0.125
     d, where = _spectral_margin(eng, tau, scale=sc, step=step, reach=reach,
-                                tol=1e-7 / float(np.max(sc)))
+                                tol=1e-7 / float(np.max(sc)), start=start)
     return d, where, "spectral-rays", reason
