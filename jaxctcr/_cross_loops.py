@@ -154,8 +154,9 @@ def _trace_arrays(arrs, x0, tdir, wscale, hmax, *, maxp: int):
 
     def correct(y):
         # at most 6 minimum-norm Newton steps, stopping once the step is below CONVERGED_STEP
-        # (scaled, as _project_point_converged) or not finite: the returned point is the last one
-        # F and J were evaluated at, so its residual and tangent cost no further Jacobian
+        # (scaled, as _project_point_converged) or not finite; that last, quadratically small step
+        # is taken too (as the projection does), and the tangent comes from the Jacobian it was
+        # computed with (at a point CONVERGED_STEP away: the same direction to rounding)
         def cond(st):
             k, y, J, dy = st
             fin = jnp.all(jnp.isfinite(dy))
@@ -169,7 +170,8 @@ def _trace_arrays(arrs, x0, tdir, wscale, hmax, *, maxp: int):
             return k + 1, y, J, dy
 
         J0, dy0 = newton(y)
-        _, y, J, _ = jax.lax.while_loop(cond, body, (jnp.int32(0), y, J0, dy0))
+        k, y, J, dy = jax.lax.while_loop(cond, body, (jnp.int32(0), y, J0, dy0))
+        y = jnp.where((k < 6) & jnp.all(jnp.isfinite(dy)), y + D * dy, y)
         v, scale = _ce(arrs, y[0], y[1:])
         return y, jnp.abs(v) / jnp.maximum(scale, 1e-300), J
 
