@@ -106,7 +106,7 @@ def check_window(window, m: int, fix: Mapping[int, float] | None = None):
 # The crossing-frequency bound
 # --------------------------------------------------------------------------------------------
 
-def omega_bound(system) -> float:
+def omega_bound(system: DelaySystem | QuasiPolynomial) -> float:
     """A proven bound: CE(i omega; tau) != 0 for every delay point when omega > omega_max (rad/s).
 
     Quasi-polynomial bound: on |s| = r, |p_0(s)| >= |a_n| r^n - sum_{i<n} |a_i| r^i and

@@ -51,7 +51,7 @@ The pieces (each imports only those above it):
 
 from __future__ import annotations
 
-from typing import Mapping
+from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 
@@ -69,6 +69,11 @@ from ._pencil import MatrixReduced
 from ._cross_kernels import _affine_kernel2_batch, _project_face, _residual_batch  # noqa: E402,F401
 from ._cross_problem import (  # noqa: E402,F401
     CTCR_MATRIX_MIN_STATES, N_OMEGA_1D, RESIDUAL_TOL, Reduced, check_fix, uses_matrix_ctcr)
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+
+    from ._system import DelaySystem, QuasiPolynomial
 
 
 def _extrude(curves, j_abs: int, lo: float, hi: float) -> list:
@@ -102,7 +107,7 @@ def _extrude(curves, j_abs: int, lo: float, hi: float) -> list:
 # --------------------------------------------------------------------------------------------
 
 @with_x64
-def crossing_set(system, *, n_omega: int = N_OMEGA, method: str = "auto") -> CrossingSet:
+def crossing_set(system: DelaySystem | QuasiPolynomial, *, n_omega: int = N_OMEGA, method: str = "auto") -> CrossingSet:
     """The crossing set of ``system``: every omega > 0 (rad/s) with CE(i omega; tau) = 0 for some delays.
 
     Returns a :class:`CrossingSet` (intervals (I, 2) rad/s, omega_max, exact). One delay: degenerate intervals
@@ -152,7 +157,7 @@ def _curves_with_absent(system, win, free, fix, gone, full, exact, wmax, n_omega
 
 
 @with_x64
-def crossing_curves(system, window, *, fix: Mapping[int, float] | None = None, n_omega: int = N_OMEGA,
+def crossing_curves(system: DelaySystem | QuasiPolynomial, window: ArrayLike, *, fix: Mapping[int, float] | None = None, n_omega: int = N_OMEGA,
                     ndiv: int = 1000, method: str = "auto") -> CrossingCurves:
     """Every crossing curve of ``system`` inside a delay window (CTCR: Proposition 1, eq. (21)).
 

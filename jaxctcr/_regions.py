@@ -24,7 +24,7 @@ a disagreement raises :class:`StabilityMapError`.
 from __future__ import annotations
 
 import dataclasses
-from typing import Mapping
+from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 
@@ -37,6 +37,11 @@ from ._crossing import (
     omega_bound, reduce_system,
 )
 from ._system import is_neutral, zero_delay_matrix
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+
+    from ._system import DelaySystem, QuasiPolynomial
 
 
 class StabilityMapError(JaxctcrError, RuntimeError):
@@ -253,7 +258,7 @@ def _check_grid(g, name):
 # --------------------------------------------------------------------------------------------
 
 @with_x64
-def stability_map(system, tau1, tau2, *, fix: Mapping[int, float] | None = None, validate: int = 0,
+def stability_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: ArrayLike, *, fix: Mapping[int, float] | None = None, validate: int = 0,
                   n_omega: int = N_OMEGA, ndiv: int = 1000, method: str = "auto", seed: int = 0) -> StabilityMap:
     """NU, the number of unstable roots, at every point of the grid tau1 x tau2 (seconds), exactly.
 
