@@ -286,6 +286,58 @@ def _refine_pair_batch(coeffs, exponents, iterations, starts_lo, starts_hi, taus
         starts_lo, starts_hi, taus_lo, taus_hi, taus)
 
 
+def _box_features_one(E, sg, re, pts, *, gmin):
+    """One box of Q = GRID_BOX^2 grid points (:meth:`_GridRun.box_certify`): sg (Q,) their
+    per-point lines (NaN: not walked), re (Q, K) their tracked roots' real parts (NaN: none),
+    pts (Q, m) their delays. Returns the box's line, whether it walks, its centre (m,) and the
+    half-widths (terms,) of its term delays h = E tau about the centre's."""
+    use = jnp.isfinite(sg) & jnp.isfinite(re[:, 0])
+    lowest = jnp.min(jnp.where(jnp.isfinite(re), re, jnp.inf), axis=1)
+    L = jnp.max(jnp.where(use, lowest, -jnp.inf))           # above every point's lowest root
+    smin = jnp.min(jnp.where(use, sg, jnp.inf))
+    T = jnp.minimum(smin, 0.0)                 # the box's lowest line (each below 0 and its s_1)
+    R = jnp.where(use[:, None] & (re < T) & (re >= L), re, -jnp.inf).reshape(-1)
+    vals = -jnp.sort(-jnp.concatenate([T[None], R]))        # descending, T first
+    gaps = vals[:-1] - vals[1:]
+    mids = 0.5 * (vals[:-1] + vals[1:])
+    # a gap's width over the square root of its depth below T (1 + T - mid >= 1)
+    score = jnp.where(jnp.isfinite(gaps) & (gaps > 0), gaps / jnp.sqrt(1.0 + T - mids), -1.0)
+    best = jnp.max(score)
+    pick = jnp.argmax(score >= 0.9 * best)
+    sig_b = jnp.where(best > 0, mids[pick], smin)
+    walk = (jnp.sum(use) >= gmin) & jnp.isfinite(sig_b)
+    h = pts @ E.T
+    lo_p = jnp.min(jnp.where(use[:, None], pts, jnp.inf), axis=0)
+    hi_p = jnp.max(jnp.where(use[:, None], pts, -jnp.inf), axis=0)
+    lo_h = jnp.min(jnp.where(use[:, None], h, jnp.inf), axis=0)
+    hi_h = jnp.max(jnp.where(use[:, None], h, -jnp.inf), axis=0)
+    centre = jnp.where(walk, 0.5 * (lo_p + hi_p), 0.0)
+    hc = centre @ E.T
+    delta = jnp.where(walk, jnp.maximum(jnp.maximum(hi_h - hc, hc - lo_h), 0.0), 0.0)
+    return sig_b, walk, centre, delta
+
+
+def _box_features_batch(E, sg, re, pts, *, gmin):
+    return jax.vmap(lambda a, b, c: _box_features_one(E, a, b, c, gmin=gmin))(sg, re, pts)
+
+
+def _box_check_one(lb, zb, sg, roots):
+    """One grid point against its box's walk (line lb, count zb; -1: none): certified where the
+    count equals its tracked roots right of the line (complex ones twice, as in
+    :func:`jaxctcr._certificate._gap_line`), the line is below 0 and below its rightmost root,
+    and the point was to be walked (a finite per-point line sg, a tracked root)."""
+    re = roots.real
+    is_real = jnp.abs(roots.imag) <= 1e-9 * jnp.maximum(1.0, jnp.abs(roots))
+    right = jnp.isfinite(re) & (re > lb)
+    expected = jnp.sum(jnp.where(right, jnp.where(is_real, 1, 2), 0))
+    use = jnp.isfinite(sg) & jnp.isfinite(re[0])
+    return use & (zb >= 0) & (zb == expected) & (lb < 0) & (lb < re[0])
+
+
+def _box_check_batch(lb, zb, sg, roots):
+    return jax.vmap(_box_check_one)(lb, zb, sg, roots)
+
+
 # --------------------------------------------------------------------------------------------
 # The grid driver
 # --------------------------------------------------------------------------------------------
@@ -587,7 +639,9 @@ class _GridRun:
         box). A point is certified where that count equals its own tracked roots right of the line
         and the line is below 0 and below its rightmost root (so that, as on the per-point path,
         every root right of the line is tracked and NU is exact). Returns (certified, line) over
-        todo, and the walks' most steps."""
+        todo, and the walks' most steps. The box features and the per-point check are single-box
+        and single-point kernels (:func:`_box_features_one`, :func:`_box_check_one`) vmapped once;
+        the grid goes to them box-major (its points padded to whole boxes, NaN where none)."""
         n1, n2 = self.roots.shape[:2]
         K, B, m = self.keep, GRID_BOX, self.pts.shape[-1]
         P = todo.size
@@ -596,74 +650,36 @@ class _GridRun:
         if P == 0:
             return good, line, 0
         nb1, nb2 = -(-n1 // B), -(-n2 // B)
-        E = np.asarray(self.qp_np.exponents, dtype=np.float64)
-        # per-point features on the whole grid, padded to whole boxes (NaN: no point to walk)
         N1, N2 = nb1 * B, nb2 * B
-        sg = np.full(N1 * N2, np.nan)
         ii, jj = np.unravel_index(todo, (n1, n2))
-        sg[ii * N2 + jj] = sig0
-        sg = sg.reshape(N1, N2)
-        roots = np.full((N1, N2, K), np.nan + 0j)
-        roots[:n1, :n2] = self.roots
+        sg = np.full((N1, N2), np.nan)
+        sg[ii, jj] = sig0
+        re = np.full((N1, N2, K), np.nan)
+        with np.errstate(invalid="ignore"):
+            re[:n1, :n2] = np.where(np.isfinite(self.roots.real), self.roots.real, np.nan)
         pts = np.zeros((N1, N2, m))
         pts[:n1, :n2] = self.pts
-        with np.errstate(invalid="ignore"):
-            re = np.where(np.isfinite(roots.real), roots.real, np.nan)
-            use = np.isfinite(sg) & np.isfinite(re[..., 0])
-            lowest = np.fmin.reduce(re, axis=-1)
-        h = pts @ E.T
-        nan = np.where(use, 0.0, np.nan)[..., None]                       # NaN where no point
 
-        def over_boxes(op, a):
-            """op (fmax / fmin: NaN-ignoring) over each box of the (N1, N2, F) grid a."""
-            out = a[0::B, 0::B]
-            for i in range(B):
-                for j in range(B):
-                    if i or j:
-                        out = op(out, a[i::B, j::B])
-            return out
+        def boxes(a):
+            """(N1, N2, ...) -> (boxes, B * B, ...), box-major (box (b1, b2) at b1 * nb2 + b2)."""
+            rest = a.shape[2:]
+            a = a.reshape((nb1, B, nb2, B) + rest).swapaxes(1, 2)
+            return np.ascontiguousarray(a).reshape((nb1 * nb2, B * B) + rest)
 
-        up = over_boxes(np.fmax, np.concatenate([lowest[..., None], pts, h], axis=-1) + nan)
-        dn = over_boxes(np.fmin, np.concatenate([sg[..., None], pts, h], axis=-1) + nan)
-        cnt = sum(use[i::B, j::B].astype(np.int64) for i in range(B) for j in range(B))
-        L, smin = up[..., 0], dn[..., 0]
-        T = np.minimum(smin, 0.0)                 # the box's lowest line (each below 0 and its s_1)
-        with np.errstate(invalid="ignore"):
-            # the highest wide gap of the box's roots below T (docstring)
-            R = np.concatenate([np.where(use[i::B, j::B, None], re[i::B, j::B], np.nan)
-                                for i in range(B) for j in range(B)], axis=-1)
-            R = np.where((R < T[..., None]) & (R >= L[..., None]), R, -np.inf)
-            vals = -np.sort(-np.concatenate([T[..., None], R], axis=-1), axis=-1)   # descending, T first
-            gaps = vals[..., :-1] - vals[..., 1:]
-            mids = 0.5 * (vals[..., :-1] + vals[..., 1:])
-            # a gap's width over the square root of its depth below T (1 + T - mid >= 1)
-            score = np.where(np.isfinite(gaps) & (gaps > 0), gaps / np.sqrt(1.0 + T[..., None] - mids), -1.0)
-        best = score.max(axis=-1)
-        pick = np.argmax(score >= 0.9 * best[..., None], axis=-1)[..., None]
-        sig_b = np.where(best > 0, np.take_along_axis(mids, pick, -1)[..., 0], smin)
-        walk = (cnt >= GRID_BOX_MIN) & np.isfinite(sig_b)
-        # the box's centre (the middle of its delays' range) and half-widths in the term delays
-        # (h is linear in tau: its extremes over the box's points are those of the columns)
-        wi, wj = np.nonzero(walk)
-        centre = 0.5 * (dn[wi, wj, 1:1 + m] + up[wi, wj, 1:1 + m])
-        hc = centre @ E.T
-        delta = np.maximum(np.maximum(up[wi, wj, 1 + m:] - hc, hc - dn[wi, wj, 1 + m:]), 0.0)
-        zb = np.full((nb1, nb2), -1, dtype=np.int64)
+        E = np.asarray(self.qp_np.exponents, dtype=np.float64)
+        sig_b, walk, centre, delta = self.runner.run(_box_features_batch, (E,), (boxes(sg), boxes(re), boxes(pts)),
+                                                     static=(("gmin", GRID_BOX_MIN),))
+        wk = np.nonzero(walk)[0]
+        zb = np.full(nb1 * nb2, -1, dtype=np.int64)
         steps = 0
-        if wi.size:
-            zb[wi, wj], steps = _walk_counts(self.qp_np, centre, sig_b[wi, wj], mesh=mesh, chunk=chunk,
-                                             max_passes=GRID_BOX_PASSES, ball=delta)
-        self.n_boxes = int(wi.size)
-        # each point's tracked roots right of its box's line (complex roots count twice, as in
-        # _gap_line)
-        bi, bj = ii // B, jj // B
-        lb, zp = sig_b[bi, bj], zb[bi, bj]
-        r = self.roots.reshape(-1, K)[todo]
-        with np.errstate(invalid="ignore"):
-            is_real = np.abs(r.imag) <= 1e-9 * np.maximum(1.0, np.abs(r))
-            right = np.isfinite(r.real) & (r.real > lb[:, None])
-            expected = np.sum(np.where(right, np.where(is_real, 1, 2), 0), axis=1)
-            good = use[ii, jj] & (zp >= 0) & (zp == expected) & (lb < 0) & (lb < r[:, 0].real)
+        if wk.size:
+            zb[wk], steps = _walk_counts(self.qp_np, centre[wk], sig_b[wk], mesh=mesh, chunk=chunk,
+                                         max_passes=GRID_BOX_PASSES, ball=delta[wk])
+        self.n_boxes = int(wk.size)
+        box = (ii // B) * nb2 + jj // B
+        lb = sig_b[box]
+        good = self.runner.run(_box_check_batch, (), (lb, zb[box], sig0, self.roots.reshape(-1, K)[todo]))
+        good = np.asarray(good, dtype=bool)
         line[good] = lb[good]
         return good, line, steps
 
