@@ -26,7 +26,8 @@ from ._realce import _ce_ds
 from . import _matrix, _neutral
 from ._walk import (AP_PASS_CAP, AP_ROUND, AP_SAFETY, AP_STEPS, AP_TUBE_CAP, _abs_polys,  # noqa: F401
                     _line_factors, _step_length, _walk_ball_batch, _walk_batch, _walk_resume, _walk_step)
-from ._system import as_linear_dde, check_taus
+from ._system import as_linear_dde
+from ._validate import check_taus, integer
 
 if TYPE_CHECKING:  # annotations only
     from numpy.typing import ArrayLike
@@ -267,7 +268,7 @@ def certify_counts(system, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK
 
 @with_x64
 def count_right_roots(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, sigma: ArrayLike = 0.0, *,  # noqa: D417
-                      max_passes: int = AP_MAX_PASSES) -> np.ndarray:
+                      max_passes: int | None = None) -> np.ndarray:
     """Number of characteristic roots with Re s > sigma at every delay point (argument principle,
     rigorous adaptive walk along Re s = sigma; see the module docstring).
 
@@ -275,7 +276,9 @@ def count_right_roots(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, si
         system: DelaySystem or QuasiPolynomial.
         taus: (..., m) delays in seconds.
         sigma: the vertical line (scalar or broadcastable to taus.shape[:-1]).
-        max_passes: the step budget, in units of 16 adaptive steps (default 2^18 steps).
+        max_passes: the step budget, in units of 16 adaptive steps (default None: 2^18 steps on
+            the quasi-polynomial path, 2^13 LU steps on the matrix path of large state-space
+            systems, where a step costs an n x n LU).
 
     Returns a float64 array of shape taus.shape[:-1]: the exact count, or NaN where it could not
     be certified (a root on or extremely near the line: move sigma).
@@ -289,10 +292,14 @@ def count_right_roots(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, si
         raise ValueError("sigma must be finite (a vertical line Re s = sigma)")
     if flat.shape[0] == 0:
         return np.zeros(batch)
+    if max_passes is not None:
+        max_passes = integer(max_passes, "max_passes", 1, "units of 16 adaptive steps")
     if _matrix.uses_matrix_path(dde):             # det Delta by LU: no determinant expansion
-        counts, _ = _matrix.walk_counts(_matrix.matrix_arrays(dde), flat, sig)
+        # (its passes are AP_STEPS = 32 steps: the same step budget as asked)
+        kw = {} if max_passes is None else {"max_passes": max(1, max_passes * 16 // _matrix.AP_STEPS)}
+        counts, _ = _matrix.walk_counts(_matrix.matrix_arrays(dde), flat, sig, **kw)
     else:
-        counts, _ = _walk_counts(dde.qp, flat, sig, max_passes=max_passes)
+        counts, _ = _walk_counts(dde.qp, flat, sig, max_passes=AP_MAX_PASSES if max_passes is None else max_passes)
     return np.where(counts >= 0, counts.astype(np.float64), np.nan).reshape(batch)
 
 

@@ -216,3 +216,23 @@ def test_polish_lanes_equals_the_batch_newton():
         good = c[1] < 1e-10
         assert np.array_equal(good, d[1] < 1e-10)
         assert np.max(np.abs(c[0][good] - d[0][good]) / np.maximum(1, np.abs(c[0][good]))) < 1e-13
+
+
+def test_count_right_roots_budget_on_the_matrix_path():
+    """max_passes is the step budget on the matrix path too (it was ignored there): a line 1e-6 right
+    of the rightmost root needs many steps, so a one-pass budget gives NaN (not certified, never a
+    wrong count), the default gives the count, which the certified rightmost roots confirm."""
+    sysm = jaxctcr.platoon(4)                        # n = 8: the matrix path
+    assert MX.uses_matrix_path(jaxctcr._system.as_linear_dde(sysm))
+    taus = np.array([[0.3, 0.2], [0.5, 0.1]])
+    r = jaxctcr.rightmost_roots(sysm, taus, count=1)
+    assert r.verified.all()
+    sigma = r.roots[:, 0].real + 1e-6
+    short = jaxctcr.count_right_roots(sysm, taus, sigma, max_passes=1)
+    full = jaxctcr.count_right_roots(sysm, taus, sigma)
+    assert np.all(np.isnan(short))
+    assert np.all(full == 0)                         # nothing right of the rightmost root
+    below = jaxctcr.count_right_roots(sysm, taus, r.roots[:, 0].real - 1e-3)
+    assert np.all(below == np.where(np.abs(r.roots[:, 0].imag) > 0, 2, 1))
+    with pytest.raises(ValueError, match="max_passes must be a positive integer"):
+        jaxctcr.count_right_roots(sysm, taus, 0.0, max_passes=True)
