@@ -295,8 +295,8 @@ def count_right_roots(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, si
     if max_passes is not None:
         max_passes = integer(max_passes, "max_passes", 1, "units of 16 adaptive steps")
     if _matrix.uses_matrix_path(dde):             # det Delta by LU: no determinant expansion
-        # (its passes are AP_STEPS = 32 steps: the same step budget as asked)
-        kw = {} if max_passes is None else {"max_passes": max(1, max_passes * 16 // _matrix.AP_STEPS)}
+        # (its passes are _matrix.AP_STEPS steps, ours AP_STEPS: the same step budget as asked)
+        kw = {} if max_passes is None else {"max_passes": max(1, max_passes * AP_STEPS // _matrix.AP_STEPS)}
         counts, _ = _matrix.walk_counts(_matrix.matrix_arrays(dde), flat, sig, **kw)
     else:
         counts, _ = _walk_counts(dde.qp, flat, sig, max_passes=AP_MAX_PASSES if max_passes is None else max_passes)

@@ -207,17 +207,17 @@ def _bucket(n: int) -> int:
     return bucket(n, BUCKETS, cap=True)
 
 
-def _padded(fn, n, consts, batched):
-    """Call a jitted vmapped ``fn(*consts, *batched)`` on batches padded to a static size (chunks of
-    the largest bucket beyond it); returns numpy outputs cut back to n rows."""
+def _padded(fn, n, consts, batched, *, size=_bucket, big: int = BUCKETS[-1]):
+    """Call a jitted vmapped ``fn(*consts, *batched)`` on batches padded to a static size
+    (``size(k)``, the BUCKETS ladder by default; chunks of ``big`` rows beyond it); returns numpy
+    outputs cut back to n rows."""
     if n == 0:
         return None
-    big = BUCKETS[-1]
     outs = []
     for c0 in range(0, n, big):
         c1 = min(n, c0 + big)
         k = c1 - c0
-        N = _bucket(k)
+        N = size(k)
         out = fn(*consts, *(to_device(pad_rows(np.asarray(b)[c0:c1], N)) for b in batched))
         outs.append(tuple(np.asarray(o)[:k] for o in out) if isinstance(out, tuple) else np.asarray(out)[:k])
     if len(outs) == 1:

@@ -109,6 +109,8 @@ def _project_converged(red_arrs, X, wscale):
         x[todo], done[todo], steps[todo] = xo, do, io
     res, sing = _padded(lambda a, xx: _residual_batch(a, xx, ws), x.shape[0], (red_arrs,), (x,))
     return x, res, sing
+
+
 # --------------------------------------------------------------------------------------------
 # Pseudo-arclength continuation of a kernel curve (two free delays, general path)
 # --------------------------------------------------------------------------------------------

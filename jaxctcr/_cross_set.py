@@ -176,18 +176,14 @@ def _merge_intervals(iv):
 
 def _fold_refine(red: Reduced, X0, wscale):
     """Refine the omega-extrema of traced kernel curves to the folds (the crossing-interval ends)."""
-    from ._batching import pad_rows, pow2_bucket, to_device
+    from ._batching import pow2_bucket
 
     X0 = np.asarray(X0, dtype=np.float64)
     # a few points (two per loop): padded on the power-of-two ladder, not to the 256-row bucket
     # (each row is the same single-point Newton, whatever the batch)
     cap = 2048
-    parts = []
-    for c0 in range(0, X0.shape[0], cap):
-        x = X0[c0:c0 + cap]
-        out = _fold_batch(red.arrays(), to_device(pad_rows(x, pow2_bucket(x.shape[0], cap))))
-        parts.append([np.asarray(o)[:x.shape[0]] for o in out])
-    Y, res = (np.concatenate([p[i] for p in parts]) for i in range(2))
+    Y, res = _padded(lambda a, x: _fold_batch(a, x), X0.shape[0], (red.arrays(),), (X0,),
+                     size=lambda k: pow2_bucket(k, cap), big=cap)
     ok = (res < RESIDUAL_TOL) & (np.abs(Y[:, 0] - X0[:, 0]) < 0.05 * np.maximum(1.0, X0[:, 0]))
     return np.where(ok, Y[:, 0], X0[:, 0])
 
