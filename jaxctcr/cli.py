@@ -325,8 +325,8 @@ def _add_map(sub):
                    help="exit with status 3 if any point could not be certified (the file is still "
                    "written, with the unknown points marked)")
     p.add_argument("--tile-rows", type=int, default=None,
-                   help="tau1 rows per checkpointed tile (default 16 on the robust path, 512 on the "
-                   "fast/certified one)")
+                   help="tau1 rows per checkpointed tile (default 16 on the robust path; on the "
+                   "fast/certified one as many as make 2^20 points, at least 16)")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(func=_run_map)
 
@@ -434,6 +434,29 @@ def _map_extras(system, dmap, args, smap=None):
     return writer, overlay, summary, checked
 
 
+#: Points per checkpointed tile on the fast/certified path by default: a tile's fixed costs (its
+#: coarse nodes, the kernels' small last chunks and their compiled shapes, the checkpoint write)
+#: are paid once per tile, so a 1000 x 1000 map runs as one tile (512-row tiles made it two, ~3 s
+#: more of a ~13 s process); a 3000 x 3000 map as nine.
+TILE_POINTS = 2**20
+
+
+def _default_tile_rows(system, path: str, n1: int, n2: int, args, limits) -> int:
+    """tau1 rows per tile when --tile-rows is not given: 16 on the robust path (minutes a tile),
+    else as many rows as make TILE_POINTS points (at least 16, at most the grid), halved while the
+    map's memory estimate exceeds --max-memory (down to 16 rows: the request check then decides)."""
+    if path == "robust":
+        return 16
+    from ._limits import map_estimate, system_size
+
+    rows = int(min(max(n1, 1), max(16, TILE_POINTS // max(n2, 1))))
+    n_states = system_size(system)
+    while rows > 16 and map_estimate(n_states, n1, n2, rows, path, args.order,
+                                     not args.no_regions)["memory"] > limits.max_memory:
+        rows = max(16, rows // 2)
+    return rows
+
+
 def _run_map(args):
     from ._sweep import preflight_checkpoint, run_tiled_map
 
@@ -446,7 +469,9 @@ def _run_map(args):
         raise CLIError("--resume continues the checkpoint and --restart discards it: give one of them")
     map_kwargs = {"order": args.order, "mode": args.mode}
     path = _map_path(system, tau1, tau2, args)
-    tile_rows = args.tile_rows if args.tile_rows is not None else (16 if path == "robust" else 512)
+    tile_rows = args.tile_rows
+    if tile_rows is None:
+        tile_rows = _default_tile_rows(system, path, tau1.size, tau2.size, args, limits)
     est = _check_map_request(system, tau1, tau2, fix, tile_rows, args, limits)
     plot_fmt = _check_outputs(args, "map", result=args.out, plot=args.plot, partial=True)
     from ._limits import check_disk
@@ -981,12 +1006,36 @@ def _warning_line(verb):
     return show
 
 
+def _keep_freed_memory() -> None:
+    """As a program (not a call of :func:`main` inside someone's process): glibc's malloc keeps
+    freed memory for reuse instead of unmapping every large block (M_MMAP_MAX 0, M_TRIM_THRESHOLD
+    1 GiB), so that the grid's many short-lived 10-100 MB arrays reuse pages already faulted in.
+    A 10^6-point map spent ~4 s of its ~14 s in page faults on the project's VM (system time
+    4.2 -> 2.3 s, wall -0.6 to -1.0 s). ``JAXCTCR_MALLOC=default`` leaves malloc alone; a libc
+    without mallopt (not glibc) is left alone too."""
+    if os.environ.get("JAXCTCR_MALLOC", "").strip().lower() in ("default", "off", "0") \
+            or not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    mallopt(-4, 0)              # M_MMAP_MAX: no mmap'd blocks, freed memory returns to the heap
+    mallopt(-1, 1 << 30)        # M_TRIM_THRESHOLD: the heap's top is trimmed beyond 1 GiB free only
+
+
 def main(argv=None) -> int:
     import warnings
 
+    as_program = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
+    if as_program:
+        _keep_freed_memory()
     verb = args.verb
     with warnings.catch_warnings(), contextlib.ExitStack() as stack:
         warnings.showwarning = _warning_line(verb)

@@ -77,3 +77,29 @@ def test_cli_default_mode_names_the_path_that_ran(tmp_path, capsys):
             assert int(fh.attrs["method_tiles"]) == -(-int(grid[1].split(":")[2]) // tile_rows)
     main(["map", "cart-pendulum", "--tau1", "0:0.18:2", "--tau2", "0:0.17:3", "--out", str(tmp_path / "t.h5")])
     assert "mode robust" in capsys.readouterr().out
+
+
+def test_default_tile_rows_from_a_point_budget():
+    """The fast/certified path's default tile holds TILE_POINTS points (a 1000 x 1000 map is one
+    tile: each tile pays its coarse nodes and compiled shapes again), at least 16 rows; it halves
+    while the map's memory estimate exceeds --max-memory; the robust path keeps 16 rows."""
+    import argparse
+
+    from jaxctcr import cli
+    from jaxctcr._limits import map_estimate, resolve
+
+    rig = jaxctcr.cart_pendulum()
+    args = argparse.Namespace(order=None, no_regions=False)
+    lim = resolve(None, None, "64G")
+    assert cli._default_tile_rows(rig, "certified", 1000, 1000, args, lim) == 1000
+    assert cli._default_tile_rows(rig, "certified", 3000, 3000, args, lim) == cli.TILE_POINTS // 3000 == 349
+    assert cli._default_tile_rows(rig, "certified", 20, 10**6, args, lim) == 16
+    assert cli._default_tile_rows(rig, "fast", 40, 12, args, lim) == 40
+    assert cli._default_tile_rows(rig, "robust", 1000, 1000, args, lim) == 16
+    # a memory limit the full tile exceeds: the default shrinks until the estimate fits
+    need = map_estimate(4, 1000, 1000, 1000, "certified", None, True)["memory"]
+    small = resolve(None, None, str(int(need * 0.8)))
+    rows = cli._default_tile_rows(rig, "certified", 1000, 1000, args, small)
+    assert 16 <= rows < 1000
+    assert map_estimate(4, 1000, 1000, rows, "certified", None, True)["memory"] <= small.max_memory
+    assert map_estimate(4, 1000, 1000, 2 * rows, "certified", None, True)["memory"] > small.max_memory
