@@ -77,6 +77,8 @@ GRID_BOX_MIN = 2
 #: The box walks' step budget (units of 16 steps; 128 steps: on the rig's 1000 x 1000 window a box
 #: walk that needs more nearly never finishes, and its points walk on their own anyway).
 GRID_BOX_PASSES = 8
+#: Points per block of a refinement round (:meth:`_GridRun._refine_level`).
+REFINE_BLOCK = 65536
 #: Roots tracked per point (one member of each conjugate pair).
 DEFAULT_KEEP = 4
 #: Minimum number of coarse (eig) nodes per axis.
@@ -587,7 +589,6 @@ class _GridRun:
         does not settle)."""
         n1, n2, _ = self.pts.shape
         t0 = time.perf_counter()
-        qp, roots, pts = self.qp, self.roots, self.pts
         while s1 > 1 or s2 > 1:
             for axis in (0, 1):
                 s = s1 if axis == 0 else s2
@@ -604,24 +605,45 @@ class _GridRun:
                     grids = [np.meshgrid(other, a, indexing="ij") for a in (new, lo, hi)]
                 (pi_, pj_), (li, lj), (hi_, hj) = [(a.ravel(), b.ravel()) for a, b in grids]
                 iters = it_fine if s == 2 else it_coarse
-                args = (roots[li, lj], roots[hi_, hj], pts[li, lj], pts[hi_, hj], pts[pi_, pj_])
-                out, easy = self.runner.run(_refine_pair_batch, (qp.coeffs, qp.exponents, np.int32(PAIR_ITERATIONS)),
-                                            args, static=(("keep", self.keep),), bar=self.bar)
-                hard = np.nonzero(~easy)[0]
-                self.n_hard += hard.size
-                if hard.size:
-                    out[hard] = self.runner.run(_refine_batch, (qp.coeffs, qp.exponents, np.int32(iters)),
-                                                tuple(a[hard] for a in args), static=(("keep", self.keep),))
-                roots[pi_, pj_] = out
-                lost = ~np.isfinite(out[:, 0])
-                if lost.any():
-                    self.lost_total += int(lost.sum())
+                lost = self._refine_level((pi_, pj_), (li, lj), (hi_, hj), iters)
+                if lost.size:
+                    self.lost_total += int(lost.size)
                     self.robust_fill(pi_[lost], pj_[lost])
                 if axis == 0:
                     s1 //= 2
                 else:
                     s2 //= 2
         self.timings["refine_s"] = time.perf_counter() - t0
+
+    def _refine_level(self, new, lo, hi, iters: int):
+        """One refinement round: the points ``new`` (index arrays) from their neighbours ``lo`` and
+        ``hi``, in blocks of REFINE_BLOCK points (the gathered starts and delays, a few MB, reuse
+        the same memory block after block: whole-round arrays cost more in fresh pages than the
+        gathers themselves), the cheap pair kernel first, then the full kernel on every point of
+        the round where it did not settle (one batch). Returns the positions (in ``new``) of the
+        points the continuation lost."""
+        qp, roots, pts, K = self.qp, self.roots, self.pts, self.keep
+        (pi_, pj_), (li, lj), (hi_, hj) = new, lo, hi
+        P = pi_.size
+        hard_pos, hard_args = [], []
+        for b0 in range(0, P, REFINE_BLOCK):
+            sl = slice(b0, min(P, b0 + REFINE_BLOCK))
+            il, jl, ih, jh = li[sl], lj[sl], hi_[sl], hj[sl]
+            args = (roots[il, jl], roots[ih, jh], pts[il, jl], pts[ih, jh], pts[pi_[sl], pj_[sl]])
+            out, easy = self.runner.run(_refine_pair_batch, (qp.coeffs, qp.exponents, np.int32(PAIR_ITERATIONS)),
+                                        args, static=(("keep", K),), bar=self.bar)
+            roots[pi_[sl], pj_[sl]] = out
+            hard = np.nonzero(~easy)[0]
+            if hard.size:
+                hard_pos.append(b0 + hard)
+                hard_args.append(tuple(a[hard] for a in args))
+        if hard_pos:
+            hp = np.concatenate(hard_pos)
+            self.n_hard += hp.size
+            args = tuple(np.concatenate(parts) for parts in zip(*hard_args))
+            roots[pi_[hp], pj_[hp]] = self.runner.run(_refine_batch, (qp.coeffs, qp.exponents, np.int32(iters)),
+                                                      args, static=(("keep", K),))
+        return np.nonzero(~np.isfinite(roots[pi_, pj_, 0]))[0]
 
     def box_certify(self, todo, sig0, mesh, chunk):
         """3a. one walk per box of GRID_BOX x GRID_BOX neighbouring grid points (those of ``todo``,
