@@ -264,13 +264,27 @@ def _refine_pair_point(coeffs, exponents, starts_lo, starts_hi, tau_lo, tau_hi, 
     return top, ok
 
 
-def _nu_numpy(roots):
-    """Roots with Re s > 0 among tracked roots (P, K): complex ones count twice."""
+def _nu_numpy(roots, block: int = 65536):
+    """Roots with Re s > 0 among tracked roots (P, K): complex ones count twice (in blocks of rows:
+    the temporaries stay a few MB)."""
+    out = np.empty(roots.shape[0], dtype=np.int64)
     with np.errstate(invalid="ignore"):
-        re = roots.real
-        valid = np.isfinite(re)
-        is_real = np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))
-        return np.sum(np.where(valid & (re > 0), np.where(is_real, 1, 2), 0), axis=1)
+        for b0 in range(0, roots.shape[0], block):
+            r = roots[b0:b0 + block]
+            re = r.real
+            valid = np.isfinite(re)
+            is_real = np.abs(r.imag) <= 1e-9 * np.maximum(1.0, np.abs(r))
+            out[b0:b0 + block] = np.sum(np.where(valid & (re > 0), np.where(is_real, 1, 2), 0), axis=1)
+    return out
+
+
+def _rows(a, idx):
+    """a[idx] along axis 0, a view where idx is every row in order (the common case: no point
+    was recomputed), else the gathered copy."""
+    n = a.shape[0]
+    if idx.size == n and (n == 0 or (idx[0] == 0 and idx[-1] == n - 1)):
+        return a
+    return a[idx]
 
 
 # --------------------------------------------------------------------------------------------
@@ -672,24 +686,23 @@ class _GridRun:
         if P == 0:
             return good, line, 0
         nb1, nb2 = -(-n1 // B), -(-n2 // B)
-        N1, N2 = nb1 * B, nb2 * B
         ii, jj = np.unravel_index(todo, (n1, n2))
-        sg = np.full((N1, N2), np.nan)
-        sg[ii, jj] = sig0
-        re = np.full((N1, N2, K), np.nan)
+        # the grid box-major (box (b1, b2) at b1 * nb2 + b2, its points row by row), padded to
+        # whole boxes: one gather per array through a box-major index map (no padded copies)
+        R = (np.arange(nb1)[:, None, None, None] * B + np.arange(B)[None, None, :, None])
+        C = (np.arange(nb2)[None, :, None, None] * B + np.arange(B)[None, None, None, :])
+        inside = ((R < n1) & (C < n2)).reshape(nb1 * nb2, B * B)
+        flat = np.where(inside, (np.minimum(R, n1 - 1) * n2 + np.minimum(C, n2 - 1)).reshape(nb1 * nb2, B * B), 0)
+        sg_flat = np.full(n1 * n2, np.nan)
+        sg_flat[todo] = sig0
+        sg_b = np.where(inside, sg_flat[flat], np.nan)
+        re_b = self.roots.reshape(-1, K).real[flat]
         with np.errstate(invalid="ignore"):
-            re[:n1, :n2] = np.where(np.isfinite(self.roots.real), self.roots.real, np.nan)
-        pts = np.zeros((N1, N2, m))
-        pts[:n1, :n2] = self.pts
-
-        def boxes(a):
-            """(N1, N2, ...) -> (boxes, B * B, ...), box-major (box (b1, b2) at b1 * nb2 + b2)."""
-            rest = a.shape[2:]
-            a = a.reshape((nb1, B, nb2, B) + rest).swapaxes(1, 2)
-            return np.ascontiguousarray(a).reshape((nb1 * nb2, B * B) + rest)
-
+            re_b[~(inside[:, :, None] & np.isfinite(re_b))] = np.nan
+        pts_b = self.pts.reshape(-1, m)[flat]
+        pts_b[~inside] = 0.0
         E = np.asarray(self.qp_np.exponents, dtype=np.float64)
-        sig_b, walk, centre, delta = self.runner.run(_box_features_batch, (E,), (boxes(sg), boxes(re), boxes(pts)),
+        sig_b, walk, centre, delta = self.runner.run(_box_features_batch, (E,), (sg_b, re_b, pts_b),
                                                      static=(("gmin", GRID_BOX_MIN),))
         wk = np.nonzero(walk)[0]
         zb = np.full(nb1 * nb2, -1, dtype=np.int64)
@@ -700,7 +713,7 @@ class _GridRun:
         self.n_boxes = int(wk.size)
         box = (ii // B) * nb2 + jj // B
         lb = sig_b[box]
-        good = self.runner.run(_box_check_batch, (), (lb, zb[box], sig0, self.roots.reshape(-1, K)[todo]))
+        good = self.runner.run(_box_check_batch, (), (lb, zb[box], sig0, _rows(self.roots.reshape(-1, K), todo)))
         good = np.asarray(good, dtype=bool)
         line[good] = lb[good]
         return good, line, steps
@@ -720,7 +733,7 @@ class _GridRun:
         line = np.full(total, np.nan)
         nu = _nu_numpy(flat_roots)
         todo = np.nonzero(~self.recomputed.reshape(-1))[0]
-        sig0, exp0 = self.runner.run(_line_batch, (), (flat_roots[todo],), static=(("cut_at_zero", True),))
+        sig0, exp0 = self.runner.run(_line_batch, (), (_rows(flat_roots, todo),), static=(("cut_at_zero", True),))
         good, line_t, walk_steps = self.box_certify(todo, sig0, mesh, chunk)
         self.n_box_points = int(good.sum())
         self.timings["certificate_box_s"] = time.perf_counter() - t0
@@ -734,7 +747,7 @@ class _GridRun:
             good[rest] = ok0
             line_t[rest] = np.where(ok0, sig0[rest], np.nan)
             walk_steps = max(walk_steps, st1)
-        nu_t = _nu_numpy(flat_roots[todo])
+        nu_t = nu[todo]                      # (the roots are unchanged since)
         retry = np.nonzero(~good & (flat_roots[todo, 0].real > 0))[0]
         if retry.size:
             ir = todo[retry]
