@@ -51,7 +51,7 @@ def enable() -> str | None:
     except OSError:
         return None                       # an unwritable home: run without the cache
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)   # small kernels too: a load beats a compile
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
 

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._batching import to_device
 from ._cross_kernels import (TWO_PI, _F, _affine_kernel2_batch, _ce, _gauss_newton_step, _padded, _residual_batch,
                              _residual_point, _scaled_jac, _solve2)
 from ._cache import CachedKernel
@@ -238,7 +239,7 @@ def _loops_affine(red: Reduced, intervals, n_cheb: int = 1024):
     """Closed-form kernel loops: for each crossing interval, branch + from the lower end to the upper
     end, then branch - back (the branches meet at the ends, where the triangle degenerates)."""
     arrs = red.arrays()
-    G = jnp.asarray(red.group())
+    G = to_device(np.asarray(red.group(), dtype=np.float64))
     loops = []
     for a, b in intervals:
         if b - a <= 1e-12 * max(1.0, b):                     # a tangency: one point

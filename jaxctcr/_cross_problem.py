@@ -195,8 +195,9 @@ class Reduced:
         return G
 
     def arrays(self):
-        return (jnp.asarray(self.coeffs, dtype=jnp.float64), jnp.asarray(self.exps, dtype=jnp.float64),
-                jnp.asarray(self.hfix, dtype=jnp.float64))
+        from ._batching import to_device
+
+        return tuple(to_device(np.asarray(a, dtype=np.float64)) for a in (self.coeffs, self.exps, self.hfix))
 
     def key(self) -> tuple:
         return (self.coeffs.tobytes(), self.exps.tobytes(), self.hfix.tobytes(), self.exps.shape)

@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._batching import to_device
 from ._cross_kernels import (TWO_PI, _affine_margin_batch, _fold_batch, _padded, _root_tools, _scatter,
                              _z_last_roots)
 from ._cross_problem import N_OMEGA, N_OMEGA_1D, RESIDUAL_TOL, Reduced
@@ -102,9 +103,9 @@ def _omega_grid(omega_max, n):
 def _crossing_set_affine(red: Reduced, omega_max, n_omega):
     """Affine CE: the crossing set from the polygon margin (exact up to bisection)."""
     arrs = red.arrays()
-    G = jnp.asarray(red.group())
+    G = to_device(np.asarray(red.group(), dtype=np.float64))
     grid = _omega_grid(omega_max, n_omega)
-    vals = np.asarray(_affine_margin_batch(arrs, G, jnp.asarray(grid)))
+    vals = np.asarray(_affine_margin_batch(arrs, G, to_device(np.asarray(grid, dtype=np.float64))))
     if red.mf == 1:
         # one free delay: crossings are the zeros of (|a_1| - |a_0|) / (|a_0| + |a_1|)
         _, _, fun = _root_tools("affine1")

@@ -471,7 +471,7 @@ def _coarse_roots(dde, qp, pts, keep: int, order: int, chunk: int = 256):
     device: eig is not sharded (batched eig under shard_map deadlocked on fake CPU devices)."""
     from ._spectral import rightmost_eigenvalues
 
-    A0, A, E = to_device(dde.A0), to_device(dde.A), jnp.asarray(dde.E, dtype=jnp.float64)
+    A0, A, E = to_device(dde.A0), to_device(dde.A), to_device(np.asarray(dde.E, dtype=np.float64))
     n_cand = min(3 * keep + 6, dde.n * (order + 1))
     out = np.empty((pts.shape[0], keep), dtype=np.complex128)
     for start in range(0, pts.shape[0], chunk):

@@ -203,7 +203,7 @@ class _QPBackend:
         taus = np.asarray(taus, dtype=np.float64)
         sigma = np.asarray(sigma, dtype=np.float64)
         b = pow2_bucket(taus.shape[0], 4096)
-        R = np.asarray(_radius_batch(self.qp, jnp.asarray(pad_rows(taus, b)), jnp.asarray(pad_rows(sigma, b))))
+        R = np.asarray(_radius_batch(self.qp, to_device(pad_rows(taus, b)), to_device(pad_rows(sigma, b))))
         R = R[:taus.shape[0]]
         p0 = np.roots(np.trim_zeros(self.qp_np.coeffs[0], "f"))
         return np.maximum(1.05 * R, 1.05 * np.max(np.abs(p0.imag), initial=0.0) + 1.0)
@@ -327,8 +327,8 @@ def _hunt(be, taus, roots, mult, lines):
     u = np.linspace(0.0, 1.0, HUNT_SAMPLES)
     omegas = wmax[:, None] * u[None, :]
     b = pow2_bucket(F, 256)
-    vals = np.asarray(be.scan(jnp.asarray(pad_rows(taus, b)), jnp.asarray(pad_rows(sig, b)),
-                              jnp.asarray(pad_rows(omegas, b))))[:F]
+    vals = np.asarray(be.scan(to_device(pad_rows(taus, b)), to_device(pad_rows(sig, b)),
+                              to_device(pad_rows(omegas, b))))[:F]
     vals = np.where(np.isfinite(vals), vals, np.inf)
     interior = np.ones_like(vals, dtype=bool)
     interior[:, 1:] &= vals[:, 1:] <= vals[:, :-1]
@@ -338,7 +338,7 @@ def _hunt(be, taus, roots, mult, lines):
     starts = sig[:, None] + 1j * np.take_along_axis(omegas, pick, axis=1)
     starts = np.where(np.isfinite(np.take_along_axis(score, pick, axis=1)) & ok_hi[:, None], starts, 0.0)
     s, resid, dmeas = (np.asarray(v)[:F] for v in be.polish(
-        jnp.asarray(pad_rows(starts, b)), jnp.asarray(pad_rows(taus, b)), 60))
+        to_device(pad_rows(starts, b)), to_device(pad_rows(taus, b)), 60))
     s = np.where(ok_hi[:, None], s, np.nan)
     return s, resid, dmeas
 
@@ -528,8 +528,8 @@ class _RootsRun:
         self.verify, self.chunk, self.bar = verify, chunk, bar
         self.ladder, self.levels, self.fits, self.dropped = _ladder_plan(dde, be, order, verify, chunk)
         self.n_cand0 = int(candidates) if candidates is not None else 2 * count + 10
-        self.A0, self.A = jnp.asarray(dde.A0), jnp.asarray(dde.A)
-        self.E = jnp.asarray(dde.E, dtype=jnp.float64)
+        self.A0, self.A = to_device(dde.A0), to_device(dde.A)
+        self.E = to_device(np.asarray(dde.E, dtype=np.float64))
         self.E_np = np.asarray(dde.E, dtype=np.float64)
         P = flat.shape[0]
         self.cand = np.full((P, count), np.nan + 0j)
@@ -573,7 +573,7 @@ class _RootsRun:
         be, count = self.be, self.count
         ck = max(1, min(self.chunk, self.fits[N]))
         n_cand = min(self.n_cand0 * (1 + level), self.dde.n * (N + 1))
-        pts = jnp.asarray(pad_rows(self.flat[idx], pow2_bucket(idx.size, ck)))
+        pts = to_device(pad_rows(self.flat[idx], pow2_bucket(idx.size, ck)))
         ev = rightmost_eigenvalues(self.A0, self.A, self.E, pts, N, n_cand)
         s, resid, dmeas = (np.asarray(v)[:idx.size] for v in be.polish(ev, pts))
         roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)
@@ -624,8 +624,8 @@ class _RootsRun:
         for start in range(0, rest.size, chunk):
             idx, sx = rest[start:start + chunk], src[start:start + chunk]
             b = pow2_bucket(idx.size, chunk)
-            pts = jnp.asarray(pad_rows(flat[idx], b))
-            cands = jnp.asarray(pad_rows(self.seed_roots[sx], b))
+            pts = to_device(pad_rows(flat[idx], b))
+            cands = to_device(pad_rows(self.seed_roots[sx], b))
             s, resid, dmeas = (np.asarray(v)[:idx.size] for v in _matrix.polish_lanes(
                 be.M, cands, pts, WARM_ITERATIONS, tol=_matrix.CONVERGED_STEP, phases=WARM_PHASES, converged=True))
             roots, mult, flag, rres = _fold_and_dedupe(s, resid, dmeas, count)

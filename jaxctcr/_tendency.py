@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._batching import bucket, pad_rows
+from ._batching import bucket, pad_rows, to_device
 from ._cache import CachedKernel
 from ._charfun import characteristic_and_ds, qp_arrays, root_sensitivity, with_x64
 from ._results import FieldsJson
@@ -71,10 +71,16 @@ _BUCKETS = (256, 2048, 16384)
 
 
 def _bucketed(qp, omega, taus):
+    """The sensitivity kernel in chunks of one static size (beyond the largest bucket the points go
+    in chunks of it: a curve set of any size compiles no new shape)."""
     n = omega.shape[0]
     N = bucket(n, _BUCKETS, cap=True)
-    S, mult, res = _sens_batch(qp, jnp.asarray(pad_rows(omega, N)), jnp.asarray(pad_rows(taus, N)))
-    return np.asarray(S)[:n], np.asarray(mult)[:n], np.asarray(res)[:n]
+    parts = []
+    for a in range(0, n, N):
+        o, t = omega[a:a + N], taus[a:a + N]
+        S, mult, res = _sens_batch(qp, to_device(pad_rows(o, N)), to_device(pad_rows(t, N)))
+        parts.append((np.asarray(S)[:o.shape[0]], np.asarray(mult)[:o.shape[0]], np.asarray(res)[:o.shape[0]]))
+    return tuple(np.concatenate(p) for p in zip(*parts))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -108,3 +108,24 @@ def test_root_tendency_bad_input(rig):
         root_tendency(rig, [1.0, 2.0], [[0.1, 0.1]])
     with pytest.raises(ValueError, match="finite"):
         root_tendency(rig, [np.nan], [[0.1, 0.1]])
+
+
+def test_large_point_sets_reuse_one_compiled_size(rig):
+    """Beyond the largest static batch (16384) the sensitivity kernel runs in chunks of it: sets of
+    17000 and 17001 points compile no shape of their own (the old code passed them whole: a new
+    compilation for every curve count, ~1 s each), and chunking changes no value (each point against
+    the same point computed in a small batch)."""
+    from jaxctcr import _tendency
+
+    rng = np.random.default_rng(3)
+    taus = rng.uniform(0.0, 0.2, (17001, 2))
+    om = rng.uniform(0.1, 60.0, 17001)
+    first = root_tendency(rig, om[:17000], taus[:17000])
+    size = _tendency._sens_batch._cache_size()
+    second = root_tendency(rig, om, taus)
+    assert _tendency._sens_batch._cache_size() == size
+    pick = np.array([0, 16383, 16384, 16999])
+    small = root_tendency(rig, om[pick], taus[pick])
+    np.testing.assert_array_equal(second.sensitivity[pick], small.sensitivity)
+    np.testing.assert_array_equal(second.rt[pick], small.rt)
+    np.testing.assert_array_equal(first.sensitivity, second.sensitivity[:17000])
