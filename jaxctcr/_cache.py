@@ -412,6 +412,9 @@ class CachedKernel:
         self._partial = functools.partial(fn, **dict(self.static))
         self._calls = {}
         self._plain = None
+        import threading
+
+        self._lock = threading.Lock()             # one build per signature, also across threads
         # only a module-level function without a closure: captured values would not be in the key
         mod = sys.modules.get(getattr(fn, "__module__", None) or "")
         self.exportable = (getattr(fn, "__closure__", None) is None and mod is not None
@@ -443,11 +446,28 @@ class CachedKernel:
         if not flat:
             sig = (("tree", str(tree)),) + sig
         if sig not in self._calls:
-            self._calls[sig] = self._build(leaves, sig, None if flat else tree)
+            with self._lock:
+                if sig not in self._calls:
+                    self._calls[sig] = self._build(leaves, sig, None if flat else tree)
         call = self._calls[sig]
         if call is None:
             return self.plain()(*args)
         return call(*leaves)
+
+    def preload(self, *specs) -> None:
+        """Build (load or export) and compile the kernel for the flat argument signature ``specs``
+        (``jax.ShapeDtypeStruct`` or arrays) without running it: a later call with arrays of these
+        shapes and dtypes finds its executable loaded. Best effort (errors are the later call's)."""
+        import jax
+
+        if not self.exportable or jax.config.jax_default_device is not None:
+            return
+        sig = tuple((tuple(getattr(a, "shape", ())), str(getattr(a, "dtype", type(a).__name__))) for a in specs)
+        with self._lock:
+            if sig not in self._calls:
+                self._calls[sig] = self._build(list(specs), sig, None)
+            call = self._calls[sig]
+        (self.plain() if call is None else call).lower(*specs).compile()
 
     def _build(self, leaves, sig, tree=None):
         import jax

@@ -778,6 +778,62 @@ class _GridRun:
 
 
 @with_x64
+def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK) -> int:
+    """Load (or export and compile once) the certified grid's batch kernels for ``system`` at the
+    chunk sizes a large grid uses, without computing anything. The map command runs this on the
+    idle core while the CTCR regions are computed, so that each kernel's first call in the grid
+    finds its executable loaded (~1.5 s of a warm 10^6 map was loading them). Best effort: a
+    kernel whose signature differs from the later call's is simply loaded again then. Returns the
+    number of (kernel, size) pairs loaded; 0 for a neutral system (other kernels)."""
+    from ._batching import _compiled
+    from ._certificate import _walk_ball_start_batch, _walk_count_batch, _walk_start_batch
+    from ._spectral import rightmost_eigenvalues
+    from ._walk import _walk_ball_batch, _walk_batch
+
+    dde = as_linear_dde(system)
+    qp = dde.qp
+    if qp.is_neutral:
+        return 0
+    f64, c128, i32, i64 = np.float64, np.complex128, np.int32, np.int64
+    S = jax.ShapeDtypeStruct
+    Kt, nc = qp.coeffs.shape
+    m, K, Q = qp.exponents.shape[1], int(keep), GRID_BOX * GRID_BOX
+    n0 = np.roots(np.trim_zeros(np.asarray(qp.coeffs[0]), "f")).size
+    co, ex, p0, absp, it = S((Kt, nc), f64), S((Kt, m), f64), S((n0,), c128), S((4, Kt, nc), f64), S((), i32)
+
+    def per(C, *cols):
+        return tuple(S((C,) + tuple(shape), dt) for shape, dt in cols)
+
+    pt, sc, cx, rt = ((m,), f64), ((), f64), ((), c128), ((K,), c128)
+    jobs = []
+    C0 = Runner(None, chunk).chunk
+    for C in (C0, C0 // 8):
+        jobs += [(_refine_pair_batch, (co, ex, it), per(C, rt, rt, pt, pt, pt), (("keep", K),)),
+                 (_refine_batch, (co, ex, it), per(C, rt, rt, pt, pt, pt), (("keep", K),)),
+                 (_walk_start_batch, (co, ex, p0), per(C, pt, sc), ()),
+                 (_walk_batch, (co, ex, absp, it), per(C, pt, sc, sc, cx, cx, cx), ()),
+                 (_walk_count_batch, (co, ex, p0), per(C, pt, sc, sc, cx), ()),
+                 (_walk_ball_batch, (co, ex, absp, it), per(C, pt, sc, ((Kt,), f64), sc, cx, cx, cx), ()),
+                 (_line_batch, (), per(C, rt), (("cut_at_zero", False),))]
+    jobs += [(_walk_ball_start_batch, (co, ex, p0), per(C0, pt, sc, ((Kt,), f64)), ()),
+             (_line_batch, (), per(C0, rt), (("cut_at_zero", True),)),
+             (_box_features_batch, (ex,), per(C0, ((Q,), f64), ((Q, K), f64), ((Q, m), f64)),
+              (("gmin", GRID_BOX_MIN),)),
+             (_box_check_batch, (), per(C0, sc, ((), i64), sc, rt), ())]
+    done = 0
+    for fn, rep, batched, static in jobs:
+        _compiled(fn, None, len(rep), tuple(sorted(static))).preload(*rep, *batched)
+        done += 1
+    # the coarse nodes: collocation eig (plain jit) and the Newton polish, in chunks of 256
+    n_cand = min(3 * K + 6, dde.n * (COARSE_ORDER + 1))
+    A0, A, E = (np.asarray(a, dtype=np.float64) for a in (dde.A0, dde.A, dde.E))
+    rightmost_eigenvalues.lower(S(A0.shape, f64), S(A.shape, f64), S(E.shape, f64), S((256, m), f64),
+                                COARSE_ORDER, n_cand).compile()
+    _polish_kernel(20, K).preload(co, ex, S((256, n_cand), c128), S((256, m), f64))
+    return done + 2
+
+
+@with_x64
 def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *, mode: str = "fast", keep: int = DEFAULT_KEEP,
                         coarse: int = DEFAULT_COARSE, iterations: tuple[int, int] = DEFAULT_ITERATIONS,
                         chunk: int = DEFAULT_CHUNK, mesh: jax.sharding.Mesh | None = None,

@@ -70,6 +70,10 @@ _COMMAND_CONTEXTS: contextvars.ContextVar[contextlib.ExitStack | None] = context
     "jaxctcr_command_contexts", default=None)
 
 
+#: main() runs as the program (``jaxctcr ...``, argv from sys.argv), not called with an argv list.
+_AS_PROGRAM: contextvars.ContextVar[bool] = contextvars.ContextVar("jaxctcr_as_program", default=False)
+
+
 def _hold(cm):
     """Enter a context (an output lock) for the rest of the command; main() releases it."""
     stack = _COMMAND_CONTEXTS.get()
@@ -457,6 +461,28 @@ def _default_tile_rows(system, path: str, n1: int, n2: int, args, limits) -> int
     return rows
 
 
+def _preload_grid(system, path: str) -> None:
+    """On the fast/certified path: load the grid's kernels in a background thread (the idle core)
+    while the main thread computes the CTCR regions (:func:`jaxctcr._fastgrid.preload`; each
+    kernel's lock makes the grid wait for a kernel still loading instead of loading it twice).
+    Best effort, nothing is computed; ``JAXCTCR_PRELOAD=off`` skips it. Only when jaxctcr runs as
+    the program: a thread left running by :func:`main` called inside someone's process (a test, a
+    notebook) would keep loading after the call returns."""
+    if not _AS_PROGRAM.get() or path not in ("fast", "certified") or os.environ.get(
+            "JAXCTCR_PRELOAD", "").strip().lower() in ("off", "0", "no", "false"):
+        return
+    import threading
+
+    def work():
+        try:
+            from ._fastgrid import preload
+            preload(system)
+        except Exception:                       # the grid loads what it needs itself
+            pass
+
+    threading.Thread(target=work, name="jaxctcr-preload", daemon=True).start()
+
+
 def _run_map(args):
     from ._sweep import preflight_checkpoint, run_tiled_map
 
@@ -478,6 +504,7 @@ def _run_map(args):
     check_disk(os.path.dirname(os.path.abspath(args.out)), est["disk"], "the map's checkpoint and result")
     preflight_checkpoint(system, tau1, tau2, args.out, fix=fix, tile_rows=tile_rows, resume=args.resume,
                          restart=args.restart, **map_kwargs)
+    _preload_grid(system, path)
     regions, ss = _map_regions(system, tau1, tau2, fix, args)
     extra_state = {"overlay": None, "summary": {}, "dmap": None}
 
@@ -1036,6 +1063,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if as_program:
         _keep_freed_memory()
+    program_token = _AS_PROGRAM.set(as_program)
     verb = args.verb
     with warnings.catch_warnings(), contextlib.ExitStack() as stack:
         warnings.showwarning = _warning_line(verb)
@@ -1066,6 +1094,7 @@ def main(argv=None) -> int:
             return INTERNAL_ERROR_STATUS
         finally:
             _COMMAND_CONTEXTS.reset(token)
+            _AS_PROGRAM.reset(program_token)
 
 
 

@@ -233,3 +233,42 @@ def test_cli_map_mode_in_summary_and_attributes(tmp_path, capsys):
     assert rc == 0
     text = capsys.readouterr().out
     assert "mode fast" in text and "recomputed" in text
+
+
+def test_preload_loads_the_signatures_the_grid_then_calls(rig, monkeypatch):
+    """`preload` (what `jaxctcr map` runs on the idle core during the CTCR regions) builds every
+    kernel signature the grid's own stages call (coarse, refine, box and per-point certificate),
+    so none is loaded on the grid's critical path; the robust recomputation's kernels are not its
+    business. Spied on the kernels' calls: each must find its signature built already."""
+    import jax
+
+    from jaxctcr import _cache
+
+    n_loaded = F.preload(rig, chunk=2048)
+    assert n_loaded >= 20
+    seen, robust = [], [False]
+    orig_call, orig_fill = _cache.CachedKernel.__call__, F._GridRun.robust_fill
+
+    def spy(self, *args):
+        leaves = jax.tree_util.tree_leaves(args)
+        sig = tuple((tuple(getattr(a, "shape", ())), str(getattr(a, "dtype", type(a).__name__))) for a in leaves)
+        if not robust[0]:
+            seen.append((self.fn.__name__, sig, sig in self._calls))
+        return orig_call(self, *args)
+
+    def fill(self, ii, jj):
+        robust[0] = True
+        try:
+            return orig_fill(self, ii, jj)
+        finally:
+            robust[0] = False
+
+    monkeypatch.setattr(_cache.CachedKernel, "__call__", spy)
+    monkeypatch.setattr(F._GridRun, "robust_fill", fill)
+    g = F.fast_rightmost_grid(rig, rig_grid(70), mode="certified", chunk=2048, progress=False)
+    assert g.verified.all()
+    names = {name for name, _, _ in seen}
+    assert {"_refine_pair_batch", "_walk_ball_batch", "_walk_batch", "_box_features_batch", "_line_batch",
+            "_polish_candidates_batch"} <= names
+    missing = sorted({(name, sig) for name, sig, had in seen if not had})
+    assert not missing, missing
