@@ -60,6 +60,16 @@ class ResultFileError(JaxctcrError, ValueError):
 #: The map's 2-D datasets: deflate (gzip, readable by any HDF5 tool) at level 1 after the byte
 #: shuffle filter: on a 10^6-point map ~2x faster to write than level 4 without it, and smaller.
 H5_COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
+#: ... except the root values themselves, stored as they are: their float64 mantissas compress only
+#: 1.33-1.49x (rightmost_re/_im, estimate_re/_im on the rig's 10^6 map) and gzip took 0.54 s of the
+#: map's write for that (~0.1 s a dataset), where the flags, counts and NaN-heavy datasets compress
+#: 16-175x in ~0.07 s all together.
+H5_UNCOMPRESSED = frozenset({"rightmost_re", "rightmost_im", "estimate_re", "estimate_im"})
+
+
+def h5_options(name: str) -> dict:
+    """The create_dataset options of a map dataset (compression, see H5_COMPRESSION)."""
+    return {} if name in H5_UNCOMPRESSED else H5_COMPRESSION
 
 
 @contextlib.contextmanager
@@ -161,7 +171,7 @@ def write_map_datasets(fh, dmap) -> None:
     t1.make_scale("tau1")
     t2.make_scale("tau2")
     for name, arr in map_arrays(dmap).items():
-        ds = fh.create_dataset(name, data=arr, **H5_COMPRESSION)
+        ds = fh.create_dataset(name, data=arr, **h5_options(name))
         ds.dims[0].attach_scale(t1)
         ds.dims[1].attach_scale(t2)
         if name in MAP_UNITS:

@@ -42,6 +42,13 @@ def test_map_roundtrip(tmp_path, small_map):
         assert json.loads(fh.attrs["system"])["kind"] == "state-space"
         assert "jaxctcr_version" in fh.attrs
         assert np.all(fh["rightmost_im"][()] >= 0)
+        # the root values are stored as they are (gzip gains 1.3-1.5x on them at ~100 MB/s), the
+        # rest deflated; both kinds read back exactly (the roundtrip above)
+        from jaxctcr._io import H5_UNCOMPRESSED
+        assert H5_UNCOMPRESSED == {"rightmost_re", "rightmost_im", "estimate_re", "estimate_im"}
+        for name in fh:
+            if isinstance(fh[name], h5py.Dataset) and fh[name].ndim == 2:
+                assert fh[name].compression == (None if name in H5_UNCOMPRESSED else "gzip"), name
     assert not list(tmp_path.glob("*.tmp"))
 
 
