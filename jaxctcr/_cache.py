@@ -463,11 +463,12 @@ class CachedKernel:
         if not self.exportable or jax.config.jax_default_device is not None:
             return
         sig = tuple((tuple(getattr(a, "shape", ())), str(getattr(a, "dtype", type(a).__name__))) for a in specs)
-        with self._lock:
-            if sig not in self._calls:
-                self._calls[sig] = self._build(list(specs), sig, None)
-            call = self._calls[sig]
-        (self.plain() if call is None else call).lower(*specs).compile()
+        with self._lock:                       # a call of this signature meanwhile waits for it
+            if sig in self._calls:
+                return
+            call = self._build(list(specs), sig, None)
+            (self.plain() if call is None else call).lower(*specs).compile()
+            self._calls[sig] = call
 
     def _build(self, leaves, sig, tree=None):
         import jax

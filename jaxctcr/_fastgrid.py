@@ -820,17 +820,21 @@ def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK) -> 
              (_box_features_batch, (ex,), per(C0, ((Q,), f64), ((Q, K), f64), ((Q, m), f64)),
               (("gmin", GRID_BOX_MIN),)),
              (_box_check_batch, (), per(C0, sc, ((), i64), sc, rt), ())]
-    done = 0
-    for fn, rep, batched, static in jobs:
-        _compiled(fn, None, len(rep), tuple(sorted(static))).preload(*rep, *batched)
-        done += 1
     # the coarse nodes: collocation eig (plain jit) and the Newton polish, in chunks of 256
     n_cand = min(3 * K + 6, dde.n * (COARSE_ORDER + 1))
     A0, A, E = (np.asarray(a, dtype=np.float64) for a in (dde.A0, dde.A, dde.E))
-    rightmost_eigenvalues.lower(S(A0.shape, f64), S(A.shape, f64), S(E.shape, f64), S((256, m), f64),
-                                COARSE_ORDER, n_cand).compile()
-    _polish_kernel(20, K).preload(co, ex, S((256, n_cand), c128), S((256, m), f64))
-    return done + 2
+    coarse = [lambda: rightmost_eigenvalues.lower(S(A0.shape, f64), S(A.shape, f64), S(E.shape, f64),
+                                                  S((256, m), f64), COARSE_ORDER, n_cand).compile(),
+              lambda: _polish_kernel(20, K).preload(co, ex, S((256, n_cand), c128), S((256, m), f64))]
+    done = 0
+    for job in coarse + [functools.partial(_compiled(fn, None, len(rep), tuple(sorted(static))).preload,
+                                           *rep, *batched) for fn, rep, batched, static in jobs]:
+        try:
+            job()
+            done += 1
+        except Exception:                          # best effort: that kernel loads at its first call
+            pass
+    return done
 
 
 @with_x64

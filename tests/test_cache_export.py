@@ -240,3 +240,18 @@ def test_files_of_other_sources_are_pruned_when_a_kernel_is_exported(folder):
     os.utime(path, (1e9, 1e9))
     _cache._read_exported(str(path), mine[0][len("_line_batch-") + 13:-4])
     assert os.path.getmtime(path) > 1e9 + K + 1
+
+def test_preload_builds_and_compiles_without_running(folder, monkeypatch):
+    """CachedKernel.preload(specs): the signature is exported (a file), compiled and registered; the
+    later call with arrays of those shapes builds nothing (a new export would fail loudly) and gives
+    the plain-jit result. A signature called already is left alone."""
+    with x64():
+        arg = jnp.asarray(ROOTS)
+        k = _kernel()
+        k.preload(jax.ShapeDtypeStruct(arg.shape, arg.dtype))
+        assert len(_files(folder)) == 1 and k._cache_size() == 1
+        _no_export(monkeypatch)
+        ref = jax.jit(lambda r: C._line_batch(r, cut_at_zero=True))(arg)
+        assert _same(k(arg), ref) and k._cache_size() == 1
+        k.preload(jax.ShapeDtypeStruct(arg.shape, arg.dtype))          # nothing to do
+        assert k._cache_size() == 1
