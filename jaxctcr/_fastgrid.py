@@ -302,6 +302,31 @@ def _refine_pair_batch(coeffs, exponents, iterations, starts_lo, starts_hi, taus
         starts_lo, starts_hi, taus_lo, taus_hi, taus)
 
 
+def _sort_descending(v):
+    """v (N,) sorted descending by a bitonic network (padded with -inf to a power of two): the same
+    values as ``-jnp.sort(-v)`` for inputs without NaN (the box features mask theirs to -inf), ~3x
+    faster than XLA's sort on the CPU for the box's 37 values (14.7 against 45.8 ms per 16384
+    rows)."""
+    n = v.shape[0]
+    size = 1 << max(0, (n - 1).bit_length())
+    if size > n:
+        v = jnp.concatenate([v, jnp.full((size - n,), -jnp.inf, dtype=v.dtype)])
+    k = 2
+    while k <= size:
+        j = k // 2
+        while j >= 1:
+            # the pairs (i, i + j) of each block of 2 j as two halves (slices, no gathers: vmapped
+            # gathers are ~25x slower); a block sorts descending where its start has bit k clear
+            w = v.reshape(size // (2 * j), 2, j)
+            a, b = w[:, 0, :], w[:, 1, :]
+            hi, lo = jnp.maximum(a, b), jnp.minimum(a, b)
+            desc = ((np.arange(size // (2 * j)) * 2 * j) & k == 0)[:, None]
+            v = jnp.stack([jnp.where(desc, hi, lo), jnp.where(desc, lo, hi)], axis=1).reshape(size)
+            j //= 2
+        k *= 2
+    return v[:n]
+
+
 def _box_features_one(E, sg, re, pts, *, gmin):
     """One box of Q = GRID_BOX^2 grid points (:meth:`_GridRun.box_certify`): sg (Q,) their
     per-point lines (NaN: not walked), re (Q, K) their tracked roots' real parts (NaN: none),
@@ -313,7 +338,7 @@ def _box_features_one(E, sg, re, pts, *, gmin):
     smin = jnp.min(jnp.where(use, sg, jnp.inf))
     T = jnp.minimum(smin, 0.0)                 # the box's lowest line (each below 0 and its s_1)
     R = jnp.where(use[:, None] & (re < T) & (re >= L), re, -jnp.inf).reshape(-1)
-    vals = -jnp.sort(-jnp.concatenate([T[None], R]))        # descending, T first
+    vals = _sort_descending(jnp.concatenate([T[None], R]))  # descending, T first
     gaps = vals[:-1] - vals[1:]
     mids = 0.5 * (vals[:-1] + vals[1:])
     # a gap's width over the square root of its depth below T (1 + T - mid >= 1)

@@ -175,3 +175,21 @@ def test_certified_grid_with_boxes_equals_the_per_point_certificate(rig, monkeyp
         got = fb.roots.reshape(-1, fb.roots.shape[-1])[sample, 0]
         assert np.max(np.abs(got - ref.roots[:, 0])) < 1e-8
         assert np.array_equal(fb.nu.reshape(-1)[sample], ref.nu)
+
+
+def test_sorting_network_is_the_sort():
+    """The box features' bitonic network gives exactly -sort(-v) (ties, -inf padding, lengths that
+    are and are not powers of two), vmapped as the features kernel runs it."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxctcr._charfun import x64
+    from jaxctcr._fastgrid import _sort_descending
+
+    rng = np.random.default_rng(11)
+    with x64():
+        for n in (1, 2, 5, 8, 37, 64, 100):
+            v = np.round(rng.normal(size=(257, n)), 1)          # rounded: many ties
+            v[rng.random(v.shape) < 0.3] = -np.inf
+            got = np.asarray(jax.vmap(_sort_descending)(jnp.asarray(v)))
+            np.testing.assert_array_equal(got, -np.sort(-v, axis=1))
