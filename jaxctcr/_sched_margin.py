@@ -177,8 +177,8 @@ def _proven_clear(system, curves, d, inside, sc) -> float:
     try:
         if is_neutral(system) or bool(curves.zero_root) or not bool(curves.crossing_set_exact):
             return 0.0
-    except Exception:
-        return 0.0
+    except (AttributeError, TypeError, ValueError):  # curves or a system without these: no bound
+        return 0.0                                   # (anything else reaches _margin's warning)
     if not (np.isfinite(inside) and d > inside):
         return 0.0
     return max(0.0, float(inside) * (1.0 - 1e-6) - CLEAR_SLACK / float(np.min(sc)))
