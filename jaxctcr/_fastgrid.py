@@ -803,13 +803,14 @@ class _GridRun:
 
 
 @with_x64
-def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK) -> int:
+def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK, stop=None) -> int:
     """Load (or export and compile once) the certified grid's batch kernels for ``system`` at the
     chunk sizes a large grid uses, without computing anything. The map command runs this on the
     idle core while the CTCR regions are computed, so that each kernel's first call in the grid
     finds its executable loaded (~1.5 s of a warm 10^6 map was loading them). Best effort: a
     kernel whose signature differs from the later call's is simply loaded again then. Returns the
-    number of (kernel, size) pairs loaded; 0 for a neutral system (other kernels)."""
+    number of (kernel, size) pairs loaded; 0 for a neutral system (other kernels). ``stop`` (a
+    ``threading.Event``): set, the kernels left are skipped (the one loading is finished)."""
     from ._batching import _compiled
     from ._certificate import _walk_ball_start_batch, _walk_count_batch, _walk_start_batch
     from ._spectral import rightmost_eigenvalues
@@ -854,6 +855,8 @@ def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK) -> 
     done = 0
     for job in coarse + [functools.partial(_compiled(fn, None, len(rep), tuple(sorted(static))).preload,
                                            *rep, *batched) for fn, rep, batched, static in jobs]:
+        if stop is not None and stop.is_set():
+            break
         try:
             job()
             done += 1

@@ -471,16 +471,32 @@ def _preload_grid(system, path: str) -> None:
     if not _AS_PROGRAM.get() or path not in ("fast", "certified") or os.environ.get(
             "JAXCTCR_PRELOAD", "").strip().lower() in ("off", "0", "no", "false"):
         return
+    import contextlib
     import threading
+
+    stop = threading.Event()
 
     def work():
         try:
             from ._fastgrid import preload
-            preload(system)
+            preload(system, stop=stop)
         except Exception:                       # the grid loads what it needs itself
             pass
 
-    threading.Thread(target=work, name="jaxctcr-preload", daemon=True).start()
+    thread = threading.Thread(target=work, name="jaxctcr-preload", daemon=True)
+    thread.start()
+
+    @contextlib.contextmanager
+    def joined():
+        # the command's end (also an error exit) waits for the thread, told to stop after the
+        # kernel it is loading: a process that exits while XLA compiles in a daemon thread aborts
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
+
+    _hold(joined())
 
 
 def _run_map(args):

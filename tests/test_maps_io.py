@@ -153,3 +153,16 @@ def test_result_files_get_the_umask_mode(tmp_path, small_map):
         assert stat.S_IMODE(os.stat(path).st_mode) == 0o644
     finally:
         os.umask(old)
+
+
+def test_program_refused_in_the_regions_exits_cleanly_while_kernels_preload(tmp_path):
+    """As the program, the map loads the grid's kernels on a second thread while the CTCR regions
+    run; a window the regions refuse ends the command at once, and the process must still exit with
+    the refusal's status 2 (it aborted with 134, 'terminate called ...', when it exited while that
+    daemon thread was compiling), nothing written."""
+    out = tmp_path / "x.h5"
+    proc = subprocess.run([sys.executable, "-m", "jaxctcr.cli", "map", "cart-pendulum", "--tau1", "0:20:50",
+                           "--tau2", "0:20:50", "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "offspring copies" in proc.stderr and "terminate called" not in proc.stderr
+    assert not out.exists() and not (tmp_path / "x.h5.partial").exists()
