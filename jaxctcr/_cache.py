@@ -25,7 +25,7 @@ def cache_dir() -> str | None:
     v = os.environ.get("JAXCTCR_CACHE_DIR")
     if v is not None:
         v = v.strip()
-        if v.lower() in ("0", "off", "no", "false", "none"):
+        if v.lower() in _OFF:
             return None
         if v:
             return os.path.abspath(os.path.expanduser(v))
@@ -125,12 +125,17 @@ EXPORT_FORMAT = 1
 EXPORT_SUBDIR = "jaxctcr-exported"
 _MAGIC = b"JAXCTCR-EXPORTED-KERNEL\n"
 _OFF = ("0", "off", "no", "false", "none")
+
+
+def switched_off(var: str, *more: str) -> bool:
+    """The environment variable ``var`` says off (one of _OFF, or of ``more``)."""
+    return os.environ.get(var, "").strip().lower() in _OFF + more
 _SOURCE_DIGEST = None
 
 
 def export_dir() -> str | None:
     """The folder of exported kernels (inside the compilation cache), or None when off."""
-    if os.environ.get("JAXCTCR_EXPORT", "").strip().lower() in _OFF:
+    if switched_off("JAXCTCR_EXPORT"):
         return None
     import jax
 
@@ -398,6 +403,11 @@ def _prune_stale(folder: str, name: str, stamp: str) -> None:
             pass
 
 
+def _signature(leaves) -> tuple:
+    """The argument signature a kernel is built for: each leaf's shape and dtype."""
+    return tuple((tuple(getattr(a, "shape", ())), str(getattr(a, "dtype", type(a).__name__))) for a in leaves)
+
+
 class CachedKernel:
     """``fn(*args, **static)`` under ``jax.jit``, traced and lowered at most once per argument
     signature across processes (see the section comment): call it with the positional arrays.
@@ -442,7 +452,7 @@ class CachedKernel:
             return self.plain()(*args)          # (a default device: the export is for the backend's)
         leaves, tree = jax.tree_util.tree_flatten(args)
         flat = tree == jax.tree_util.tree_structure(tuple(range(len(leaves))))
-        sig = tuple((tuple(getattr(a, "shape", ())), str(getattr(a, "dtype", type(a).__name__))) for a in leaves)
+        sig = _signature(leaves)
         if not flat:
             sig = (("tree", str(tree)),) + sig
         if sig not in self._calls:
@@ -462,7 +472,7 @@ class CachedKernel:
 
         if not self.exportable or jax.config.jax_default_device is not None:
             return
-        sig = tuple((tuple(getattr(a, "shape", ())), str(getattr(a, "dtype", type(a).__name__))) for a in specs)
+        sig = _signature(specs)
         with self._lock:                       # a call of this signature meanwhile waits for it
             if sig in self._calls:
                 return

@@ -468,10 +468,10 @@ def _preload_grid(system, path: str) -> None:
     Best effort, nothing is computed; ``JAXCTCR_PRELOAD=off`` skips it. Only when jaxctcr runs as
     the program: a thread left running by :func:`main` called inside someone's process (a test, a
     notebook) would keep loading after the call returns."""
-    if not _AS_PROGRAM.get() or path not in ("fast", "certified") or os.environ.get(
-            "JAXCTCR_PRELOAD", "").strip().lower() in ("off", "0", "no", "false"):
+    from ._cache import switched_off
+
+    if not _AS_PROGRAM.get() or path not in ("fast", "certified") or switched_off("JAXCTCR_PRELOAD"):
         return
-    import contextlib
     import threading
 
     stop = threading.Event()
@@ -1056,8 +1056,9 @@ def _keep_freed_memory() -> None:
     A 10^6-point map spent ~4 s of its ~14 s in page faults on the project's VM (system time
     4.2 -> 2.3 s, wall -0.6 to -1.0 s). ``JAXCTCR_MALLOC=default`` leaves malloc alone; a libc
     without mallopt (not glibc) is left alone too."""
-    if os.environ.get("JAXCTCR_MALLOC", "").strip().lower() in ("default", "off", "0") \
-            or not sys.platform.startswith("linux"):
+    from ._cache import switched_off
+
+    if switched_off("JAXCTCR_MALLOC", "default") or not sys.platform.startswith("linux"):
         return
     try:
         import ctypes

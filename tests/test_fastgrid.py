@@ -250,8 +250,7 @@ def test_preload_loads_the_signatures_the_grid_then_calls(rig, monkeypatch):
     orig_call, orig_fill = _cache.CachedKernel.__call__, F._GridRun.robust_fill
 
     def spy(self, *args):
-        leaves = jax.tree_util.tree_leaves(args)
-        sig = tuple((tuple(getattr(a, "shape", ())), str(getattr(a, "dtype", type(a).__name__))) for a in leaves)
+        sig = _cache._signature(jax.tree_util.tree_leaves(args))
         if not robust[0]:
             seen.append((self.fn.__name__, sig, sig in self._calls))
         return orig_call(self, *args)
