@@ -1054,12 +1054,23 @@ def _keep_freed_memory() -> None:
     freed memory for reuse instead of unmapping every large block (M_MMAP_MAX 0, M_TRIM_THRESHOLD
     1 GiB), so that the grid's many short-lived 10-100 MB arrays reuse pages already faulted in.
     A 10^6-point map spent ~4 s of its ~14 s in page faults on the project's VM (system time
-    4.2 -> 2.3 s, wall -0.6 to -1.0 s). ``JAXCTCR_MALLOC=default`` leaves malloc alone; a libc
+    4.2 -> 2.3 s, wall -0.6 to -1.0 s). And numpy does not ask for transparent huge pages for its
+    arrays (its default ``madvise(MADV_HUGEPAGE)`` on arrays of 4 MB and more): where the kernel's
+    THP defrag policy is ``madvise`` (the common default), each such first touch waits for a 2 MB
+    page to be compacted and zeroed; on the project's VM that made the certificate's gathers 3-10x
+    slower (a warm 10^6 grid 6.7 -> 5.4 s); a NUMPY_MADVISE_HUGEPAGE of the user's stands.
+    ``JAXCTCR_MALLOC=default`` leaves both alone; a libc
     without mallopt (not glibc) is left alone too."""
     from ._cache import switched_off
 
     if switched_off("JAXCTCR_MALLOC", "default") or not sys.platform.startswith("linux"):
         return
+    if "NUMPY_MADVISE_HUGEPAGE" not in os.environ:        # (a user's own choice stands)
+        core = sys.modules.get("numpy._core.multiarray") or sys.modules.get("numpy.core.multiarray")
+        if core is None:
+            os.environ["NUMPY_MADVISE_HUGEPAGE"] = "0"     # numpy reads it when imported
+        elif hasattr(core, "_set_madvise_hugepage"):
+            core._set_madvise_hugepage(False)
     try:
         import ctypes
 

@@ -154,3 +154,32 @@ def test_compilation_cache_is_on_before_the_first_compile(tmp_path):
     got = _python("import jaxctcr, jax, json\nprint('RESULT ' + json.dumps(jax.config.jax_compilation_cache_dir))",
                   JAXCTCR_CACHE_DIR="off")
     assert not got
+
+
+HUGEPAGE = """
+import json, os, sys
+pre = {pre!r}
+if pre:
+    import numpy
+from jaxctcr import cli
+cli._keep_freed_memory()
+import numpy
+core = numpy._core.multiarray if hasattr(numpy, "_core") else numpy.core.multiarray
+now = core._set_madvise_hugepage(True)       # returns the setting in force before this call
+print("RESULT " + json.dumps(dict(hugepage=bool(now), env=os.environ.get("NUMPY_MADVISE_HUGEPAGE"))))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the memory policy is Linux's only")
+def test_program_memory_policy_turns_numpy_huge_pages_off_unless_told_otherwise():
+    """As a program, numpy's madvise(MADV_HUGEPAGE) is off (whether numpy was imported before or
+    not); the user's NUMPY_MADVISE_HUGEPAGE and JAXCTCR_MALLOC=default leave numpy's own choice,
+    that of a process that never ran the policy (the control)."""
+    control = _python("import json, numpy\ncore = numpy._core.multiarray if hasattr(numpy, '_core') else "
+                      "numpy.core.multiarray\nprint('RESULT ' + json.dumps(bool(core._set_madvise_hugepage(True))))")
+    for pre in (False, True):
+        assert _python(HUGEPAGE.format(pre=pre))["hugepage"] is False, pre
+        assert _python(HUGEPAGE.format(pre=pre), JAXCTCR_MALLOC="default")["hugepage"] is control, pre
+    assert _python(HUGEPAGE.format(pre=False))["env"] == "0"
+    told = _python(HUGEPAGE.format(pre=False), NUMPY_MADVISE_HUGEPAGE="1")
+    assert told == {"hugepage": True, "env": "1"}
