@@ -42,7 +42,7 @@ def _env(**extra):
     for k in ("JAX_COMPILATION_CACHE_DIR", "JAXCTCR_CACHE_DIR"):
         env.pop(k, None)
     env.update(extra)
-    return env
+    return {k: v for k, v in env.items() if v is not None}          # None: unset
 
 
 def _python(code, **env):
@@ -175,11 +175,13 @@ def test_program_memory_policy_turns_numpy_huge_pages_off_unless_told_otherwise(
     """As a program, numpy's madvise(MADV_HUGEPAGE) is off (whether numpy was imported before or
     not); the user's NUMPY_MADVISE_HUGEPAGE and JAXCTCR_MALLOC=default leave numpy's own choice,
     that of a process that never ran the policy (the control)."""
+    unset = dict(NUMPY_MADVISE_HUGEPAGE=None)         # (the Makefile sets it for the suite)
     control = _python("import json, numpy\ncore = numpy._core.multiarray if hasattr(numpy, '_core') else "
-                      "numpy.core.multiarray\nprint('RESULT ' + json.dumps(bool(core._set_madvise_hugepage(True))))")
+                      "numpy.core.multiarray\nprint('RESULT ' + json.dumps(bool(core._set_madvise_hugepage(True))))",
+                      **unset)
     for pre in (False, True):
-        assert _python(HUGEPAGE.format(pre=pre))["hugepage"] is False, pre
-        assert _python(HUGEPAGE.format(pre=pre), JAXCTCR_MALLOC="default")["hugepage"] is control, pre
-    assert _python(HUGEPAGE.format(pre=False))["env"] == "0"
+        assert _python(HUGEPAGE.format(pre=pre), **unset)["hugepage"] is False, pre
+        assert _python(HUGEPAGE.format(pre=pre), JAXCTCR_MALLOC="default", **unset)["hugepage"] is control, pre
+    assert _python(HUGEPAGE.format(pre=False), **unset)["env"] == "0"
     told = _python(HUGEPAGE.format(pre=False), NUMPY_MADVISE_HUGEPAGE="1")
     assert told == {"hugepage": True, "env": "1"}
