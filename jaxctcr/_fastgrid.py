@@ -748,7 +748,8 @@ class _GridRun:
         points it does not certify are walked one by one: walk 1 on a line below min(Re s_1, 0)
         certifies the rightmost root and NU at once when the tracked roots are all the roots right
         of it. Where it does not, and the point is unstable: walk A below s_1 (the rightmost root)
-        and walk B on Re s = 0 (NU is its count). Returns (certificate lines, NU, the walks' most
+        and walk B on Re s = 0 (NU is its count); a point whose tracked roots are all right of 0
+        skips walk 1 (it seldom succeeds there). Returns (certificate lines, NU, the walks' most
         steps, the points walked twice) over the flattened grid, and the unconfirmed points' flat
         indices."""
         t0 = time.perf_counter()
@@ -763,7 +764,13 @@ class _GridRun:
         self.n_box_points = int(good.sum())
         self.timings["certificate_box_s"] = time.perf_counter() - t0
         self.bar.update(self.n_box_points)
-        rest = np.nonzero(~good)[0]
+        # a point whose tracked roots all lie right of 0 has its walk-1 line 1 below 0, under all of
+        # them, and rarely no other root right of it (5,277 of 42,009 such points left by the box
+        # stage on the rig's 1000 x 1000 window): it goes to walks A and B at once
+        re_t = _rows(flat_roots, todo).real
+        with np.errstate(invalid="ignore"):
+            beyond = np.isfinite(re_t[:, 0]) & np.all(~np.isfinite(re_t) | (re_t > 0), axis=1)
+        rest = np.nonzero(~good & ~beyond)[0]
         if rest.size:
             # a short budget: a point whose walk is hard is recomputed on the robust path anyway
             z0, st1 = _walk_counts(self.qp_np, flat_pts[todo[rest]], sig0[rest], mesh=mesh, chunk=chunk,

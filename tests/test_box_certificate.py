@@ -193,3 +193,45 @@ def test_sorting_network_is_the_sort():
             v[rng.random(v.shape) < 0.3] = -np.inf
             got = np.asarray(jax.vmap(_sort_descending)(jnp.asarray(v)))
             np.testing.assert_array_equal(got, -np.sort(-v, axis=1))
+
+
+def test_points_with_every_tracked_root_right_of_0_skip_walk_1(rig, monkeypatch):
+    """A point whose tracked roots all lie right of 0 goes straight to walks A (below s_1) and B
+    (on Re s = 0), never to walk 1: certified with walk A's line, NU from walk B, equal to the
+    robust per-point path on a sample. A 30 x 30 patch of the default map, unstable, where most
+    points are such (per-point walks only: no boxes)."""
+    g1, g2 = np.linspace(0, 0.18, 1000), np.linspace(0, 0.17, 1000)
+    pts = jaxctcr.delay_grid(2, g1[200:230], g2[900:930])[0]
+    calls = []
+    real = F._walk_counts
+
+    def spy(qp, taus, sigma, **kw):
+        calls.append((np.array(taus), np.array(sigma)))
+        return real(qp, taus, sigma, **kw)
+
+    monkeypatch.setattr(F, "GRID_BOX_MIN", F.GRID_BOX ** 2 + 1)
+    monkeypatch.setattr(F, "_walk_counts", spy)
+    g = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    re = g.candidates.real
+    beyond = (np.all(~np.isfinite(re) | (re > 0), axis=2) & np.isfinite(re[:, :, 0]) & ~g.recomputed)
+    assert beyond.sum() >= 300, beyond.sum()
+    assert g.verified.all()
+    walk1, second = calls[0], calls[1]                 # walk 1, then walks A and B together
+    flat = pts.reshape(-1, 2)
+    key = {tuple(p): k for k, p in enumerate(flat)}
+    in1 = np.zeros(flat.shape[0], bool)
+    in1[[key[tuple(p)] for p in walk1[0]]] = True
+    assert not (in1 & beyond.reshape(-1)).any()
+    half = second[0].shape[0] // 2
+    in2 = {key[tuple(p)] for p in second[0][:half]}
+    assert set(np.nonzero(beyond.reshape(-1))[0]) <= in2
+    assert np.array_equal(second[1][half:], np.zeros(half))   # walk B on Re s = 0
+    # their lines: walk A's, below the rightmost root; against the robust path on a sample
+    line = g.certificate_line[beyond]
+    assert (line < g.roots[beyond][:, 0].real).all() and (line > 0).any()
+    rng = np.random.default_rng(5)
+    sample = rng.choice(np.nonzero(beyond.reshape(-1))[0], 12, replace=False)
+    ref = rightmost_roots(rig, flat[sample], count=1)
+    assert ref.verified.all()
+    assert np.max(np.abs(g.roots.reshape(-1, 4)[sample, 0] - ref.roots[:, 0])) < 1e-8
+    assert np.array_equal(g.nu.reshape(-1)[sample], ref.nu)
