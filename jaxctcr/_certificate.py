@@ -102,6 +102,43 @@ def _walk_start(coeffs, exponents, p0_roots, tau, sigma, delta=None):
     return omega_max, jnp.zeros((), jnp.complex128), jax.lax.complex(fr, fi), jax.lax.complex(gr, gi)
 
 
+def _principal_arg(re, im):
+    """The principal argument with Im = -0 read as +0 (the convention of the crossing count)."""
+    return jnp.arctan2(jnp.where(im == 0, 0.0, im), re)
+
+
+def _walk_transfer(coeffs, exponents, p0_roots, tau_c, tau_p, sigma, zc, fc):
+    """A point tau_p's walk state on the line Re s = sigma at w = Re zc, from the state (zc, fc)
+    of a box walk at its centre tau_c (the box holding tau_p) that got there without failing
+    (:func:`_walk_counts` with ``states=``). Every step [w_i, w_i+1] of that walk
+    put CE(.; tau') of every tau' of the box in one convex set that misses 0, so at each step's
+    ends CE(tau_p) and CE(tau_c) differ in argument by less than pi, and the unwrapped phases
+    (Phi(w) = arg CE(w) - arg CE(0) + 2 pi * crossings) of the two points differ by
+    angle(CE_p / CE_c)(w) - angle(CE_p / CE_c)(0) (principal values; the sum over the steps
+    telescopes). Hence tau_p's count of negative-real-axis crossings on [0, w], an integer:
+    its walk resumes at w with the state this returns, (omega_max, z, CE, CE') as
+    :func:`_walk_start` gives at w = 0; omega_max is tau_p's own, or w where that is less (any
+    radius past the dominance radius closes the contour). NaN z where the crossing count is not
+    within 1e-6 of an integer (never, but then the point walks from w = 0)."""
+    w, wind_c = jnp.real(zc), jnp.imag(zc)
+    om, _, f0p, _ = _walk_start(coeffs, exponents, p0_roots, tau_p, sigma)
+    f0r, f0i, _, _, _ = _ce_ds(coeffs, exponents @ tau_c, sigma, jnp.zeros_like(sigma))
+    fr, fi, gr, gi, _ = _ce_ds(coeffs, exponents @ tau_p, sigma, w)
+    f0c, fp = jax.lax.complex(f0r, f0i), jax.lax.complex(fr, fi)
+    arg = lambda c: _principal_arg(jnp.real(c), jnp.imag(c))
+    phi_c = arg(fc) - arg(f0c) + 2.0 * jnp.pi * wind_c
+    phi_p = phi_c + jnp.angle(fp * jnp.conj(fc)) - jnp.angle(f0p * jnp.conj(f0c))
+    x = (phi_p - arg(fp) + arg(f0p)) / (2.0 * jnp.pi)
+    ok = jnp.isfinite(x) & (jnp.abs(x - jnp.round(x)) < 1e-6)
+    z = jax.lax.complex(jnp.where(ok, w, jnp.nan), jnp.round(x))
+    return jnp.maximum(om, w), z, fp, jax.lax.complex(gr, gi)
+
+
+def _walk_transfer_batch(coeffs, exponents, p0_roots, taus_c, taus_p, sigma, zc, fc):
+    return jax.vmap(lambda a, b, sg, z, f: _walk_transfer(coeffs, exponents, p0_roots, a, b, sg, z, f))(
+        taus_c, taus_p, sigma, zc, fc)
+
+
 def _walk_count_point(coeffs, exponents, p0_roots, tau, sigma, omega_max, state):
     """Z = number of roots with Re s > sigma from a finished walk (-1 if it is not)."""
     z = state[0]
@@ -111,8 +148,7 @@ def _walk_count_point(coeffs, exponents, p0_roots, tau, sigma, omega_max, state)
     f0r, f0i, _, _, _ = _ce_ds(coeffs, h, sigma, jnp.zeros_like(sigma))
     # unwrapped phase change on [0, omega_max]: principal arguments (Im = -0 read as +0, the
     # convention of the crossing count) plus 2 pi per counter-clockwise crossing
-    arg = lambda re, im: jnp.arctan2(jnp.where(im == 0, 0.0, im), re)
-    phase = arg(fr, fi) - arg(f0r, f0i) + 2.0 * jnp.pi * winding
+    phase = _principal_arg(fr, fi) - _principal_arg(f0r, f0i) + 2.0 * jnp.pi * winding
     n = coeffs.shape[1] - 1
     s_end = sigma + 1j * omega_max
     p0_end = jnp.polyval(coeffs[0], s_end)
@@ -164,7 +200,8 @@ def _walk_count_batch(coeffs, exponents, p0_roots, taus, sigma, omega_max, z):
 
 
 def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
-                 steps: int = AP_STEPS, max_passes: int = AP_MAX_PASSES, bar=None, ball=None):
+                 steps: int = AP_STEPS, max_passes: int = AP_MAX_PASSES, bar=None, ball=None, start=None,
+                 states: bool = False):
     """Rigorous number of roots with Re s > sigma at each point (P, m); internal codes -1 where
     the walk failed (CE ~ 0 on the line) and -2 where it did not finish in `max_passes` x `steps`
     adaptive steps. Returns (counts int64, steps used). A neutral quasi-polynomial is counted by
@@ -174,7 +211,17 @@ def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
     tau' with h' = E tau' >= 0 and |h'_k - h_k| <= ball_k, h = E tau (E the exponents; column 0,
     the delay-free term, is ignored); a walk that cannot prove it for the box fails (-1)
     (:mod:`jaxctcr._walk`, "one walk for a box of delays"). Not for neutral quasi-polynomials
-    (their roots come from infinity): every count is then -1."""
+    (their roots come from infinity): every count is then -1.
+
+    ``start`` (omega_max, z, CE, CE') (P,) each: the walks' states to go on from (e.g.
+    :func:`_walk_transfer`'s) instead of w = 0; a NaN z is counted -1. ``states`` (with ``ball``):
+    also return each walk's (omega_max, z, CE, CE'): where it failed, its state at the start of
+    the pass it failed in (every step before held for the whole box); else its last state; NaN
+    where the point did not walk."""
+    if start is not None and (ball is not None or qp_np.is_neutral):
+        raise ValueError("start= resumes the per-point walk of a retarded quasi-polynomial only")
+    if states and ball is None:
+        raise ValueError("states= keeps the box walks' states: it needs ball=")
     if ball is not None:
         ball = np.asarray(ball, dtype=np.float64)
         if ball.shape != (np.asarray(taus).shape[0], qp_np.coeffs.shape[0]):
@@ -185,7 +232,8 @@ def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
         if np.any(np.asarray(qp_np.exponents)[0] != 0):
             raise ValueError("the quasi-polynomial's first term must be delay-free")
         if qp_np.is_neutral:
-            return np.full(np.asarray(taus).shape[0], -1, dtype=np.int64), 0
+            fail = np.full(np.asarray(taus).shape[0], -1, dtype=np.int64)
+            return (fail, 0, _no_states(fail.size)) if states else (fail, 0)
     if qp_np.is_neutral:
         return _neutral.walk_counts(qp_np, taus, sigma, max_steps=int(steps) * int(max_passes)), 0
     qp = qp_arrays(qp_np)
@@ -195,15 +243,20 @@ def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
     p0r = _p0_roots(qp_np)
     absp = to_device(_abs_polys(qp_np.coeffs))
     P = taus.shape[0]
+    if start is not None and (len(start) != 4 or any(np.shape(a) != (P,) for a in start)):
+        raise ValueError(f"start must be 4 arrays (omega_max, z, CE, CE') of shape ({P},)")
     counts = np.full(P, -1, dtype=np.int64)
     ok_in = np.isfinite(sigma)
     idx = np.nonzero(ok_in)[0]
     if bar is not None and idx.size < P:
         bar.update(int(P - idx.size))
+    kept = _no_states(P) if states else None
     if idx.size == 0:
-        return counts, 0
+        return (counts, 0, kept) if states else (counts, 0)
     t_, s_ = taus[idx], sigma[idx]
-    if ball is None:
+    if start is not None:
+        om, z, f, g = (np.array(np.asarray(a)[idx]) for a in start)
+    elif ball is None:
         om, z, f, g = runner.run(_walk_start_batch, (qp.coeffs, qp.exponents, p0r), (t_, s_))
     else:
         d_ = ball[idx]
@@ -228,6 +281,11 @@ def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
         k += 1
         if k % 2 == 0 and k >= AP_EVEN_PASSES:
             length = min(4 * length, AP_PASS_CAP)
+        if states:
+            # a walk that failed in this pass: its state at the pass's start (every step before
+            # it held for the whole box)
+            at = active[~np.isfinite(zn.real)]
+            kept[1][idx[at]], kept[2][idx[at]], kept[3][idx[at]] = z[at], f[at], g[at]
         z[active], f[active], g[active] = zn, fn, gn
         w = zn.real
         still = np.isfinite(w) & (w < om[active])
@@ -242,7 +300,17 @@ def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
     w = z.real
     res = np.where((res < 0) & np.isfinite(w) & (w < om), -2, res)     # -2: the budget ran out
     counts[idx] = res
-    return counts, used
+    if not states:
+        return counts, used
+    kept[0][idx] = om
+    alive = np.isfinite(w)                     # finished or out of steps: the state itself
+    kept[1][idx[alive]], kept[2][idx[alive]], kept[3][idx[alive]] = z[alive], f[alive], g[alive]
+    return counts, used, kept
+
+
+def _no_states(P: int):
+    """(omega_max, z, CE, CE') of P walks, all NaN (:func:`_walk_counts`, ``states=``)."""
+    return (np.full(P, np.nan), np.full(P, np.nan + 0j), np.full(P, np.nan + 0j), np.full(P, np.nan + 0j))
 
 
 @with_x64

@@ -54,7 +54,7 @@ import numpy as np
 from ._batching import Runner, to_device
 from ._cache import CachedKernel
 from ._results import jsonable
-from ._certificate import DEFAULT_CHUNK, _line_batch, _walk_counts
+from ._certificate import DEFAULT_CHUNK, _line_batch, _p0_roots, _walk_counts, _walk_transfer_batch
 from ._charfun import qp_arrays, require_f64, with_x64
 from ._progress import progress_bar
 from ._realce import _ce_ds, _horner_real, _sincos
@@ -77,6 +77,9 @@ GRID_BOX_MIN = 2
 #: The box walks' step budget (units of 16 steps; 128 steps: on the rig's 1000 x 1000 window a box
 #: walk that needs more nearly never finishes, and its points walk on their own anyway).
 GRID_BOX_PASSES = 8
+#: The points of a box whose walk failed resume their own walks where the box walk left off
+#: (:meth:`_GridRun.box_certify`); False: they walk from w = 0.
+GRID_RESUME = True
 #: Points per block of a refinement round (:meth:`_GridRun._refine_level`).
 REFINE_BLOCK = 65536
 #: Roots tracked per point (one member of each conjugate pair).
@@ -531,6 +534,7 @@ class _GridRun:
     n_hard: int = 0
     n_boxes: int = 0
     n_box_points: int = 0
+    n_resumed: int = 0
     timings: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
@@ -731,17 +735,38 @@ class _GridRun:
                                                      static=(("gmin", GRID_BOX_MIN),))
         wk = np.nonzero(walk)[0]
         zb = np.full(nb1 * nb2, -1, dtype=np.int64)
-        steps = 0
+        steps, kept = 0, None
         if wk.size:
-            zb[wk], steps = _walk_counts(self.qp_np, centre[wk], sig_b[wk], mesh=mesh, chunk=chunk,
-                                         max_passes=GRID_BOX_PASSES, ball=delta[wk])
+            zb[wk], steps, kept = _walk_counts(self.qp_np, centre[wk], sig_b[wk], mesh=mesh, chunk=chunk,
+                                               max_passes=GRID_BOX_PASSES, ball=delta[wk], states=True)
         self.n_boxes = int(wk.size)
         box = (ii // B) * nb2 + jj // B
         lb = sig_b[box]
-        good = self.runner.run(_box_check_batch, (), (lb, zb[box], sig0, _rows(self.roots.reshape(-1, K), todo)))
+        roots_t = _rows(self.roots.reshape(-1, K), todo)
+        good = self.runner.run(_box_check_batch, (), (lb, zb[box], sig0, roots_t))
         good = np.asarray(good, dtype=bool)
         line[good] = lb[good]
-        return good, line, steps
+        # the points of a box whose walk failed (or ran out of steps) resume their own walks, on
+        # the box's line, from the box walk's state at the start of the pass it failed in
+        # (:func:`jaxctcr._certificate._walk_transfer`); only the box's points (those its
+        # half-widths cover: a per-point line and a tracked root)
+        resume = None
+        if kept is not None and GRID_RESUME:
+            at_box = np.full(nb1 * nb2, -1, dtype=np.int64)
+            at_box[wk] = np.arange(wk.size)
+            kb = at_box[box]
+            with np.errstate(invalid="ignore"):
+                pos = np.nonzero(~good & (kb >= 0) & np.isfinite(sig0) & np.isfinite(roots_t[:, 0].real))[0]
+            kb = kb[pos]
+            failed = (zb[wk][kb] < 0) & np.isfinite(kept[1][kb].real)
+            pos, kb = pos[failed], kb[failed]
+            if pos.size:
+                c = self.qp_np
+                start = self.runner.run(_walk_transfer_batch, (self.qp.coeffs, self.qp.exponents, _p0_roots(c)),
+                                        (centre[wk][kb], self.pts.reshape(-1, m)[todo[pos]], lb[pos],
+                                         kept[1][kb], kept[2][kb]))
+                resume = (pos, lb[pos], start)
+        return good, line, steps, resume
 
     def certify(self, mesh, chunk):
         """3. certificate. First one walk per box of neighbouring points (:meth:`box_certify`); the
@@ -760,7 +785,7 @@ class _GridRun:
         nu = _nu_numpy(flat_roots)
         todo = np.nonzero(~self.recomputed.reshape(-1))[0]
         sig0, exp0 = self.runner.run(_line_batch, (), (_rows(flat_roots, todo),), static=(("cut_at_zero", True),))
-        good, line_t, walk_steps = self.box_certify(todo, sig0, mesh, chunk)
+        good, line_t, walk_steps, resume = self.box_certify(todo, sig0, mesh, chunk)
         self.n_box_points = int(good.sum())
         self.timings["certificate_box_s"] = time.perf_counter() - t0
         self.bar.update(self.n_box_points)
@@ -770,7 +795,22 @@ class _GridRun:
         re_t = _rows(flat_roots, todo).real
         with np.errstate(invalid="ignore"):
             beyond = np.isfinite(re_t[:, 0]) & np.all(~np.isfinite(re_t) | (re_t > 0), axis=1)
+        if resume is not None:
+            pos, lb, start = resume
+            keep = ~beyond[pos]
+            pos, lb, start = pos[keep], lb[keep], tuple(a[keep] for a in start)
+            if pos.size:
+                zr, st_r = _walk_counts(self.qp_np, flat_pts[todo[pos]], lb, mesh=mesh, chunk=chunk,
+                                        max_passes=GRID_AP_PASSES, start=start)
+                ok_r = np.asarray(self.runner.run(_box_check_batch, (), (lb, zr, sig0[pos], flat_roots[todo[pos]])),
+                                  dtype=bool)
+                good[pos] = ok_r
+                line_t[pos] = np.where(ok_r, lb, np.nan)
+                walk_steps = max(walk_steps, st_r)
+                self.n_resumed = int(ok_r.sum())
+                self.bar.update(self.n_resumed)
         rest = np.nonzero(~good & ~beyond)[0]
+        self.bar.update(int(np.count_nonzero(~good & beyond)))
         if rest.size:
             # a short budget: a point whose walk is hard is recomputed on the robust path anyway
             z0, st1 = _walk_counts(self.qp_np, flat_pts[todo[rest]], sig0[rest], mesh=mesh, chunk=chunk,
@@ -847,6 +887,7 @@ def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK, sto
                  (_walk_batch, (co, ex, absp, it), per(C, pt, sc, sc, cx, cx, cx), ()),
                  (_walk_count_batch, (co, ex, p0), per(C, pt, sc, sc, cx), ()),
                  (_walk_ball_batch, (co, ex, absp, it), per(C, pt, sc, ((Kt,), f64), sc, cx, cx, cx), ()),
+                 (_walk_transfer_batch, (co, ex, p0), per(C, pt, pt, sc, cx, cx), ()),
                  (_line_batch, (), per(C, rt), (("cut_at_zero", False),))]
     jobs += [(_walk_ball_start_batch, (co, ex, p0), per(C0, pt, sc, ((Kt,), f64)), ()),
              (_line_batch, (), per(C0, rt), (("cut_at_zero", True),)),
@@ -951,6 +992,7 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
         "certificate_max_steps": int(walk_steps),
         "certificate_second_walks": int(n_retry),
         "certificate_boxes": int(run.n_boxes),
+        "certificate_resumed_points": int(run.n_resumed),
         "certificate_box_points": int(run.n_box_points),
         "devices": int(run.runner.n_dev),
         "timings_s": {k: round(float(v), 4) for k, v in run.timings.items()},

@@ -235,3 +235,96 @@ def test_points_with_every_tracked_root_right_of_0_skip_walk_1(rig, monkeypatch)
     assert ref.verified.all()
     assert np.max(np.abs(g.roots.reshape(-1, 4)[sample, 0] - ref.roots[:, 0])) < 1e-8
     assert np.array_equal(g.nu.reshape(-1)[sample], ref.nu)
+
+
+def _resumed_counts(qp, centres, members, sigma, ball):
+    """Box walks with states=, then every member of each failed box resumed on the box's line from
+    the transferred state (the grid's path, outside the grid)."""
+    from jaxctcr._batching import Runner
+    from jaxctcr._certificate import _walk_transfer_batch
+
+    zb, _, kept = _walk_counts(qp, centres, sigma, ball=ball, max_passes=8, states=True)
+    n, k = members.shape[:2]
+    box = np.repeat(np.arange(n), k)
+    with x64():
+        q = qp_arrays(qp)
+        start = Runner(None, 512).run(_walk_transfer_batch, (q.coeffs, q.exponents, _p0_roots(qp)),
+                                      (centres[box], members.reshape(-1, 2), sigma[box], kept[1][box],
+                                       kept[2][box]))
+    zr, _ = _walk_counts(qp, members.reshape(-1, 2), sigma[box], max_passes=256, start=start)
+    return zb, kept, start, zr.reshape(n, k)
+
+
+def test_points_of_failed_boxes_resume_to_their_own_counts(rig):
+    """A box walk that fails keeps its state at the start of the pass it failed in; each point of
+    the box resumed there (_walk_transfer: the crossing count carried over by the principal
+    argument of CE_p / CE_c) counts what its own walk from w = 0 counts on the same line, and what
+    the sampled phase (an independent count) gives at a sample. Boxes 4x the default map's spacing
+    (most fail, at high frequency)."""
+    qp = as_linear_dde(rig).qp
+    rng = np.random.default_rng(8)
+    centres, members = _boxes(rng, 64, 0.09, 0.17, 4 * SP)
+    sigma = rng.uniform(-1.5, -0.3, size=64)
+    d = _delta(qp, centres, members)
+    zb, kept, start, zr = _resumed_counts(qp, centres, members, sigma, d)
+    failed = zb < 0
+    assert failed.sum() >= 16, failed.sum()
+    w0 = kept[1].real[failed]
+    assert np.isfinite(w0).all() and (w0 > 0).mean() >= 0.75          # most get well past w = 0
+    om = start[0].reshape(zr.shape)
+    assert (om >= kept[1].real[:, None] - 1e-12).all()
+    zp, _ = _walk_counts(qp, members.reshape(-1, 2), np.repeat(sigma, members.shape[1]), max_passes=256)
+    zp = zp.reshape(zr.shape)
+    both = (zr >= 0) & (zp >= 0)
+    assert both[failed].mean() >= 0.9, both[failed].mean()
+    assert np.array_equal(zr[both], zp[both])
+    with x64():
+        sel = np.nonzero(failed)[0][:6]
+        ref = _sampled_counts(qp_arrays(qp), _p0_roots(qp), members[sel].reshape(-1, 2), np.repeat(sigma[sel], 9))
+    ref = np.asarray(ref).reshape(-1, 9)
+    assert np.array_equal(zr[sel], ref)
+
+
+def test_walk_counts_start_and_states_arguments(rig):
+    qp = as_linear_dde(rig).qp
+    t, s = np.array([[0.05, 0.05]]), np.array([-0.5])
+    with pytest.raises(ValueError, match="needs ball="):
+        _walk_counts(qp, t, s, states=True)
+    nan = np.full(1, np.nan)
+    with pytest.raises(ValueError, match="resumes the per-point walk"):
+        _walk_counts(qp, t, s, ball=np.zeros((1, 3)), start=(nan, nan, nan, nan))
+    with pytest.raises(ValueError, match="start must be"):
+        _walk_counts(qp, t, s, start=(np.ones(2), np.zeros(2, complex), np.zeros(2, complex), np.zeros(2, complex)))
+    z, _ = _walk_counts(qp, t, s, start=(np.ones(1), nan + 0j, nan + 0j, nan + 0j))   # a NaN state: -1
+    assert z.tolist() == [-1]
+
+
+def test_certified_grid_resumes_the_points_of_failed_boxes(rig, monkeypatch):
+    """On a patch of the default map where boxes fail, the grid with resumed walks equals the grid
+    without them (roots, NU, verified, recomputed), fewer per-point steps are walked, and a resumed
+    point's line is its box's, never above its own per-point line."""
+    g1, g2 = np.linspace(0, 0.18, 1000), np.linspace(0, 0.17, 1000)
+    pts = jaxctcr.delay_grid(2, g1[600:660], g2[780:834])[0]
+    passes = []
+    real = F._walk_counts
+
+    def spy(qp, taus, sigma, **kw):
+        out = real(qp, taus, sigma, **kw)
+        if kw.get("ball") is None:
+            passes.append(len(sigma))
+        return out
+
+    monkeypatch.setattr(F, "_walk_counts", spy)
+    fr = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    with_resume = sum(passes)
+    passes.clear()
+    monkeypatch.setattr(F, "GRID_RESUME", False)
+    fn = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    assert fn.info["certificate_resumed_points"] == 0
+    n_res = fr.info["certificate_resumed_points"]
+    assert n_res >= 200, n_res
+    for name in ("roots", "nu", "verified", "recomputed", "candidates"):
+        assert np.array_equal(getattr(fr, name), getattr(fn, name), equal_nan=True), name
+    ok = fr.verified & ~fr.recomputed
+    assert (fr.certificate_line[ok] <= fn.certificate_line[ok] + 1e-15).all()
+    assert fr.verified.all() and with_resume > 0
