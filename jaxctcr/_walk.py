@@ -110,13 +110,22 @@ def _line_factors(coeffs, absp, h, weights):
     return scale, third
 
 
+def _expm1_bound(x):
+    """An upper bound of e^x - 1 for x >= 0 without a transcendental: x (1 + x/2 + (e/6) x^2) for
+    x <= 1 (the Taylor remainder x^3 e^xi / 6 <= e x^3 / 6; e/6 = 0.45305 taken as 0.4531), +inf
+    beyond (a box that wide in its term delays at this |s| fails anyway); times 1 + 2e-15 for the
+    rounding of its own evaluation (a few ulp), so that it stays above the correctly rounded
+    e^x - 1 for small x too."""
+    return jnp.where(x <= 1.0, x * (1.0 + x * (0.5 + 0.4531 * x)) * (1.0 + 2e-15), jnp.inf)
+
+
 def _box_perturbation(absp, weights, delta, r):
     """E(r) = sum_{k>=1} e^{-sigma h_k} |p_k|(r) (e^{r delta_k} - 1) (module docstring, "one walk
     for a box of delays"): a bound on |CE(s'; tau') - CE(s'; tau)| over |s'| <= r on the line and
     every tau' of the box |h'_k - h_k| <= delta_k (weights = e^{-sigma h})."""
     e = jnp.zeros_like(r)
     for k in range(1, absp.shape[1]):
-        e = e + weights[k] * _hpoly(absp[0, k], r) * jnp.expm1(r * delta[k])
+        e = e + weights[k] * _hpoly(absp[0, k], r) * _expm1_bound(r * delta[k])
     return e
 
 

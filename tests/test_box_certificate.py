@@ -328,3 +328,19 @@ def test_certified_grid_resumes_the_points_of_failed_boxes(rig, monkeypatch):
     ok = fr.verified & ~fr.recomputed
     assert (fr.certificate_line[ok] <= fn.certificate_line[ok] + 1e-15).all()
     assert fr.verified.all() and with_resume > 0
+
+
+def test_expm1_bound_is_an_upper_bound_close_for_small_arguments():
+    """The box perturbation's e^x - 1 bound (no transcendental): >= expm1 on [0, 1] (float64,
+    against numpy's expm1 and the series' own remainder), within 0.3 % up to x = 0.1 (where the
+    grid's boxes walk), infinite beyond 1."""
+    from jaxctcr._walk import _expm1_bound
+
+    x = np.concatenate([np.linspace(0.0, 1.0, 200001), np.geomspace(1e-12, 1.0, 2001)])
+    with x64():
+        b = np.asarray(_expm1_bound(x))
+        big = np.asarray(_expm1_bound(np.array([1.0 + 1e-12, 2.0, 50.0, np.inf])))
+    assert (b >= np.expm1(x)).all()
+    small = x <= 0.1
+    assert (b[small] <= np.expm1(x[small]) * 1.003 + 1e-300).all()
+    assert np.isinf(big).all()
