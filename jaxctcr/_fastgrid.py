@@ -336,12 +336,20 @@ def _box_features_one(E, sg, re, pts, *, gmin):
     pts (Q, m) their delays. Returns the box's line, whether it walks, its centre (m,) and the
     half-widths (terms,) of its term delays h = E tau about the centre's."""
     use = jnp.isfinite(sg) & jnp.isfinite(re[:, 0])
-    lowest = jnp.min(jnp.where(jnp.isfinite(re), re, jnp.inf), axis=1)
+    finite = jnp.where(jnp.isfinite(re), re, jnp.inf)
+    lowest = jnp.min(finite, axis=1)
     L = jnp.max(jnp.where(use, lowest, -jnp.inf))           # above every point's lowest root
     smin = jnp.min(jnp.where(use, sg, jnp.inf))
     T = jnp.minimum(smin, 0.0)                 # the box's lowest line (each below 0 and its s_1)
-    R = jnp.where(use[:, None] & (re < T) & (re >= L), re, -jnp.inf).reshape(-1)
-    vals = _sort_descending(jnp.concatenate([T[None], R]))  # descending, T first
+    R = jnp.where(use[:, None] & (re < T) & (re >= L), re, -jnp.inf)
+    # each point's lowest root is <= L, so it is a candidate only where it equals L: the box's
+    # values are T, L (where below T) and each point's other K - 1 roots (its lowest dropped by
+    # K - 1 selects, no gather): 1 + 1 + Q (K - 1) values, 32 for the 3 x 3 box of 4 roots (64
+    # with every root); duplicates of L only add gaps of width 0, which never score
+    first = jnp.argmin(finite, axis=1)
+    R = jnp.stack([jnp.where(j < first, R[:, j], R[:, j + 1]) for j in range(re.shape[1] - 1)], axis=1)
+    Lc = jnp.where(L < T, L, -jnp.inf)
+    vals = _sort_descending(jnp.concatenate([T[None], Lc[None], R.reshape(-1)]))  # descending, T first
     gaps = vals[:-1] - vals[1:]
     mids = 0.5 * (vals[:-1] + vals[1:])
     # a gap's width over the square root of its depth below T (1 + T - mid >= 1)
