@@ -54,7 +54,8 @@ import numpy as np
 from ._batching import Runner, to_device
 from ._cache import CachedKernel
 from ._results import jsonable
-from ._certificate import DEFAULT_CHUNK, _line_batch, _p0_roots, _walk_counts, _walk_transfer_batch
+from ._certificate import (DEFAULT_CHUNK, _line_batch, _p0_roots, _walk_counts, _walk_start_batch,
+                           _walk_transfer_batch)
 from ._charfun import qp_arrays, require_f64, with_x64
 from ._progress import progress_bar
 from ._realce import _ce_ds, _horner_real, _sincos
@@ -776,13 +777,67 @@ class _GridRun:
                 resume = (pos, lb[pos], start)
         return good, line, steps, resume
 
+    def _nu_walks(self, flat, mesh, chunk):
+        """Walk B: the number of roots right of Re s = 0 (NU) at the grid points ``flat`` (flat
+        indices), one box walk per GRID_BOX x GRID_BOX box of them (at the centre of their delays,
+        its half-widths over them: the count then holds at each of them), the points of a box
+        whose walk fails resuming their own walks where it left off (as in :meth:`box_certify`),
+        a point alone in its box walking on its own. Returns (counts, the walks' most steps)."""
+        n1, n2 = self.roots.shape[:2]
+        B, m = GRID_BOX, self.pts.shape[-1]
+        P = flat.size
+        ii, jj = np.unravel_index(flat, (n1, n2))
+        ub, inv, cnt = np.unique((ii // B) * (-(-n2 // B)) + jj // B, return_inverse=True, return_counts=True)
+        pts = self.pts.reshape(-1, m)[flat]
+        E = np.asarray(self.qp_np.exponents, dtype=np.float64)
+        lo = np.full((ub.size, m), np.inf)
+        hi = np.full((ub.size, m), -np.inf)
+        np.minimum.at(lo, inv, pts)
+        np.maximum.at(hi, inv, pts)
+        centre = 0.5 * (lo + hi)
+        delta = np.zeros((ub.size, E.shape[0]))
+        np.maximum.at(delta, inv, np.abs(pts @ E.T - (centre @ E.T)[inv]))
+        counts = np.full(P, -1, dtype=np.int64)
+        start = (np.full(P, np.nan), np.full(P, np.nan + 0j), np.full(P, np.nan + 0j), np.full(P, np.nan + 0j))
+        coeffs, exps, p0r = self.qp.coeffs, self.qp.exponents, _p0_roots(self.qp_np)
+        walk = np.nonzero(cnt >= GRID_BOX_MIN)[0]
+        steps = 0
+        if walk.size:
+            zw, steps, kept = _walk_counts(self.qp_np, centre[walk], np.zeros(walk.size), mesh=mesh, chunk=chunk,
+                                           max_passes=GRID_BOX_PASSES, ball=delta[walk], states=True)
+            at = np.full(ub.size, -1, dtype=np.int64)
+            at[walk] = np.arange(walk.size)
+            k = at[inv]
+            boxed = np.nonzero(k >= 0)[0]
+            zk = zw[k[boxed]]
+            counts[boxed[zk >= 0]] = zk[zk >= 0]
+            res = boxed[(zk < 0) & np.isfinite(kept[1][k[boxed]].real)]
+            if res.size:
+                tr = self.runner.run(_walk_transfer_batch, (coeffs, exps, p0r),
+                                     (centre[inv[res]], pts[res], np.zeros(res.size), kept[1][k[res]],
+                                      kept[2][k[res]]))
+                for a, b in zip(start, tr):
+                    a[res] = b
+        own = np.nonzero((counts < 0) & ~np.isfinite(start[1].real))[0]
+        if own.size:
+            st0 = self.runner.run(_walk_start_batch, (coeffs, exps, p0r), (pts[own], np.zeros(own.size)))
+            for a, b in zip(start, st0):
+                a[own] = b
+        rest = np.nonzero(counts < 0)[0]
+        if rest.size:
+            zr, st_r = _walk_counts(self.qp_np, pts[rest], np.zeros(rest.size), mesh=mesh, chunk=chunk,
+                                    max_passes=GRID_AP_PASSES, start=tuple(a[rest] for a in start))
+            counts[rest] = zr
+            steps = max(steps, st_r)
+        return counts, steps
+
     def certify(self, mesh, chunk):
         """3. certificate. First one walk per box of neighbouring points (:meth:`box_certify`); the
         points it does not certify are walked one by one: walk 1 on a line below min(Re s_1, 0)
         certifies the rightmost root and NU at once when the tracked roots are all the roots right
         of it. Where it does not, and the point is unstable: walk A below s_1 (the rightmost root)
-        and walk B on Re s = 0 (NU is its count); a point whose tracked roots are all right of 0
-        skips walk 1 (it seldom succeeds there). Returns (certificate lines, NU, the walks' most
+        and walk B on Re s = 0 (NU is its count; box walks, :meth:`_nu_walks`); a point whose
+        tracked roots are all right of 0 skips walk 1 (it seldom succeeds there). Returns (certificate lines, NU, the walks' most
         steps, the points walked twice) over the flattened grid, and the unconfirmed points' flat
         indices."""
         t0 = time.perf_counter()
@@ -832,10 +887,9 @@ class _GridRun:
         if retry.size:
             ir = todo[retry]
             sig_a, exp_a = self.runner.run(_line_batch, (), (flat_roots[ir],), static=(("cut_at_zero", False),))
-            zz, st2 = _walk_counts(self.qp_np, np.concatenate([flat_pts[ir], flat_pts[ir]]),
-                                   np.concatenate([sig_a, np.zeros(ir.size)]), mesh=mesh, chunk=chunk,
-                                   max_passes=GRID_AP_PASSES)
-            za, zb = zz[:ir.size], zz[ir.size:]
+            za, st2 = _walk_counts(self.qp_np, flat_pts[ir], sig_a, mesh=mesh, chunk=chunk, max_passes=GRID_AP_PASSES)
+            zb, st3 = self._nu_walks(ir, mesh, chunk)
+            st2 = max(st2, st3)
             ok = (za >= 0) & (za == exp_a) & (zb >= 0) & (zb >= nu_t[retry])
             good[retry] = ok
             nu_t[retry] = np.where(ok, zb, nu_t[retry])
@@ -867,7 +921,7 @@ def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK, sto
     number of (kernel, size) pairs loaded; 0 for a neutral system (other kernels). ``stop`` (a
     ``threading.Event``): set, the kernels left are skipped (the one loading is finished)."""
     from ._batching import _compiled
-    from ._certificate import _walk_ball_start_batch, _walk_count_batch, _walk_start_batch
+    from ._certificate import _walk_ball_start_batch, _walk_count_batch
     from ._spectral import rightmost_eigenvalues
     from ._walk import _walk_ball_batch, _walk_batch
 

@@ -216,16 +216,16 @@ def test_points_with_every_tracked_root_right_of_0_skip_walk_1(rig, monkeypatch)
     beyond = (np.all(~np.isfinite(re) | (re > 0), axis=2) & np.isfinite(re[:, :, 0]) & ~g.recomputed)
     assert beyond.sum() >= 300, beyond.sum()
     assert g.verified.all()
-    walk1, second = calls[0], calls[1]                 # walk 1, then walks A and B together
+    walk1, walk_a, walk_b = calls[0], calls[1], calls[2]       # walk 1, walk A, walk B
     flat = pts.reshape(-1, 2)
     key = {tuple(p): k for k, p in enumerate(flat)}
     in1 = np.zeros(flat.shape[0], bool)
     in1[[key[tuple(p)] for p in walk1[0]]] = True
     assert not (in1 & beyond.reshape(-1)).any()
-    half = second[0].shape[0] // 2
-    in2 = {key[tuple(p)] for p in second[0][:half]}
-    assert set(np.nonzero(beyond.reshape(-1))[0]) <= in2
-    assert np.array_equal(second[1][half:], np.zeros(half))   # walk B on Re s = 0
+    in_a = {key[tuple(p)] for p in walk_a[0]}
+    assert set(np.nonzero(beyond.reshape(-1))[0]) <= in_a
+    assert {key[tuple(p)] for p in walk_b[0]} == in_a
+    assert np.array_equal(walk_b[1], np.zeros(len(walk_b[1])))   # walk B on Re s = 0
     # their lines: walk A's, below the rightmost root; against the robust path on a sample
     line = g.certificate_line[beyond]
     assert (line < g.roots[beyond][:, 0].real).all() and (line > 0).any()
@@ -344,3 +344,38 @@ def test_expm1_bound_is_an_upper_bound_close_for_small_arguments():
     small = x <= 0.1
     assert (b[small] <= np.expm1(x[small]) * 1.003 + 1e-300).all()
     assert np.isinf(big).all()
+
+
+def test_nu_walks_in_boxes_equal_the_per_point_walks_on_re_s_0(rig, monkeypatch):
+    """Walk B (NU, on Re s = 0) of the points walks A and B certify: one box walk per box of them,
+    the points of failed boxes resumed: the grid equals the one whose walk B runs point by point
+    (roots, NU, verified, lines) on an unstable patch of the default map, and the box walks ran
+    on Re s = 0; NU against the robust per-point path on a sample."""
+    g1, g2 = np.linspace(0, 0.18, 1000), np.linspace(0, 0.17, 1000)
+    pts = jaxctcr.delay_grid(2, g1[900:940], g2[800:836])[0]
+    zero_boxes = []
+    real = F._walk_counts
+
+    def spy(qp, taus, sigma, **kw):
+        if kw.get("ball") is not None and np.all(np.asarray(sigma) == 0):
+            zero_boxes.append(len(sigma))
+        return real(qp, taus, sigma, **kw)
+
+    monkeypatch.setattr(F, "_walk_counts", spy)
+    fb = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    assert sum(zero_boxes) >= 20, zero_boxes
+    second = fb.info["certificate_second_walks"]
+    assert second >= 200, second
+
+    def one_by_one(self, flat, mesh, chunk):
+        return real(self.qp_np, self.pts.reshape(-1, 2)[flat], np.zeros(flat.size), mesh=mesh, chunk=chunk,
+                    max_passes=F.GRID_AP_PASSES)
+
+    monkeypatch.setattr(F._GridRun, "_nu_walks", one_by_one)
+    fp = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    for name in ("roots", "nu", "verified", "recomputed", "certificate_line"):
+        assert np.array_equal(getattr(fb, name), getattr(fp, name), equal_nan=True), name
+    unstable = np.nonzero((fb.nu.reshape(-1) > 0) & fb.verified.reshape(-1))[0]
+    sample = np.random.default_rng(2).choice(unstable, 10, replace=False)
+    ref = rightmost_roots(rig, pts.reshape(-1, 2)[sample], count=1)
+    assert ref.verified.all() and np.array_equal(fb.nu.reshape(-1)[sample], ref.nu)
