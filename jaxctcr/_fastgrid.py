@@ -770,10 +770,9 @@ class _GridRun:
             failed = (zb[wk][kb] < 0) & np.isfinite(kept[1][kb].real)
             pos, kb = pos[failed], kb[failed]
             if pos.size:
-                c = self.qp_np
-                start = self.runner.run(_walk_transfer_batch, (self.qp.coeffs, self.qp.exponents, _p0_roots(c)),
-                                        (centre[wk][kb], self.pts.reshape(-1, m)[todo[pos]], lb[pos],
-                                         kept[1][kb], kept[2][kb]))
+                rep = (self.qp.coeffs, self.qp.exponents, _p0_roots(self.qp_np))
+                start = self.runner.run(_walk_transfer_batch, rep, (centre[wk][kb], self.pts.reshape(-1, m)[todo[pos]],
+                                                                    lb[pos], kept[1][kb], kept[2][kb]))
                 resume = (pos, lb[pos], start)
         return good, line, steps, resume
 
@@ -835,11 +834,12 @@ class _GridRun:
         """3. certificate. First one walk per box of neighbouring points (:meth:`box_certify`); the
         points it does not certify are walked one by one: walk 1 on a line below min(Re s_1, 0)
         certifies the rightmost root and NU at once when the tracked roots are all the roots right
-        of it. Where it does not, and the point is unstable: walk A below s_1 (the rightmost root)
-        and walk B on Re s = 0 (NU is its count; box walks, :meth:`_nu_walks`); a point whose
-        tracked roots are all right of 0 skips walk 1 (it seldom succeeds there). Returns (certificate lines, NU, the walks' most
-        steps, the points walked twice) over the flattened grid, and the unconfirmed points' flat
-        indices."""
+        of it (a point of a failed box resumes its walk on the box's line instead). Where it does
+        not, and the point is unstable: walk A below s_1 (the rightmost root) and walk B on
+        Re s = 0 (NU is its count; box walks, :meth:`_nu_walks`); a point whose tracked roots are
+        all right of 0 skips walk 1 (it seldom succeeds there). Returns (certificate lines, NU,
+        the walks' most steps, the points walked twice) over the flattened grid, and the
+        unconfirmed points' flat indices."""
         t0 = time.perf_counter()
         total = self.roots.shape[0] * self.roots.shape[1]
         flat_roots = self.roots.reshape(-1, self.keep)
