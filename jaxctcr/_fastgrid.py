@@ -81,6 +81,9 @@ GRID_BOX_PASSES = 8
 #: The points of a box whose walk failed resume their own walks where the box walk left off
 #: (:meth:`_GridRun.box_certify`); False: they walk from w = 0.
 GRID_RESUME = True
+#: ... where the box walk got at least this fraction of its way to omega_max (before that, the
+#: point's own per-point line from w = 0 is the cheaper walk: the box's line is lower).
+GRID_RESUME_FROM = 0.1
 #: Points per block of a refinement round (:meth:`_GridRun._refine_level`).
 REFINE_BLOCK = 65536
 #: Roots tracked per point (one member of each conjugate pair).
@@ -767,7 +770,8 @@ class _GridRun:
             with np.errstate(invalid="ignore"):
                 pos = np.nonzero(~good & (kb >= 0) & np.isfinite(sig0) & np.isfinite(roots_t[:, 0].real))[0]
             kb = kb[pos]
-            failed = (zb[wk][kb] < 0) & np.isfinite(kept[1][kb].real)
+            with np.errstate(invalid="ignore"):
+                failed = (zb[wk][kb] < 0) & (kept[1][kb].real >= GRID_RESUME_FROM * kept[0][kb])
             pos, kb = pos[failed], kb[failed]
             if pos.size:
                 rep = (self.qp.coeffs, self.qp.exponents, _p0_roots(self.qp_np))

@@ -328,6 +328,18 @@ def test_certified_grid_resumes_the_points_of_failed_boxes(rig, monkeypatch):
     ok = fr.verified & ~fr.recomputed
     assert (fr.certificate_line[ok] <= fn.certificate_line[ok] + 1e-15).all()
     assert fr.verified.all() and with_resume > 0
+    # a box walk that failed before GRID_RESUME_FROM of its way leaves its points to their own
+    # lines from w = 0: past 1, none resumes (the grid without resuming); at 0, every one may
+    monkeypatch.setattr(F, "GRID_RESUME", True)
+    monkeypatch.setattr(F, "GRID_RESUME_FROM", 1.01)
+    f1 = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    assert f1.info["certificate_resumed_points"] == 0
+    assert np.array_equal(f1.certificate_line, fn.certificate_line, equal_nan=True)
+    monkeypatch.setattr(F, "GRID_RESUME_FROM", 0.0)
+    f0 = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    assert f0.info["certificate_resumed_points"] >= n_res
+    for name in ("roots", "nu", "verified"):
+        assert np.array_equal(getattr(f0, name), getattr(fn, name), equal_nan=True), name
 
 
 def test_expm1_bound_is_an_upper_bound_close_for_small_arguments():
