@@ -54,7 +54,7 @@ import numpy as np
 from ._batching import Runner, to_device
 from ._cache import CachedKernel
 from ._results import jsonable
-from ._certificate import (DEFAULT_CHUNK, _line_batch, _p0_roots, _walk_counts, _walk_start_batch,
+from ._certificate import (DEFAULT_CHUNK, _line_batch, _no_states, _p0_roots, _walk_counts, _walk_start_batch,
                            _walk_transfer_batch)
 from ._charfun import qp_arrays, require_f64, with_x64
 from ._progress import progress_bar
@@ -774,11 +774,15 @@ class _GridRun:
                 failed = (zb[wk][kb] < 0) & (kept[1][kb].real >= GRID_RESUME_FROM * kept[0][kb])
             pos, kb = pos[failed], kb[failed]
             if pos.size:
-                rep = (self.qp.coeffs, self.qp.exponents, _p0_roots(self.qp_np))
-                start = self.runner.run(_walk_transfer_batch, rep, (centre[wk][kb], self.pts.reshape(-1, m)[todo[pos]],
-                                                                    lb[pos], kept[1][kb], kept[2][kb]))
+                start = self._transfer(centre[wk][kb], self.pts.reshape(-1, m)[todo[pos]], lb[pos], kept, kb)
                 resume = (pos, lb[pos], start)
         return good, line, steps, resume
+
+    def _transfer(self, centres, pts, lines, kept, at):
+        """The walk states of points pts on their lines from their boxes' walks (centres, and
+        their kept states ``kept[.][at]``; :func:`jaxctcr._certificate._walk_transfer`)."""
+        return self.runner.run(_walk_transfer_batch, (self.qp.coeffs, self.qp.exponents, _p0_roots(self.qp_np)),
+                               (centres, pts, lines, kept[1][at], kept[2][at]))
 
     def _nu_walks(self, flat, mesh, chunk):
         """Walk B: the number of roots right of Re s = 0 (NU) at the grid points ``flat`` (flat
@@ -801,8 +805,7 @@ class _GridRun:
         delta = np.zeros((ub.size, E.shape[0]))
         np.maximum.at(delta, inv, np.abs(pts @ E.T - (centre @ E.T)[inv]))
         counts = np.full(P, -1, dtype=np.int64)
-        start = (np.full(P, np.nan), np.full(P, np.nan + 0j), np.full(P, np.nan + 0j), np.full(P, np.nan + 0j))
-        coeffs, exps, p0r = self.qp.coeffs, self.qp.exponents, _p0_roots(self.qp_np)
+        start = _no_states(P)
         walk = np.nonzero(cnt >= GRID_BOX_MIN)[0]
         steps = 0
         if walk.size:
@@ -816,14 +819,13 @@ class _GridRun:
             counts[boxed[zk >= 0]] = zk[zk >= 0]
             res = boxed[(zk < 0) & np.isfinite(kept[1][k[boxed]].real)]
             if res.size:
-                tr = self.runner.run(_walk_transfer_batch, (coeffs, exps, p0r),
-                                     (centre[inv[res]], pts[res], np.zeros(res.size), kept[1][k[res]],
-                                      kept[2][k[res]]))
+                tr = self._transfer(centre[inv[res]], pts[res], np.zeros(res.size), kept, k[res])
                 for a, b in zip(start, tr):
                     a[res] = b
         own = np.nonzero((counts < 0) & ~np.isfinite(start[1].real))[0]
         if own.size:
-            st0 = self.runner.run(_walk_start_batch, (coeffs, exps, p0r), (pts[own], np.zeros(own.size)))
+            st0 = self.runner.run(_walk_start_batch, (self.qp.coeffs, self.qp.exponents, _p0_roots(self.qp_np)),
+                                  (pts[own], np.zeros(own.size)))
             for a, b in zip(start, st0):
                 a[own] = b
         rest = np.nonzero(counts < 0)[0]

@@ -1059,8 +1059,8 @@ def _keep_freed_memory() -> None:
     THP defrag policy is ``madvise`` (the common default), each such first touch waits for a 2 MB
     page to be compacted and zeroed; on the project's VM that made the certificate's gathers 3-10x
     slower (a warm 10^6 grid 6.7 -> 5.4 s); a NUMPY_MADVISE_HUGEPAGE of the user's stands.
-    ``JAXCTCR_MALLOC=default`` leaves both alone; a libc
-    without mallopt (not glibc) is left alone too."""
+    ``JAXCTCR_MALLOC=default`` leaves both alone; a libc without mallopt (not glibc) is left alone
+    too."""
     from ._cache import switched_off
 
     if switched_off("JAXCTCR_MALLOC", "default") or not sys.platform.startswith("linux"):
