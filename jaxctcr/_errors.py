@@ -59,7 +59,7 @@ def raise_if_uncertified(result, verified, diagnosis, what: str):
 
 #: Codes of the per-point reason an HDF5 map stores in ``unknown_reason`` (0 = certified).
 REASON_CODES = {"": 0, "line": 1, "missed-root": 2, "cluster": 3, "overflow": 4, "residual": 5,
-                "no-candidate": 6, "not-verified": 7, "nu-disagreement": 8}
+                "no-candidate": 6, "not-verified": 7, "nu-disagreement": 8, "on-axis": 9}
 
 
 def reason_codes(diagnosis):

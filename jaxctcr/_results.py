@@ -144,9 +144,15 @@ class CertifiedPoints:
 
     @property
     def stable(self) -> np.ndarray:
-        """True only where certified and Re(s_dom) < 0 (an unknown point is never stable)."""
+        """True only where certified with NU = 0 and Re(s_dom) < 0 (an unknown point is never
+        stable; NU is the proven count, :mod:`jaxctcr._axis`, so a root whose error bound reaches
+        Re s = 0 never makes a point stable by its sign alone)."""
+        nu = getattr(self, "nu", None)
+        if nu is None:
+            nu = getattr(self, "nu_spectral", None)
         with np.errstate(invalid="ignore"):
-            return np.asarray(self.verified, dtype=bool) & (self.rightmost.real < 0)
+            st = np.asarray(self.verified, dtype=bool) & (self.rightmost.real < 0)
+            return st if nu is None else st & (np.asarray(nu) == 0)
 
     @property
     def n_unknown(self) -> int:
@@ -181,7 +187,7 @@ class RightmostRoots(CertifiedPoints):
         candidates: (..., k) the polished roots found at every point, certified or not (at an
             unknown point: the best guess, which may miss roots further right).
         diagnosis: (...) '' where certified, else ``'<reason>: <detail>'`` with reason one of
-            line, missed-root, cluster, overflow, residual, no-candidate, not-verified.
+            line, missed-root, cluster, overflow, residual, no-candidate, not-verified, on-axis.
     """
 
     taus: np.ndarray

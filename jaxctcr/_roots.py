@@ -42,6 +42,7 @@ from ._batching import pad_rows, pow2_bucket, to_device
 from ._cache import CachedKernel
 from ._certificate import (_dominance_radius, _p0_roots, _sampled_counts,  # noqa: F401
                            _walk_counts, count_right_roots)
+from ._axis import settle
 from ._charfun import QPArrays, characteristic_and_ds, qp_arrays, with_x64
 from . import _limits, _matrix
 from ._errors import reason_summary
@@ -555,12 +556,14 @@ class _RootsRun:
         self.mult[sel, :kk] = flag[accept, :kk]
         self.resid[sel, :kk] = rres[accept, :kk]
         self.order[sel] = orders[accept] if np.ndim(orders) else orders
-        ok = good[accept]
+        # NU from the roots' signs only where their error bounds exclude Re s = 0; else counted
+        # on (or either side of) the axis, and unknown ('on-axis') where neither side is proven
+        be = self.be
+        nu, ok, axis_reason = settle(lambda t, sg: be.counts(t, sg, CERTIFICATE_PASSES)[0], self.flat[idx[accept]],
+                                     roots[accept], mult[accept], flag[accept], rres[accept], good[accept])
         self.ver[sel] = ok
-        self.diag[sel] = np.where(ok, "", reason[accept])
-        with np.errstate(invalid="ignore"):
-            nu = np.sum(np.where(roots.real > 0, _weights(roots, mult), 0), axis=1)
-        self.nu[sel] = np.where(ok, nu[accept], np.nan)
+        self.diag[sel] = np.where(ok, "", np.where(axis_reason != "", axis_reason, reason[accept]))
+        self.nu[sel] = np.where(ok, nu, np.nan)
         self.line[sel] = np.where(ok, lines[accept], np.nan)
         if self.seed_roots is not None:
             w = min(self.n_warm, roots.shape[1])
