@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._axis import AXIS_CLUSTER
 from ._batching import Runner, to_device
 from ._cache import CachedKernel
 from ._results import jsonable
@@ -68,6 +69,9 @@ if TYPE_CHECKING:  # annotations only
     from ._system import DelaySystem
     from ._system import QuasiPolynomial
 
+#: The error bound of a tracked root (relative to max(1, |r|)) below which NU is counted on
+#: Re s = 0 rather than read from its sign (:func:`_grid_near_axis`).
+GRID_AXIS_SIMPLE = 1e-6
 #: Certificate budget per grid point, in passes of 16 adaptive steps (1024 steps).
 GRID_AP_PASSES = 64
 #: The certificate walks once per box of GRID_BOX x GRID_BOX neighbouring grid points (at the box's
@@ -282,6 +286,25 @@ def _nu_numpy(roots, block: int = 65536):
             valid = np.isfinite(re)
             is_real = np.abs(r.imag) <= 1e-9 * np.maximum(1.0, np.abs(r))
             out[b0:b0 + block] = np.sum(np.where(valid & (re > 0), np.where(is_real, 1, 2), 0), axis=1)
+    return out
+
+
+def _grid_near_axis(roots, block: int = 65536):
+    """(P,) True where a tracked root's error bound reaches Re s = 0 (:mod:`jaxctcr._axis`):
+    GRID_AXIS_SIMPLE * max(1, |r|) for a root, AXIS_CLUSTER * max(1, |r|) where two tracked roots
+    lie that close together (a cluster). The tracked roots carry no backward error: the simple
+    bound is the one of :func:`jaxctcr._axis.root_radii` at a backward error of 1e-12."""
+    out = np.zeros(roots.shape[0], dtype=bool)
+    with np.errstate(invalid="ignore"):
+        for b0 in range(0, roots.shape[0], block):
+            r = roots[b0:b0 + block]
+            sc = np.maximum(1.0, np.abs(r))
+            d = np.abs(r[:, :, None] - r[:, None, :])
+            k = np.arange(r.shape[1])
+            d[:, k, k] = np.inf
+            clustered = np.any(d <= AXIS_CLUSTER * np.maximum(sc[:, :, None], sc[:, None, :]), axis=2)
+            rad = np.where(clustered, AXIS_CLUSTER, GRID_AXIS_SIMPLE) * sc
+            out[b0:b0 + block] = np.any(np.isfinite(r) & (np.abs(r.real) <= rad), axis=1)
     return out
 
 
@@ -547,6 +570,7 @@ class _GridRun:
     n_boxes: int = 0
     n_box_points: int = 0
     n_resumed: int = 0
+    n_axis: int = 0
     timings: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
@@ -901,6 +925,22 @@ class _GridRun:
             nu_t[retry] = np.where(ok, zb, nu_t[retry])
             line_t[retry] = np.where(ok, sig_a, np.nan)
             walk_steps = max(walk_steps, st2)
+        # NU from the tracked roots' signs only where their error bounds exclude Re s = 0
+        # (:mod:`jaxctcr._axis`); elsewhere the count on Re s = 0 (walk B's points have it already),
+        # and a point whose walk there cannot pass goes to the robust path (the on-axis rule)
+        counted = np.zeros(todo.size, dtype=bool)
+        counted[retry] = True
+        gi = np.nonzero(good & ~counted)[0]
+        sel = gi[_grid_near_axis(flat_roots[todo[gi]])]
+        self.n_axis = int(sel.size)
+        if sel.size:
+            zc, st4 = _walk_counts(self.qp_np, flat_pts[todo[sel]], np.zeros(sel.size), mesh=mesh, chunk=chunk,
+                                   max_passes=GRID_AP_PASSES)
+            okc = zc >= 0
+            nu_t[sel[okc]] = zc[okc]
+            good[sel[~okc]] = False
+            line_t[sel[~okc]] = np.nan
+            walk_steps = max(walk_steps, st4)
         nu[todo] = nu_t
         line[todo] = line_t
         self.verified.reshape(-1)[todo] = good
@@ -1062,6 +1102,7 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
         "certificate_boxes": int(run.n_boxes),
         "certificate_resumed_points": int(run.n_resumed),
         "certificate_box_points": int(run.n_box_points),
+        "certificate_axis_points": int(run.n_axis),
         "devices": int(run.runner.n_dev),
         "timings_s": {k: round(float(v), 4) for k, v in run.timings.items()},
     }

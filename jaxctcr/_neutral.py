@@ -57,6 +57,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._axis import settle
 from ._system import NeutralSystemError, QuasiPolynomial, as_linear_dde, to_quasi_polynomial
 from ._validate import check_taus
 from ._system import is_neutral, refuse_neutral as refuse  # noqa: F401  (re-exported; they live low in the graph)
@@ -532,6 +533,26 @@ def _line(re_right, count, floor):
     return 0.5 * (upper + r[above])
 
 
+def _shifted_neutral_lines(re_right, line, tries: int = 4):
+    """Lines to try where the walk along ``line`` (at or above the floor) failed: between it and
+    min(0, the rightmost candidate) - the midpoints of the gaps between the candidates' real parts
+    (sorted descending, those right of the line) and ``tries`` equally spaced ones - each kept
+    1e-3 (relative) away from every candidate, lowest first (the fewest roots to find right of
+    it). None where no candidate lies right of the line."""
+    r = np.sort(np.asarray(re_right, dtype=np.float64))[::-1]
+    r = r[r > line]
+    if r.size == 0:
+        return []
+    top = min(r[0], 0.0) if r[0] > line else r[0]
+    if top <= line:
+        top = r[0]
+    alts = list(0.5 * (r[:-1] + r[1:])) + [line + (top - line) * k / (tries + 1) for k in range(1, tries + 1)]
+    if r[0] < 0:
+        alts.append(0.5 * r[0])                 # between the rightmost candidate and 0
+    alts = sorted({float(v) for v in alts if line < v <= max(top, 0.5 * r[0] if r[0] < 0 else top)})
+    return [v for v in alts if np.all(np.abs(r - v) > 1e-3 * max(1.0, abs(v)))]
+
+
 def _chain_side(qp, a, K, tau, C):
     """'right' or 'left': from which side the roots of CE approach the chain at Re s = C (one delay
     only, the rightmost chain): Newton on CE from zeros of D far up the chain. '' otherwise."""
@@ -682,6 +703,20 @@ def rightmost_roots(system, taus, count, *, order=None, candidates=None, verify=
                 w = np.where(np.abs(rr.imag) <= 1e-9 * np.maximum(1.0, np.abs(rr)), 1, 2) * np.maximum(mm, 1)
                 expected = int(np.sum(w[sel]))
                 good = z >= 0 and z == expected
+                tried = [line]
+                if z == -1:
+                    # the walk could not pass the line (not provably right of the essential
+                    # spectrum, or a root on it): shifted lines up to the rightmost candidate
+                    for alt in _shifted_neutral_lines(rr.real, line):
+                        za = int(walk_counts(qp, flat[p][None], np.array([alt]))[0])
+                        tried.append(alt)
+                        if za >= 0:
+                            line, z = alt, za
+                            sel = rr.real > line
+                            nk = min(count, int(np.sum(sel)))
+                            expected = int(np.sum(w[sel]))
+                            good = z == expected
+                            break
             else:
                 good, z, expected = False, -1, 0
             if good or last or not verify:
@@ -694,13 +729,18 @@ def rightmost_roots(system, taus, count, *, order=None, candidates=None, verify=
                     ver[p] = True
                     lines[p] = line
                     attained[p] = nk > 0
-                    nu[p] = float(np.sum(np.where(rr.real > 0, w, 0)))
+                    nu[p], ok_axis, why = (v[0] for v in settle(
+                        lambda t, sg: walk_counts(qp, t, sg), flat[p][None], rr[None], mm[None], ff[None],
+                        re_[None], np.ones(1, bool)))
                     diag[p] = ""
+                    if not ok_axis:            # NU not proven: the point is on-axis, unknown
+                        roots_out[p], mult_out[p], res_out[p] = np.nan + 0j, False, np.nan
+                        ver[p], lines[p], attained[p], nu[p], diag[p] = False, np.nan, False, np.nan, why
                 elif verify:
                     if z == -1:
-                        diag[p] = (f"line: the neutral argument-principle count along Re s = {line:.6g} failed "
-                                   f"(the line is not provably right of the essential spectrum, C_D = {C[p]:.6g}, "
-                                   "or a root lies on it)")
+                        diag[p] = (f"line: the neutral argument-principle count along Re s = "
+                                   f"{', '.join(f'{v:.6g}' for v in tried)} failed (not provably right of the "
+                                   f"essential spectrum, C_D = {C[p]:.6g}, or a root on the line)")
                     elif z == -2:
                         diag[p] = f"line: the walk along Re s = {line:.6g} did not finish within its step budget"
                     elif z > expected:
