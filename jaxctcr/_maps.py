@@ -180,6 +180,15 @@ class DominantMap(CertifiedPoints):
                "best": best, "uncertified_points": int(self.n_unknown), "unknown_reasons": self.reasons(),
                "mode": self.settings.get("mode"),
                "recomputed_points": int(self.settings.get("recomputed_points", 0))}
+        if self.settings.get("mode") == "fast" and self.estimate is not None:
+            # the fast map's answer is an estimate: counted apart, never as certified
+            est = np.where(self.verified, self.rightmost, self.estimate)
+            fin = np.isfinite(est.real)
+            out["estimate"] = {
+                "stable_fraction": float(np.mean(fin & (est.real < 0))) if est.size else 0.0,
+                "points": int(np.count_nonzero(fin & ~self.verified)),
+                "note": "not certified: Newton continuation from a coarse eig grid (mode fast); the "
+                        "certified figures are stable_fraction and best"}
         if self.is_neutral:
             cd = self.essential_spectrum_bound
             fin = cd[np.isfinite(cd)]

@@ -62,7 +62,7 @@ from ._system import NeutralSystemError, QuasiPolynomial, as_linear_dde, to_quas
 from ._validate import check_taus
 from ._system import is_neutral, refuse_neutral as refuse  # noqa: F401  (re-exported; they live low in the graph)
 from ._batching import pad_rows as _pad_rows, pow2_bucket as _pow2_bucket
-from ._polish import ORDER_LADDER, _fold_and_dedupe, _polish_batch, _weights, report_uncertified
+from ._polish import ORDER_LADDER, _fold_and_dedupe, _polish_batch, _weights, cluster_detail, report_uncertified
 from ._results import FieldsJson, RightmostRoots
 from ._walk import AP_PASS_CAP, AP_STEPS, _abs_polys, _walk_batch
 
@@ -747,7 +747,10 @@ def rightmost_roots(system, taus, count, *, order=None, candidates=None, verify=
                         diag[p] = (f"missed-root: {z} roots right of Re s = {line:.6g} by the argument principle, "
                                    f"{expected} found")
                     else:
-                        diag[p] = (f"cluster: {expected} roots found right of Re s = {line:.6g}, {z} counted")
+                        detail = cluster_detail(rr, mm, line)
+                        diag[p] = (f"cluster: the argument principle counts {z} roots right of Re s = {line:.6g}, "
+                                   f"the polished candidates there are {expected}" + (f", {detail}" if detail else "")
+                                   + ": one multiple root or a tight cluster split by rounding")
             else:
                 failed.append(p)
         todo = np.array(failed, dtype=np.int64)

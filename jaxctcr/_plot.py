@@ -47,9 +47,19 @@ def plot_dominant_map(dmap, ax=None, quantity: str = "gamma", points=None, label
         raise ValueError(f"quantity must be 'gamma' or 're'; got {quantity!r}")
     ax = _axes(ax)
     x, y = dmap.tau1 * MS, dmap.tau2 * MS
-    re = dmap.rightmost.real
+    verified = np.asarray(dmap.verified, dtype=bool)
+    # a fast-mode map certifies nothing but the robust path's points: its estimates are drawn,
+    # and labelled as such everywhere (colour bar, legend); elsewhere an unknown point is never a value
+    est_mode = (getattr(dmap, "settings", None) or {}).get("mode") == "fast" and dmap.estimate is not None
+    rm = np.where(verified, dmap.rightmost, dmap.estimate) if est_mode else dmap.rightmost
+    re = rm.real
+    gamma = dmap.gamma
+    if est_mode:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            gamma = np.where(verified, gamma, np.where(re < 0, -1.0 / np.where(re < 0, re, -1.0),
+                                                       np.where(np.isfinite(re), np.inf, np.nan)))
     if quantity == "gamma":
-        data = np.ma.masked_invalid(np.where(np.isfinite(dmap.gamma), dmap.gamma, np.nan))
+        data = np.ma.masked_invalid(np.where(np.isfinite(gamma), gamma, np.nan))
         finite = data.compressed()
         # near the stability boundary gamma -> inf: clip the colour range at the 98th percentile
         top = np.percentile(finite, 98) if finite.size else 1.0
@@ -64,14 +74,21 @@ def plot_dominant_map(dmap, ax=None, quantity: str = "gamma", points=None, label
     cm = matplotlib.colormaps[cmap].with_extremes(bad="0.85")
     if x.size > 1 and y.size > 1:
         mesh = ax.pcolormesh(x, y, data.T, shading="nearest", cmap=cm, norm=norm)
+        fin = re[np.isfinite(re)]
         cont = ax.contour(x, y, re.T, levels=[0.0], colors="k", linewidths=1.0) \
-            if np.nanmin(re) < 0 < np.nanmax(re) else None
+            if fin.size and fin.min() < 0 < fin.max() else None
     else:
         mesh = ax.scatter(np.repeat(x, y.size), np.tile(y, x.size), c=data.ravel(), cmap=cm, norm=norm)
         cont = None
+    if est_mode:
+        label = "estimate, not certified (fast mode): " + label
     cbar = ax.figure.colorbar(mesh, ax=ax, label=label, extend="max" if quantity == "gamma" else "neither")
     unknown = None
-    bad = ~np.asarray(dmap.verified, dtype=bool)
+    bad = ~verified
+    if est_mode:
+        n_est = int(np.count_nonzero(bad & np.isfinite(re)))
+        ax.set_title(f"fast mode: {n_est} of {bad.size} points are uncertified estimates", fontsize=9)
+        bad = bad & ~np.isfinite(re)            # only the points with no estimate at all
     if bad.any():
         bi, bj = np.nonzero(bad)
         unknown = ax.scatter(x[bi], y[bj], marker="x", s=12 if bad.sum() < 2000 else 2, color="tab:red",

@@ -90,6 +90,24 @@ def _weights(roots, mult):
     return np.where(ok, w, 0)
 
 
+def cluster_detail(roots, mult, line) -> str:
+    """What a 'cluster' diagnosis can tell the user about the polished roots (C,) right of ``line``
+    (more of them, with multiplicity, than the argument principle counts): how many lie within
+    which distance of which point (the largest group within 1e-4 max(1, |r|) of one of them)."""
+    r = np.asarray(roots)
+    keep = np.isfinite(r) & (r.real > line)
+    r, w = r[keep], _weights(r[keep], np.asarray(mult)[keep])
+    if r.size == 0:
+        return ""
+    tol = 1e-4 * np.maximum(1.0, np.abs(r))
+    close = np.abs(r[:, None] - r[None, :]) <= tol[:, None]
+    c = int(np.argmax(close.sum(axis=1)))
+    members = close[c]
+    spread = float(np.max(np.abs(r[members] - r[c])))
+    return (f"{int(w[members].sum())} of them (with multiplicity) within {spread:.2g} of "
+            f"{r[c].real:.8g}{r[c].imag:+.8g}i")
+
+
 def report_uncertified(result, verified, diagnosis, top_order: int, strict: bool, stacklevel: int = 3) -> None:
     """Uncertified points of a rightmost-root result: UncertifiedError under ``strict``, else one
     warning naming the reasons (shared by the retarded and the neutral drivers)."""

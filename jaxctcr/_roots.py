@@ -49,7 +49,8 @@ from ._errors import reason_summary
 from ._progress import progress_bar
 from ._results import CertifiedPoints, RightmostRoots, _gamma, roots_json  # noqa: F401
 from ._polish import (MULTIPLE_TOL, ORDER_LADDER, RESIDUAL_TOL, _fold_and_dedupe, _is_real,  # noqa: F401
-                      _polish_arrays, _polish_batch, _polish_kernel, _weights, report_uncertified)
+                      _polish_arrays, _polish_batch, _polish_kernel, _weights, cluster_detail,
+                      report_uncertified)
 from ._spectral import rightmost_eigenvalues
 from ._system import as_linear_dde
 from ._validate import check_taus, integer
@@ -486,8 +487,11 @@ def _certify(be, taus, roots, mult, flag, rres, count, cand_s, cand_r, cand_d, h
             if np.isfinite(worst[p]):
                 reason[p] += f"; residual: a candidate there was rejected (backward error {worst[p]:.2g})"
         else:
-            reason[p] = (f"cluster: {int(expected[p])} roots found right of Re s = {lines[p]:.6g}, "
-                         f"{int(z[p])} counted (a multiple root or a cluster split by rounding)")
+            detail = cluster_detail(roots[p], mult[p], lines[p])
+            reason[p] = (f"cluster: the argument principle counts {int(z[p])} roots right of Re s = {lines[p]:.6g}, "
+                         f"the polished candidates there are {int(expected[p])}" + (f", {detail}" if detail else "")
+                         + ": one multiple root or a tight cluster that rounding splits into near-copies "
+                         "Newton cannot tell apart")
     return good, roots, mult, flag, rres, lines, reason
 
 

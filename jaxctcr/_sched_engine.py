@@ -69,6 +69,12 @@ class _Engine:
             res = rightmost_roots(self.system, self._padded(pts), count=self.count, progress=False)
         self.points += P
         ver = np.asarray(res.verified[:P])
+        # feasible only where the proven NU agrees with the sign of s_dom (NU = 0 exactly where
+        # Re s_dom < 0; :mod:`jaxctcr._axis`): a root whose error bound reaches Re s = 0 and whose
+        # sign the count contradicts is not certified here
+        with np.errstate(invalid="ignore"):
+            nu = np.asarray(res.nu[:P])
+            ver = ver & ((nu == 0) == (np.asarray(res.candidates[:P, 0]).real < 0))
         self.uncertified += int((~ver).sum())
         if hasattr(res, "rightmost_attained"):
             # a neutral system: the certified roots right of the certificate line; where C_D >= 0 or no

@@ -80,6 +80,9 @@ OBJECTIVES = ("decay", "robust")
 MODELS = ("continuous", "sampled")
 #: Grid points per axis of the box check (NU and Re s_dom on an n^m grid over the box).
 BOX_CHECK_POINTS = 11
+#: Pieces of the objective whose values lie within this (relative to max(1, |value|)) of the worst
+#: share it (a non-smooth optimum's tie, what its note lists).
+SCHEDULE_TIE = 1e-4
 
 
 class ScheduleError(JaxctcrError, ValueError):
@@ -663,6 +666,11 @@ def _optimum(chosen, objective, lower, upper, tol) -> _Optimum:
     eps = 2.0 * gmax * max(chosen["radius"], tol) + 1e-9 * max(1.0, abs(best.value))
     near, slope, duals = _active_set(best, lower, upper, eps)
     distinct = _distinct_pieces(best, near, duals)
+    # the pieces that share the worst real part (to SCHEDULE_TIE relative): the local model keeps
+    # more active (every piece within eps, which the gradients make wide), but only these tie
+    tie = SCHEDULE_TIE * max(1.0, abs(best.value))
+    kept = distinct[np.abs(best.values[distinct] - best.value) <= tie] if distinct.size else distinct
+    distinct = kept if kept.size else distinct
     nonsmooth = bool(distinct.size > 1)
     active_roots = best.roots[distinct]
     active_bounds = np.where(best.tau <= lower + 1e-10, -1, np.where(best.tau >= upper - 1e-10, 1, 0))
@@ -670,7 +678,7 @@ def _optimum(chosen, objective, lower, upper, tol) -> _Optimum:
         what = "roots" if objective == "decay" else "pieces (root, box point)"
         notes.append(
             f"non-smooth optimum: {distinct.size} {what} share the worst real part "
-            f"{best.value:.6f} 1/s (spread {np.ptp(best.values[distinct]):.1e} 1/s; "
+            f"{best.value:.6f} 1/s (to {tie:.1e} 1/s; spread {np.ptp(best.values[distinct]):.1e} 1/s; "
             f"{np.round(best.tau * 1e3, 4).tolist()} ms): ("
             + ", ".join(f"{z.real:.5f}{z.imag:+.4f}i" for z in active_roots)
             + "); Re(s_dom) has no gradient there, so the local stage minimised the max of their "

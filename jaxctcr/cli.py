@@ -568,9 +568,12 @@ def _run_map(args):
     else:
         best_txt = (f"best certified Re(s_dom) = {best['rightmost']['re']:.6f} at tau = {best['tau']} s"
                     if best is not None else "no certified point")
+        est = info.get("estimate")
+        est_txt = (f"; estimated stable fraction {est['stable_fraction']:.3f} ({est['points']} points are "
+                   "uncertified fast-mode estimates: --mode certified proves them)" if est else "")
         print(f"wrote {args.out}: {info['points']} points, stable fraction {info['stable_fraction']:.3f} "
               f"(certified stable), {best_txt}; mode {info['mode']}, "
-              f"{info['recomputed_points']} points recomputed on the robust path")
+              f"{info['recomputed_points']} points recomputed on the robust path{est_txt}")
     n_dis = int(summary.get("nu_cross_check", {}).get("disagreements", 0))
     if n_dis:
         print(f"jaxctcr: {n_dis} points where the CTCR NU and the certified spectral NU disagree after "
