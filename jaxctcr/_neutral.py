@@ -553,6 +553,22 @@ def _shifted_neutral_lines(re_right, line, tries: int = 4):
     return [v for v in alts if np.all(np.abs(r - v) > 1e-3 * max(1.0, abs(v)))]
 
 
+def _count_on_lines(qp, tau, rr, line):
+    """The neutral count right of ``line`` at tau, and where the walk cannot pass it (not provably
+    right of the essential spectrum, or a root on it) right of the shifted lines up to the rightmost
+    candidate (:func:`_shifted_neutral_lines`). Returns (count, -1 or -2 where none passed; the
+    line counted on; the lines tried)."""
+    z = int(walk_counts(qp, tau[None], np.array([line]))[0])
+    tried = [line]
+    if z == -1:
+        for alt in _shifted_neutral_lines(rr.real, line):
+            tried.append(alt)
+            za = int(walk_counts(qp, tau[None], np.array([alt]))[0])
+            if za >= 0:
+                return za, alt, tried
+    return z, line, tried
+
+
 def _chain_side(qp, a, K, tau, C):
     """'right' or 'left': from which side the roots of CE approach the chain at Re s = C (one delay
     only, the rightmost chain): Newton on CE from zeros of D far up the chain. '' otherwise."""
@@ -698,25 +714,13 @@ def rightmost_roots(system, taus, count, *, order=None, candidates=None, verify=
             kk = min(count, rr.size)
             sel = rr.real > line
             nk = min(count, int(np.sum(sel)))
+            w = _weights(rr, mm)
             if verify:
-                z = int(walk_counts(qp, flat[p][None], np.array([line]))[0])
-                w = np.where(np.abs(rr.imag) <= 1e-9 * np.maximum(1.0, np.abs(rr)), 1, 2) * np.maximum(mm, 1)
+                z, line, tried = _count_on_lines(qp, flat[p], rr, line)
+                sel = rr.real > line
+                nk = min(count, int(np.sum(sel)))
                 expected = int(np.sum(w[sel]))
                 good = z >= 0 and z == expected
-                tried = [line]
-                if z == -1:
-                    # the walk could not pass the line (not provably right of the essential
-                    # spectrum, or a root on it): shifted lines up to the rightmost candidate
-                    for alt in _shifted_neutral_lines(rr.real, line):
-                        za = int(walk_counts(qp, flat[p][None], np.array([alt]))[0])
-                        tried.append(alt)
-                        if za >= 0:
-                            line, z = alt, za
-                            sel = rr.real > line
-                            nk = min(count, int(np.sum(sel)))
-                            expected = int(np.sum(w[sel]))
-                            good = z == expected
-                            break
             else:
                 good, z, expected = False, -1, 0
             if good or last or not verify:

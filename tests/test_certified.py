@@ -8,6 +8,7 @@ by LU, the sampled-phase argument-principle count, and the CTCR NU map.
 """
 
 import json
+import re
 
 import h5py
 import numpy as np
@@ -301,3 +302,24 @@ def test_second_derivative_of_the_line_kernel_against_numpy():
     for got, ref in ((np.asarray(fr) + 1j * np.asarray(fi), want[0]), (np.asarray(gr) + 1j * np.asarray(gi), f1),
                      (np.asarray(qr) + 1j * np.asarray(qi), f2)):
         np.testing.assert_allclose(got, ref, rtol=1e-11, atol=1e-11 * np.abs(ref).max())
+
+
+def test_cluster_diagnosis_names_the_count_and_the_disc():
+    # (s + 1)^2 + 1e-12 e^{-s tau}: a pair -1 +- i 1e-6 e^{tau/2} (to first order) that Newton
+    # scatters into many near-copies; the diagnosis says what was counted and where they crowd
+    qp = QuasiPolynomial([[0], [1]], [[1.0, 2.0, 1.0], [1e-12]])
+    with pytest.warns(RuntimeWarning):
+        r = jaxctcr.rightmost_roots(qp, [[0.5]], count=2)
+    if r.verified[0]:                     # certified: the pair itself, to its cluster accuracy
+        assert abs(r.roots[0, 0] - (-1 + 1e-6j * np.exp(0.25))) < 1e-5
+        return
+    m = re.match(r"cluster: the argument principle counts (\d+) roots right of Re s = (\S+), the polished "
+                 r"candidates there are (\d+), (\d+) of them \(with multiplicity\) within (\S+) of (\S+?)([+-]\S+)i:",
+                 r.diagnosis[0])
+    assert m, r.diagnosis[0]
+    counted, line, found, crowd, spread = int(m[1]), float(m[2]), int(m[3]), int(m[4]), float(m[5])
+    centre = complex(float(m[6]), float(m[7]))
+    # the pair is all there is right of Re s = -1.5 (elsewhere |s + 1|^2 = 1e-12 |e^{-s tau}| needs Re s << -1)
+    assert counted == jaxctcr.count_right_roots(qp, [[0.5]], -1.5)[0] == 2 and abs(line + 1) < 1e-5
+    assert found > counted and 1 < crowd <= found
+    assert abs(centre + 1) < 1e-5 and spread < 1e-4     # the disc holds the true pair

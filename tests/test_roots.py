@@ -31,7 +31,9 @@ def test_single_delay_lambert_w(tau):
 def test_single_delay_crossing_at_pi_over_2():
     sys_ = DelaySystem([[0.0]], [[[-1.0]]])
     r = rightmost_roots(sys_, [np.pi / 2], count=1)
-    assert abs(r.roots[0] - 1j) < 1e-10
+    # the root +-i sits on the axis (fl(pi/2) is 6e-17 from the crossing): on-axis, its candidate i
+    assert not r.verified and str(r.diagnosis).startswith("on-axis: 2 roots in the strip")
+    assert abs(r.candidates[0] - 1j) < 1e-10
 
 
 def test_scalar_two_delay_equal_delays_reduce_to_lambert():
@@ -51,7 +53,8 @@ def test_scalar_two_delay_hayes_crossing():
     omega = np.sqrt(a * a - b * b)
     tc = np.arccos(-b / a) / omega
     r = rightmost_roots(sys_, [[tc, 0.0], [tc - 1e-3, 0.0], [tc + 1e-3, 0.0]])
-    assert abs(r.roots[0, 0] - 1j * omega) < 1e-9
+    assert not r.verified[0] and r.diagnosis[0].startswith("on-axis: 2 roots in the strip")   # on the curve
+    assert abs(r.candidates[0, 0] - 1j * omega) < 1e-9
     assert r.nu[1] == 0 and r.nu[2] == 2
 
 

@@ -371,3 +371,19 @@ def test_schedule_on_the_matrix_path_equals_the_expansion_path():
     b = jaxctcr.schedule(to_quasi_polynomial(jaxctcr.platoon(4)), **kw)
     np.testing.assert_allclose(a.tau, b.tau, atol=1e-12)
     assert abs(a.rightmost.real - b.rightmost.real) < 1e-9 and a.rightmost.real < 0
+
+
+def test_nonsmooth_note_lists_only_the_tied_roots():
+    # a local model whose active tolerance (2 |grad| radius) takes in a root far below the tie: the
+    # note, nonsmooth and active_roots name only the two pieces that share the worst real part
+    from jaxctcr._sched_local import _Model
+    from jaxctcr._schedule import _optimum
+    roots = np.array([-2.2518321 + 0.0016j, -2.2518319 + 0.0j, -5.83607 + 0.0j])
+    grads = np.array([[40.0, -3.0], [-25.0, 8.0], [90.0, 60.0]])
+    mdl = _Model(tau=np.array([0.03, 0.02]), value=-2.2518319, values=roots.real, grads=grads, roots=roots,
+                 offsets=np.zeros((3, 2)), verified=True, worst=np.array([0.03, 0.02]))
+    opt = _optimum({"model": mdl, "radius": 0.05}, "decay", np.zeros(2), np.ones(2), 1e-6)
+    assert opt.nonsmooth
+    np.testing.assert_array_equal(np.sort(opt.active_roots.real), np.sort(roots[:2].real))
+    note = next(n for n in opt.notes if n.startswith("non-smooth"))
+    assert "2 roots share the worst real part" in note and "-5.83607" not in note
