@@ -271,3 +271,29 @@ def test_preload_loads_the_signatures_the_grid_then_calls(rig, monkeypatch):
             "_polish_candidates_batch"} <= names
     missing = sorted({(name, sig) for name, sig, had in seen if not had})
     assert not missing, missing
+
+
+def test_fast_mode_is_an_honest_estimate_map(tmp_path, capsys, recwarn):
+    # the fast map certifies nothing, so its stable fraction is counted apart as an estimate; on
+    # this grid it must equal the CTCR count and the certified map's fraction (second methods)
+    from jaxctcr.cli import main
+
+    out = tmp_path / "f.h5"
+    png = tmp_path / "f.png"
+    rc = main(["map", "cart-pendulum", "--tau1", "0:0.18:24", "--tau2", "0:0.17:20", "--out", str(out),
+               "--mode", "fast", "--json", "--plot", str(png)])
+    assert rc == 0
+    info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert info["stable_fraction"] == 0.0 and info["uncertified_points"] == 24 * 20   # nothing certified
+    est = info["estimate"]
+    assert "not certified" in est["note"] and est["points"] == 24 * 20
+    assert est["stable_fraction"] == pytest.approx(info["ctcr"]["stable_fraction"])
+    cert = jaxctcr.dominant_map(jaxctcr.cart_pendulum(), np.linspace(0, 0.18, 24), np.linspace(0, 0.17, 20),
+                                mode="certified", progress=False)
+    assert est["stable_fraction"] == pytest.approx(float(np.mean(cert.stable)))
+    assert png.exists()
+    assert not [w for w in recwarn.list if "All-NaN" in str(w.message)]
+    rc = main(["map", "cart-pendulum", "--tau1", "0:0.18:8", "--tau2", "0:0.17:6", "--out", str(out),
+               "--mode", "fast", "--overwrite"])
+    text = capsys.readouterr().out
+    assert "estimated stable fraction" in text and "uncertified fast-mode estimates" in text
