@@ -85,6 +85,12 @@ def describe_file(path: str | os.PathLike) -> dict:
             else:
                 stable = (fh["stable"][()].astype(bool) if "stable" in fh else re < 0)
             info["stable_fraction"] = float(np.mean(stable))
+            if str(attrs.get("method_mode", "")) == "fast" and "estimate_re" in fh:
+                # a fast map's answer is an estimate: counted apart and labelled, never as certified
+                est = fh["estimate_re"][()]
+                with np.errstate(invalid="ignore"):
+                    info["estimate"] = {"stable_fraction": float(np.mean(np.isfinite(est) & (est < 0))),
+                                        "note": "not certified: the fast mode's Newton continuation estimates"}
             if np.isfinite(re).any():
                 i, j = np.unravel_index(np.nanargmin(re), re.shape)
                 fixed = {int(k): v for k, v in (attrs.get("fixed") or {}).items()}

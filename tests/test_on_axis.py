@@ -106,7 +106,8 @@ def test_the_certified_grid_sends_a_crossing_point_to_the_axis_rule():
 
 def test_root_radii_and_the_grid_trigger():
     roots = np.array([[1e-10 + 5j, -1.0 + 0j], [-1e-3 + 2j, np.nan + 0j]])
-    rad = _axis.root_radii(roots, np.array([[False, False], [True, False]]), np.array([[1e-16, 1e-16], [1e-16, np.nan]]))
+    rad = _axis.root_radii(roots, np.array([[False, False], [True, False]]),
+                           np.array([[1e-16, 1e-16], [1e-16, np.nan]]))
     # simple: backward error (floored at 1e-15) / MULTIPLE_TOL x max(1, |r|); multiple: 1e-4 x max(1, |r|)
     np.testing.assert_allclose(rad[0], [1e-15 / 1e-6 * 5.0, 1e-9])
     np.testing.assert_allclose(rad[1, 0], 1e-4 * abs(roots[1, 0]))
