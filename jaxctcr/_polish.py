@@ -115,9 +115,12 @@ def report_uncertified(result, verified, diagnosis, top_order: int, strict: bool
         return
     if strict:
         raise_if_uncertified(result, verified, diagnosis, "rightmost-root computation")
-    reasons = ", ".join(f"{k}: {v}" for k, v in sorted(reason_summary(diagnosis).items()))
+    summary = reason_summary(diagnosis)
+    reasons = ", ".join(f"{k}: {v}" for k, v in sorted(summary.items()))
+    axis = (" (on-axis: on a stability boundary within the roots' error bounds, NU between the two "
+            "counts its diagnosis names)" if "on-axis" in summary else "")
     warnings.warn(
         f"{int((~verified).sum())} of {verified.size} delay points could not be certified up to order "
-        f"N = {top_order} ({reasons}); they are marked unknown (NaN roots, nu and gamma; "
+        f"N = {top_order} ({reasons}){axis}; they are marked unknown (NaN roots, nu and gamma; "
         f"see {type(result).__name__}.diagnosis). strict=True makes this an error", RuntimeWarning,
         stacklevel=stacklevel + 1)

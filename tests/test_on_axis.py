@@ -139,3 +139,19 @@ def test_neutral_driver_tries_lines_above_the_floor():
     # NU against the count on Re s = 0 and the roots right of 0 against the count on a line near 0
     assert r.nu[0] == jaxctcr.count_right_roots(sysn, taus, 0.0)[0] == 1
     assert r.roots[0, 0].real > 0
+
+
+def test_on_axis_in_the_map_file(tmp_path):
+    import h5py
+    import json
+    rig, _, tau = _rig_crossing()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        d = jaxctcr.dominant_map(rig, [tau, tau + 1e-3], [0.0, 1e-3], progress=False)
+    assert d.diagnosis[0, 0].startswith("on-axis:") and not d.stable[0, 0] and np.isnan(d.nu_spectral[0, 0])
+    assert d.verified[1].all() and d.verified[0, 1]
+    jaxctcr.write_map(tmp_path / "m.h5", d)
+    with h5py.File(tmp_path / "m.h5") as fh:
+        codes = json.loads(fh["unknown_reason"].attrs["codes"])
+        assert codes["on-axis"] == 9
+        assert fh["unknown_reason"][0, 0] == 9 and fh["unknown_reason"][1, 1] == 0
