@@ -18,7 +18,9 @@ Pipeline per delay point (all batched, float64/complex128):
      minima of |CE| on that line), then a higher order with more candidates;
    * ``cluster``: fewer counted than found (a multiple root split by rounding, or a cluster);
    * ``overflow``: CE is not finite on the line; ``residual``: the rightmost candidates were
-     rejected by the backward-error test; ``no-candidate``: nothing converged.
+     rejected by the backward-error test; ``no-candidate``: nothing converged;
+   * ``on-axis``: a certified root's error bound reaches Re s = 0 and neither the count on the
+     axis nor those either side of it prove NU (:mod:`jaxctcr._axis`): a stability boundary.
 
    A point that no level certifies is returned as **unknown**: its roots, ``nu`` and ``gamma``
    are NaN, ``stable`` is False, ``verified`` False, and ``diagnosis`` says why (the polished
