@@ -58,7 +58,8 @@ def _tol(exp, point, i):
 
 
 def _describe(res, p):
-    return (f"taus={res.taus[p].tolist()} roots={np.round(res.roots[p], 10).tolist()} nu={int(res.nu[p])} "
+    nu = int(res.nu[p]) if np.isfinite(res.nu[p]) else None
+    return (f"taus={res.taus[p].tolist()} roots={np.round(res.roots[p], 10).tolist()} nu={nu} "
             f"verified={bool(res.verified[p])} order={int(res.order[p])}")
 
 
@@ -80,11 +81,26 @@ def test_rightmost_roots(name):
     pts, res = rightmost(name)
     problems = []
     for p, point in enumerate(pts):
+        expected = [complex(*r) for r in point["rightmost"]]
+        if any(e.real == 0.0 for e in expected) and not bool(res.verified[p]):
+            # a root on the imaginary axis (a Hopf point of the source, its delays as printed): where
+            # no count proves either side the point is on-axis (unknown), its candidates the
+            # expected roots; where the printed delays put the root provably off the axis, the
+            # point is certified and checked as any other below
+            if not str(res.diagnosis[p]).startswith("on-axis:"):
+                problems.append(f"a root on the axis, not certified and not on-axis: {_describe(res, p)} "
+                                f"{res.diagnosis[p]}")
+                continue
+            cand = np.asarray(res.candidates[p])
+            for i, e in enumerate(expected):
+                tol = _tol(exp, point, i) * max(1.0, abs(e))
+                if not np.nanmin(np.abs(cand - e)) <= tol:
+                    problems.append(f"expected root {e:.10g} (tol {tol:.1e}) not among the candidates {cand}")
+            continue
         if not bool(res.verified[p]):
             problems.append(f"not verified: {_describe(res, p)}")
             continue
         got = np.asarray(res.roots[p])
-        expected = [complex(*r) for r in point["rightmost"]]
         for i, e in enumerate(expected):
             tol = _tol(exp, point, i) * max(1.0, abs(e))
             d = np.abs(got - e)
