@@ -1,0 +1,245 @@
+"""The rig's identification (Section I.A) from recordings made on the emulator.
+
+The recordings come from ``jaxctcr_rig.experiments`` (its own integrators: the exact piecewise
+solution of the cart, DOP853 between reversals for the swing, pure-Python RK4 on the emulator's
+plant for the impulse), with the encoders' quantisation and the sensors' noise, on a rig that is
+not Table I; the estimator (``jaxctcr._identify``) is checked against the values the recordings
+were made with.
+"""
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+import jaxctcr
+from jaxctcr._identify import (IdentificationError, IdentificationWarning, identify, read_recording,
+                               rig_system_from_json)
+from jaxctcr._identify import cli as identify_cli
+from jaxctcr._identify.estimate import Estimate
+from jaxctcr._identify.swing import simulate_swing
+from jaxctcr_rig import experiments
+
+#: A rig that is not Table I (another motor, cart, pendulum, worn bearings).
+TRUE = jaxctcr.RigParams(M=1.35, m=0.28, l=0.26, K_t=0.0074, K_e=0.0081, b=5.9, b_0=0.27, c=0.0011,
+                         c_0=0.0005, n=4.5, R=3.6, r=0.0065, g=9.81)
+#: The issue's tolerances (relative).
+TOL = {"K_t": 0.03, "K_e": 0.03, "R": 0.03, "b": 0.05, "b_0": 0.10, "c": 0.15, "c_0": 0.30}
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("recordings")
+    recs = experiments.run_experiments(TRUE, seed=3)
+    paths = experiments.write_recordings(recs, folder)
+    return recs, paths
+
+
+def _args(paths, impulse=True):
+    steps = [paths[k] for k in sorted(paths) if k.startswith("step_")]
+    return (paths["geometry"], paths["stall"], paths["emf"], paths["ramp"], steps, paths["swing"],
+            paths["impulse"] if impulse else None)
+
+
+@pytest.fixture(scope="module")
+def identified(recorded):
+    return identify(*_args(recorded[1]))
+
+
+def test_parameters_recovered_within_the_issue_tolerances(identified):
+    res = identified
+    assert res.confident, res.problems
+    for name, tol in TOL.items():
+        e = res.estimates[name]
+        true = getattr(TRUE, name)
+        assert abs(e.value - true) <= tol * true, (name, e.value, true)
+        assert e.status == "ok" and 0 < e.stderr < abs(e.value)
+    for name in ("M", "m", "l", "n", "r", "g"):
+        assert res.estimates[name].value == getattr(TRUE, name) and res.estimates[name].status == "measured"
+    # eq. (5)'s alpha and beta follow (the motor as a whole)
+    np.testing.assert_allclose(res.params.alpha, TRUE.alpha, rtol=0.01)
+    np.testing.assert_allclose(res.params.beta, TRUE.beta, rtol=0.02)
+
+
+def test_breakaway_corrected_for_the_first_encoder_count(identified):
+    # eq. (9) at the first count overestimates b_0; the fitted breakaway is closer
+    ramp = identified.experiments["ramp"]
+    first = ramp["b_0_at_first_count_N"]
+    fitted = identified.estimates["b_0"].value
+    assert first > TRUE.b_0
+    assert abs(fitted - TRUE.b_0) < 0.5 * abs(first - TRUE.b_0)
+    # the steps give b_0 a second way (their regression's intercept)
+    assert abs(identified.experiments["steps"]["b_0_from_steps_N"] - TRUE.b_0) < 0.10 * TRUE.b_0
+
+
+def test_swing_separates_viscous_and_coulomb_hub_friction(identified, recorded):
+    sw = identified.experiments["swing"]
+    # eq. (14): omega_d from the crossings against omega_n sqrt(1 - zeta^2) of the geometry
+    wn = math.sqrt(3 * TRUE.g / (4 * TRUE.l))
+    assert abs(sw["omega_d_rad_per_s"] - wn) < 0.01 * wn
+    # a plain log decrement (Coulomb damping read as viscous) misreads c by far more than the fit
+    th = recorded[0]["swing"]["theta"] - math.pi
+    peaks = [np.max(np.abs(th[i:i + 650])) for i in range(200, 30000, 1310)]
+    dec = math.log(peaks[0] / peaks[-1]) / (len(peaks) - 1)
+    zeta = dec / math.sqrt(4 * math.pi ** 2 + dec ** 2)
+    c_logdec = 8 * wn * zeta * TRUE.m * TRUE.l ** 2 / 3
+    assert abs(c_logdec - TRUE.c) > 0.3 * TRUE.c
+    assert abs(identified.estimates["c"].value - TRUE.c) < 0.05 * TRUE.c
+
+
+def test_estimator_swing_agrees_with_the_recorders_integrator():
+    # the estimator's JAX RK4 against the recorder's DOP853-between-reversals, exact parameters
+    t = np.arange(20000) * 1e-3
+    ref = experiments._swing_truth(TRUE, 0.2, t)
+    J = 4 * TRUE.m * TRUE.l ** 2 / 3
+    sim = simulate_swing([TRUE.c, TRUE.c_0, 0.2, 0.0], [J, TRUE.m * TRUE.g * TRUE.l, 1e-3], t.size)
+    assert np.max(np.abs(sim - ref)) < 1e-5
+
+
+def test_impulse_validation_at_the_encoder_level(identified):
+    v = identified.validation
+    count = 2 * math.pi / 4096
+    assert v["rms_theta_rad"] < 2 * count and v["rms_x_m"] < 10 * 23e-6
+    assert v["peak_theta_rad"] > 10 * count        # the pulse moved the pendulum visibly
+
+
+def test_rightmost_root_of_the_identified_loop(identified):
+    """The chain: recordings -> identified rig -> LQR gain -> rightmost root at (54, 48) ms, within
+    2 % of the true rig's (its own gain designed on the true model)."""
+    taus = np.array([0.054, 0.048])
+    s_id = jaxctcr.rightmost_roots(identified.system(), taus).roots[..., 0]
+    s_true = jaxctcr.rightmost_roots(jaxctcr.cart_pendulum(TRUE), taus).roots[..., 0]
+    assert abs(s_id - s_true) < 0.02 * abs(s_true)
+    assert abs(s_id.real - s_true.real) < 0.02 * abs(s_true.real)
+    # the identified K is the identified rig's, not eq. (18)'s
+    assert np.max(np.abs(identified.system().K - jaxctcr.PRINTED_K)) > 1.0
+
+
+def test_rig_file_round_trip(identified, tmp_path):
+    obj = json.loads(json.dumps(identified.to_json()))
+    assert obj["kind"] == "identified-rig" and obj["confident"] is True
+    assert set(obj["parameters"]) == {"M", "m", "l", "K_t", "K_e", "R", "b", "b_0", "c", "c_0", "n", "r", "g"}
+    rig = rig_system_from_json(obj)
+    np.testing.assert_array_equal(rig.K, identified.system().K)
+    assert rig.params == identified.params
+    assert {"rms_theta_rad", "rms_x_m"} <= set(obj["validation"]["impulse"])
+    # an edited gain is refused
+    obj["lqr"]["K"][0] += 1.0
+    with pytest.raises(ValueError, match="lqr.K"):
+        rig_system_from_json(obj)
+
+
+def test_rig_file_of_table_one_gives_eq18():
+    # a rig file carrying Table I: the recomputed gain is eq. (18) as published
+    est = {f.name: Estimate(getattr(jaxctcr.RigParams(), f.name), 0.0, "", "given", "measured")
+           for f in dataclasses.fields(jaxctcr.RigParams)}
+    from jaxctcr._identify.result import PAPER_Q, IdentificationResult
+    obj = IdentificationResult(est, {}, None, PAPER_Q, 1.0).to_json()
+    np.testing.assert_allclose(rig_system_from_json(obj).K, jaxctcr.PRINTED_K, rtol=1e-3)
+
+
+def test_not_confident_is_marked(recorded):
+    recs = recorded[0]
+    # a pendulum length 8 % off: the simulated swing cannot follow the recorded one
+    geo = dict(recs["geometry"], l=TRUE.l * 1.08)
+    steps = [recs[k] for k in sorted(recs) if k.startswith("step_")]
+    res = identify(geo, recs["stall"], recs["emf"], recs["ramp"], steps, recs["swing"])
+    assert not res.confident and res.estimates["c"].status == "not-converged"
+    obj = res.to_json()
+    assert obj["confident"] is False and obj["parameters"]["c_0"]["status"] == "not-converged"
+    with pytest.warns(IdentificationWarning, match="not confident"):
+        rig_system_from_json(json.loads(json.dumps(obj)))
+    assert Estimate(1.0, 2.0, "N", "x").status == "uncertain"
+
+
+# --------------------------------------------------------------------------------------------
+# The command line and bad input
+# --------------------------------------------------------------------------------------------
+
+def _cli(argv):
+    parser = argparse.ArgumentParser(prog="jaxctcr")
+    identify_cli.add_parser(parser.add_subparsers(dest="verb"))
+    args = parser.parse_args(["identify", *argv])
+    return args.func(args)
+
+
+def _argv(paths, out, **replace):
+    p = {**{k: paths[k] for k in ("geometry", "stall", "emf", "ramp", "swing", "impulse")}, **replace}
+    steps = replace.get("steps", [paths[k] for k in sorted(paths) if k.startswith("step_")])
+    return ["--geometry", p["geometry"], "--stall", p["stall"], "--emf", p["emf"], "--ramp", p["ramp"],
+            "--steps", *steps, "--swing", p["swing"], "--impulse", p["impulse"], "--out", str(out)]
+
+
+def test_cli_writes_the_rig_file_and_figure(recorded, tmp_path, capsys):
+    out, fig = tmp_path / "RIG.json", tmp_path / "fig.png"
+    assert _cli(_argv(recorded[1], out) + ["--plot", str(fig), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert abs(printed["K_t"]["value"] - TRUE.K_t) < 0.03 * TRUE.K_t and printed["K_t"]["stderr"] > 0
+    rig = rig_system_from_json(json.loads(out.read_text()))
+    assert rig.params.b == pytest.approx(TRUE.b, rel=0.05)
+    assert fig.read_bytes()[:4] == b"\x89PNG"
+    # an existing rig file is replaced only with --overwrite
+    assert _cli(_argv(recorded[1], out)) == 2
+    assert "--overwrite" in capsys.readouterr().err
+
+
+def _write(path, text):
+    path.write_text(text)
+    return str(path)
+
+
+def _csv(cols):
+    keys = list(cols)
+    return ",".join(keys) + "\n" + "\n".join(",".join(repr(float(cols[k][i])) for k in keys)
+                                            for i in range(len(cols[keys[0]]))) + "\n"
+
+
+BAD = {
+    "missing column": ("stall", lambda r: _csv({"t": r["stall"]["t"], "V": r["stall"]["V"]}), "missing column F"),
+    "time not increasing": ("emf", lambda r: _csv({**r["emf"], "t": np.r_[r["emf"]["t"][:10], r["emf"]["t"][5:]][
+        :r["emf"]["t"].size]}), "strictly increasing"),
+    "NaN row": ("steps", lambda r: _csv({**r["step_1"], "x": np.r_[r["step_1"]["x"][:50], np.nan,
+                                                                       r["step_1"]["x"][51:]]}), "nan in column x"),
+    "theta in degrees": ("swing", lambda r: _csv({"t": r["swing"]["t"], "theta": np.degrees(r["swing"]["theta"])}),
+                         "degrees"),
+    "too short": ("swing", lambda r: _csv({k: v[:500] for k, v in r["swing"].items()}), "too short"),
+    "no breakaway": ("ramp", lambda r: _csv({**{k: v[:1500] for k, v in r["ramp"].items()},
+                                             "x": np.zeros(1500)}), "never broke away"),
+    "empty file": ("stall", lambda r: "", "empty file"),
+    "negative mass": ("geometry", lambda r: json.dumps({**r["geometry"], "M": -1.35}), "M must be a positive"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_input_is_refused_in_one_line(case, recorded, tmp_path, capsys):
+    which, make, message = BAD[case]
+    bad = _write(tmp_path / ("bad.json" if which == "geometry" else "bad.csv"), make(recorded[0]))
+    out = tmp_path / "RIG.json"
+    replace = {"steps": [bad]} if which == "steps" else {which: bad}
+    assert _cli(_argv(recorded[1], out, **replace)) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert bad in err and message.lower() in err.lower(), err
+    assert not out.exists() and not any(p.name.startswith("RIG.json") for p in tmp_path.iterdir())
+
+
+def test_recording_from_arrays_checks_the_same(recorded):
+    r = dict(recorded[0]["swing"])
+    with pytest.raises(IdentificationError, match="swing: missing column theta"):
+        read_recording({"t": r["t"]}, "swing", name="swing")
+
+
+def test_plant_parameter_file(tmp_path):
+    p = tmp_path / "plant.json"
+    p.write_text(json.dumps({"M": 1.35, "b_0": 0.27}))
+    params = experiments.load_plant_params(p)
+    assert params.M == 1.35 and params.b_0 == 0.27 and params.K_t == jaxctcr.RigParams().K_t
+    plant = experiments.plant_from_file(p)
+    assert plant.M == 1.35 and plant.b0 == 0.27
+    p.write_text(json.dumps({"mass": 1.0}))
+    with pytest.raises(ValueError, match="unknown parameter"):
+        experiments.load_plant_params(p)
