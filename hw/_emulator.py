@@ -93,6 +93,10 @@ class RigConfig:
         min_lease, max_lease: bounds on the heartbeat period of a supervised lease.
         x0: initial plant state (x, theta, x', theta').
         plant: ``"nonlinear"`` (the simulation's equations) or ``"linear"`` (eq. (15), ZOH).
+        system: the rig the controller runs (its gains K1, K2 and the digest it reports), a
+            :class:`jaxctcr.CartPendulum`; None: Table I with eq. (18)'s gain.
+        plant_params: the emulated plant's parameters (:class:`jaxctcr.RigParams`, e.g. from
+            ``jaxctcr_rig.experiments.load_plant_params``); None: the controller's system's.
     """
 
     max_delay: float = 0.5
@@ -116,10 +120,17 @@ class RigConfig:
     max_lease: float = 3600.0
     x0: tuple = (0.0, 0.02, 0.0, 0.0)
     plant: str = "nonlinear"
+    system: object = None
+    plant_params: object = None
 
     def __post_init__(self):
         if self.plant not in ("nonlinear", "linear"):
             raise ValueError(f"RigConfig.plant must be 'nonlinear' or 'linear'; got {self.plant!r}")
+        from jaxctcr import CartPendulum, RigParams
+        if self.system is not None and not isinstance(self.system, CartPendulum):
+            raise ValueError(f"RigConfig.system must be a jaxctcr.CartPendulum; got {type(self.system).__name__}")
+        if self.plant_params is not None and not isinstance(self.plant_params, RigParams):
+            raise ValueError(f"RigConfig.plant_params must be a jaxctcr.RigParams; got {type(self.plant_params).__name__}")
         for name in ("max_delay", "window", "overrun_limit", "sensor_timeout", "ack_timeout",
                      "idle_timeout", "handshake_timeout", "min_lease", "max_lease", "unauth_log_rate"):
             v = getattr(self, name)
@@ -310,10 +321,11 @@ class Rig:
         start = self._safe or (self.min_samples, self.min_samples)
         self.boot = secrets.token_hex(8)
 
-        sysm = cart_pendulum()
+        sysm = cfg.system if cfg.system is not None else cart_pendulum()
         #: sha256 of the canonical JSON of the system the rig runs (reported in hello and read)
         self.system_digest = system_digest(sysm)
-        self._plant = make_plant(cfg.plant, sysm, self.dt)
+        plant_sys = sysm if cfg.plant_params is None else cart_pendulum(cfg.plant_params)
+        self._plant = make_plant(cfg.plant, plant_sys, self.dt)
         self._K1 = [float(v) for v in sysm.K1]
         self._K2 = [float(v) for v in sysm.K2]
         self._x = [float(v) for v in cfg.x0]

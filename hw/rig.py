@@ -48,6 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"loop lateness that latches a fault, s (default {RigConfig.overrun_limit})")
     p.add_argument("--plant", choices=("nonlinear", "linear"), default=RigConfig.plant,
                    help="emulated plant: the simulation's nonlinear model (default) or eq. (15)")
+    p.add_argument("--system", metavar="RIG.json", default=None,
+                   help="the rig the controller runs (its LQR gain, e.g. jaxctcr identify's RIG.json; default Table I)")
+    p.add_argument("--plant-params", metavar="P.json", default=None,
+                   help="the emulated plant's parameters, a JSON object (M, m, l, K_t, ...; default: --system's)")
     p.add_argument("--duration", type=float, default=None, help="stop by itself after this many seconds")
     p.add_argument("--max-connections", type=int, default=RigConfig.max_connections,
                    help=f"authenticated sessions served at once (default {RigConfig.max_connections})")
@@ -103,10 +107,21 @@ def main(argv=None) -> int:
         print("python -m jaxctcr_rig.rig: error: give --port PORT (TCP) and/or --serial URL", file=sys.stderr)
         return 2
     try:
+        system = plant_params = None
+        if args.system is not None:
+            import json
+
+            from jaxctcr._identify import rig_system_from_json
+            with open(args.system, "r", encoding="utf-8") as fh:
+                system = rig_system_from_json(json.load(fh), source=args.system)
+        if args.plant_params is not None:
+            from .experiments import load_plant_params
+            plant_params = load_plant_params(args.plant_params)
         cfg = RigConfig(max_delay=args.max_delay, safe=None if args.safe_off else tuple(args.safe),
                         window=args.window, overrun_limit=args.overrun_limit, plant=args.plant,
                         max_connections=args.max_connections, handshake_timeout=args.handshake_timeout,
-                        idle_timeout=args.idle_timeout, log_max_bytes=args.log_max_bytes, log_keep=args.log_keep)
+                        idle_timeout=args.idle_timeout, log_max_bytes=args.log_max_bytes, log_keep=args.log_keep,
+                        system=system, plant_params=plant_params)
         rig = Rig(args.key_file, cfg, log=args.log)
     except (ValueError, TypeError, OSError) as exc:
         print(f"python -m jaxctcr_rig.rig: error: {exc}", file=sys.stderr)

@@ -243,3 +243,25 @@ def test_plant_parameter_file(tmp_path):
     p.write_text(json.dumps({"mass": 1.0}))
     with pytest.raises(ValueError, match="unknown parameter"):
         experiments.load_plant_params(p)
+
+
+def test_emulator_runs_a_plant_and_a_controller_of_ones_choosing(identified):
+    import jaxctcr_rig as hw
+    from jaxctcr._protocol import system_digest
+
+    key = b"k" * 32
+    r = hw.Rig(key, hw.RigConfig(system=identified.system(), plant_params=TRUE), log=None)
+    try:
+        assert r._plant.M == TRUE.M and r._plant.b0 == TRUE.b_0 and r._plant.alpha == TRUE.alpha
+        assert r._K1 == [float(v) for v in identified.system().K1]
+        assert r.system_digest == system_digest(identified.system())
+    finally:
+        r.stop()
+    d = hw.Rig(key, hw.RigConfig(), log=None)
+    try:                                   # unchanged by default: Table I, eq. (18)'s gain
+        assert d._plant.M == jaxctcr.RigParams().M
+        np.testing.assert_allclose(d._K1[0], jaxctcr.PRINTED_K[0], rtol=1e-3)
+    finally:
+        d.stop()
+    with pytest.raises(ValueError, match="plant_params"):
+        hw.RigConfig(plant_params={"M": 1.0})
