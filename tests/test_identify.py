@@ -11,7 +11,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 
 import numpy as np
 import pytest
@@ -65,6 +64,16 @@ def test_parameters_recovered_within_the_issue_tolerances(identified):
     np.testing.assert_allclose(res.params.beta, TRUE.beta, rtol=0.02)
 
 
+def test_standard_errors_are_honest(identified):
+    # the recovered values lie within a few standard errors of the truth (the errors are neither
+    # overconfident nor vacuous: each well below the issue's tolerance)
+    for name, tol in TOL.items():
+        e = identified.estimates[name]
+        true = getattr(TRUE, name)
+        assert abs(e.value - true) < 5 * e.stderr, (name, e.value, true, e.stderr)
+        assert e.stderr < 0.2 * tol * true, (name, e.stderr)
+
+
 def test_breakaway_corrected_for_the_first_encoder_count(identified):
     # eq. (9) at the first count overestimates b_0; the fitted breakaway is closer
     ramp = identified.experiments["ramp"]
@@ -98,6 +107,29 @@ def test_estimator_swing_agrees_with_the_recorders_integrator():
     J = 4 * TRUE.m * TRUE.l ** 2 / 3
     sim = simulate_swing([TRUE.c, TRUE.c_0, 0.2, 0.0], [J, TRUE.m * TRUE.g * TRUE.l, 1e-3], t.size)
     assert np.max(np.abs(sim - ref)) < 1e-5
+
+
+def test_recorders_cart_agrees_with_the_emulators_plant():
+    # the recorder's exact piecewise solution (stiction, reversals) against RK4 on the emulator's
+    # plant equations with a vanishing pendulum (Karnopp stiction): within a tenth of a count
+    from jaxctcr_rig._plant import NonlinearPlant
+
+    p = dataclasses.replace(TRUE, m=1e-7, c=0.0, c_0=0.0)
+    V = np.concatenate([np.zeros(100), np.full(300, 3.0), np.full(300, -2.0), np.full(200, 0.1), np.zeros(200)])
+    x, _, n = experiments._cart_run(p, V)
+    plant = NonlinearPlant(p, 1e-3, 10)
+    q, ref = [0.0, math.pi, 0.0, 0.0], []
+    for Vk in V[:n]:
+        ref.append(q[0])
+        for _ in range(10):
+            h = plant.h
+            k1 = plant.rhs(q, Vk)
+            k2 = plant.rhs([q[j] + 0.5 * h * k1[j] for j in range(4)], Vk)
+            k3 = plant.rhs([q[j] + 0.5 * h * k2[j] for j in range(4)], Vk)
+            k4 = plant.rhs([q[j] + h * k3[j] for j in range(4)], Vk)
+            q = [q[j] + h / 6 * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j]) for j in range(4)]
+    assert np.ptp(x) > 0.05
+    assert np.max(np.abs(np.array(ref) - x)) < 0.1 * experiments.X_RES
 
 
 def test_impulse_validation_at_the_encoder_level(identified):
@@ -142,18 +174,40 @@ def test_rig_file_of_table_one_gives_eq18():
     np.testing.assert_allclose(rig_system_from_json(obj).K, jaxctcr.PRINTED_K, rtol=1e-3)
 
 
-def test_not_confident_is_marked(recorded):
-    recs = recorded[0]
-    # a pendulum length 8 % off: the simulated swing cannot follow the recorded one
-    geo = dict(recs["geometry"], l=TRUE.l * 1.08)
-    steps = [recs[k] for k in sorted(recs) if k.startswith("step_")]
-    res = identify(geo, recs["stall"], recs["emf"], recs["ramp"], steps, recs["swing"])
-    assert not res.confident and res.estimates["c"].status == "not-converged"
-    obj = res.to_json()
-    assert obj["confident"] is False and obj["parameters"]["c_0"]["status"] == "not-converged"
+def test_not_confident_is_marked(recorded, tmp_path, capsys):
+    # a pendulum length 8 % off: the simulated swing cannot follow the recorded one; the rig file
+    # is written, marked, and the command exits 1 with the reason
+    geo = tmp_path / "geometry.json"
+    geo.write_text(json.dumps(dict(recorded[0]["geometry"], l=TRUE.l * 1.08)))
+    out = tmp_path / "RIG.json"
+    assert _cli(_argv(recorded[1], out, geometry=str(geo))) == 1
+    assert "not confident" in capsys.readouterr().err
+    obj = json.loads(out.read_text())
+    assert obj["confident"] is False and obj["problems"]
+    assert obj["parameters"]["c"]["status"] == obj["parameters"]["c_0"]["status"] == "not-converged"
+    assert obj["parameters"]["K_t"]["status"] == "ok"
     with pytest.warns(IdentificationWarning, match="not confident"):
-        rig_system_from_json(json.loads(json.dumps(obj)))
+        rig_system_from_json(obj)
     assert Estimate(1.0, 2.0, "N", "x").status == "uncertain"
+    assert Estimate(1.0, float("nan"), "N", "x").status == "uncertain"
+
+
+def test_lqr_design_on_the_identified_model(identified):
+    # K of eqs. (16)-(17) with other weights: the zero-delay closed loop A - B K has the stable
+    # eigenvalues of the Hamiltonian matrix (an independent characterisation of the LQR optimum)
+    Q = np.diag([1000.0, 2000.0, 10.0, 5.0])
+    res = dataclasses.replace(identified, lqr_Q=Q, lqr_R=2.0)
+    obj = json.loads(json.dumps(res.to_json()))
+    assert obj["lqr"]["Q"] == Q.tolist() and obj["lqr"]["R"] == 2.0
+    rig = rig_system_from_json(obj)
+    A, B = jaxctcr.linear_model(identified.params)
+    H = np.block([[A, -np.outer(B, B) / 2.0], [-Q, -A.T]])
+    ham = np.linalg.eigvals(H)
+    ham = np.sort_complex(ham[ham.real < 0])
+    closed = np.sort_complex(np.linalg.eigvals(rig.A - np.outer(rig.B, rig.K)))
+    np.testing.assert_allclose(closed, ham, rtol=1e-8)
+    stored = np.sort_complex(np.array([complex(*z) for z in obj["lqr"]["zero_delay_eigenvalues"]]))
+    np.testing.assert_allclose(stored, closed, rtol=1e-12)
 
 
 # --------------------------------------------------------------------------------------------
@@ -210,6 +264,8 @@ BAD = {
     "no breakaway": ("ramp", lambda r: _csv({**{k: v[:1500] for k, v in r["ramp"].items()},
                                              "x": np.zeros(1500)}), "never broke away"),
     "empty file": ("stall", lambda r: "", "empty file"),
+    "header only": ("emf", lambda r: "t,V,I,x\n", "no samples"),
+    "not a number": ("ramp", lambda r: _csv(r["ramp"]).replace("\n0.5,", "\nabc,", 1), "is not a number"),
     "negative mass": ("geometry", lambda r: json.dumps({**r["geometry"], "M": -1.35}), "M must be a positive"),
 }
 

@@ -14,7 +14,8 @@ k = b + beta (eq. (8) with the motor eq. (5)).
 
   The encoder sees the motion only at its first count, some way after t_b (the displacement grows
   like u^3 at first); so t_b is not the time of the first count but the fit of this motion to the
-  recorded counts (t_b and x_0 free), and b_0 = alpha V(t_b).
+  recorded counts (t_b and x_0 free), and b_0 = alpha V(t_b - h / 2) (V is held over each sample,
+  which delays the ramp the cart feels by half a sample).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import numpy as np
 import scipy.optimize
 
 from .errors import IdentificationError
-from .estimate import jacobian_cov, ols, rms
+from .estimate import jacobian_cov, rms
 
 
 def _quantum(x):
@@ -141,8 +142,11 @@ def fit_ramp(rec, alpha, k, M) -> dict:
                                        bounds=([t[0] - 10.0, -np.inf], [t[i1], np.inf]))
     tb = float(sol.x[0])
     cov = jacobian_cov(sol.jac, sol.fun)
-    Vb = float(np.polyval(cV, tb))
-    Vb_se = abs(rho) * float(np.sqrt(cov[0, 0]))
+    # the held samples lag the line through them by half a sample: the force alpha V_k - b_0 that
+    # moves the cart after breakaway is alpha rho (t - h / 2 - t_c), t_c where that line crosses b_0 / alpha
+    Vb = float(np.polyval(cV, tb - 0.5 * rec.h))
+    # the cart breaks away at a sample boundary, anywhere within the sample after t_c
+    Vb_se = abs(rho) * float(np.sqrt(cov[0, 0] + rec.h ** 2 / 12.0))
     b0 = alpha * abs(Vb)
     return {"t_b": tb, "V_b": Vb, "V_b_se": Vb_se, "b_0": b0,
             "b_0_first_count": alpha * abs(float(V[i1])), "converged": bool(sol.success), "rms": rms(sol.fun),

@@ -74,7 +74,6 @@ def run(args) -> int:
 
     from .._errors import JaxctcrError
     from .._files import atomic_path, check_distinct, check_plot_target, save_figure
-    from .errors import IdentificationError
     from .pipeline import identify
 
     try:
