@@ -264,6 +264,8 @@ BAD = {
     "no breakaway": ("ramp", lambda r: _csv({**{k: v[:1500] for k, v in r["ramp"].items()},
                                              "x": np.zeros(1500)}), "never broke away"),
     "empty file": ("stall", lambda r: "", "empty file"),
+    "theta zero hanging": ("swing", lambda r: _csv({"t": r["swing"]["t"], "theta": r["swing"]["theta"] - math.pi}),
+                           "not near the downward position"),
     "header only": ("emf", lambda r: "t,V,I,x\n", "no samples"),
     "not a number": ("ramp", lambda r: _csv(r["ramp"]).replace("\n0.5,", "\nabc,", 1), "is not a number"),
     "negative mass": ("geometry", lambda r: json.dumps({**r["geometry"], "M": -1.35}), "M must be a positive"),
@@ -287,6 +289,22 @@ def test_recording_from_arrays_checks_the_same(recorded):
     r = dict(recorded[0]["swing"])
     with pytest.raises(IdentificationError, match="swing: missing column theta"):
         read_recording({"t": r["t"]}, "swing", name="swing")
+
+
+def test_one_step_uses_the_ramps_breakaway(recorded):
+    # with a single step, k = b + beta comes from its steady velocity and the ramp's b_0
+    recs = recorded[0]
+    res = identify(recs["geometry"], recs["stall"], recs["emf"], recs["ramp"], recs["step_2"], recs["swing"])
+    assert abs(res.estimates["b"].value - TRUE.b) < 0.05 * TRUE.b
+    assert res.experiments["steps"]["b_0_from_steps_N"] is None and res.validation is None
+    assert "ramp's b_0" in res.estimates["b"].method
+
+
+def test_recorder_command_line_refuses_a_bad_parameter_file(tmp_path, capsys):
+    bad = tmp_path / "p.json"
+    bad.write_text(json.dumps({"M": -1.0}))
+    assert experiments.main(["--params", str(bad), "--out", str(tmp_path / "rec")]) == 2
+    assert "M must be > 0" in capsys.readouterr().err and not (tmp_path / "rec").exists()
 
 
 def test_plant_parameter_file(tmp_path):
