@@ -1,0 +1,1 @@
+"""The core objects: systems, their forms and their validation."""

@@ -1,0 +1,1 @@
+"""CTCR: crossing curves, stability intervals, regions and delay margins."""
