@@ -226,4 +226,4 @@ def test_neutral_decay_rate_is_the_rightmost_root():
     rate = float(rr.roots[0, 0].real)
     sim = simulate_linear(sys, [0.8], 30.0, history=[1.0, -1.0], dt=0.01)
     fit = float(sim.decay_rate(window=(15.0, 30.0))[0])
-    assert rate < 0 and abs(fit - rate) < 1e-2 * abs(rate), (fit, rate)
+    assert rate < 0 and abs(fit - rate) < 1e-4 * abs(rate), (fit, rate)        # measured: 5e-7 relative
