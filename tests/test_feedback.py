@@ -142,3 +142,19 @@ def test_python_control_state_space():
         feedback(control.ss(A, B, C, 1.0), [[[1.0]]])
     with pytest.raises(ValueError, match="discrete-time"):
         feedback(control.ss(A, B, C, 0, 0.01), [[[1.0]]])
+
+
+def test_feedback_files_load_strictly(tmp_path):
+    from jaxctcr._core.feedback import load_system
+
+    sys = load_system(os.path.join(EXAMPLES, "rig.json"))
+    assert isinstance(sys, FeedbackSystem) and sys.n_delays == 2
+    assert load_system("cart-pendulum").n_states == 4                      # the catalog as before
+    bad = tmp_path / "dup.json"
+    bad.write_text('{"kind": "feedback", "A": [[0]], "A": [[1]], "B": [[1]], "gains": [[[1]]]}')
+    with pytest.raises(jaxctcr.SystemFileError, match="more than once"):
+        load_system(bad)
+    nan = tmp_path / "nan.json"
+    nan.write_text('{"kind": "feedback", "A": [[NaN]], "B": [[1]], "gains": [[[1]]]}')
+    with pytest.raises(jaxctcr.SystemFileError, match="NaN is not a number"):
+        load_system(nan)

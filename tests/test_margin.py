@@ -103,3 +103,11 @@ def test_neutral_scalar_closed_form():
     assert res.stable_at_start is None
     assert res.margin == pytest.approx(tau, rel=1e-11) and res.omega == pytest.approx(w, rel=1e-11)
     assert res.root_tendency == 1
+
+
+def test_an_unstable_start_is_not_called_a_margin():
+    a = 1.3
+    res = delay_margin(jaxctcr.DelaySystem([[0.0]], [[[-a]]]), [2.0], [1.0], t_max=5.0)
+    assert res.stable_at_start is False
+    assert res.margin == pytest.approx((math.pi / 2 + 2 * math.pi) / a - 2.0, rel=1e-12)
+    assert "not a delay margin" in res.describe()

@@ -249,3 +249,42 @@ def feedback_from_json(data: dict, source: str = "system") -> FeedbackSystem:
         return feedback(A, B, Ks, C)
     except _S.SystemError_ as exc:
         raise SystemFileError(f"{source}: {exc}") from None
+
+
+def parse_feedback_text(text: str, source: str = "system") -> FeedbackSystem:
+    """A :class:`FeedbackSystem` from the text of a ``"feedback"`` system file, read as strictly as
+    every system file (duplicate keys, NaN/Infinity, numbers beyond the float range refused)."""
+    def constant(name):
+        raise SystemFileError(f"{source}: {name} is not a number a system file may hold (every entry must be "
+                              "finite; JSON has no NaN or Infinity)")
+
+    try:
+        data = json.loads(text, object_pairs_hook=_S._pairs, parse_int=_S._parse_int, parse_constant=constant)
+    except _S._Duplicate as exc:
+        raise SystemFileError(f"{source}: field {exc.key!r} appears more than once in one object (a JSON "
+                              "reader would silently keep the last); keep exactly one") from None
+    except json.JSONDecodeError as exc:
+        raise SystemFileError(f"{source}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    except (RecursionError, ValueError) as exc:
+        raise SystemFileError(f"{source}: not a valid system file ({' '.join(str(exc).split())[:120]})") from None
+    return feedback_from_json(data, source=source)
+
+
+def load_system(spec):
+    """:func:`jaxctcr.load_system`, and a ``"feedback"`` system file as well (for callers that run
+    before the system-file parser knows the kind)."""
+    import os
+
+    import jaxctcr
+
+    path = os.fspath(spec)
+    if os.path.isfile(path) and os.path.getsize(path) <= _S.MAX_SYSTEM_FILE_BYTES:
+        try:
+            with open(path, "rb") as fh:
+                text = fh.read().decode("utf-8-sig")
+            head = json.loads(text)
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+            head = None
+        if isinstance(head, dict) and head.get("kind") == "feedback":
+            return parse_feedback_text(text, source=path)
+    return jaxctcr.load_system(spec)

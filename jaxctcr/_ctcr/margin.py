@@ -86,9 +86,10 @@ class DelayMargin(FieldsJson):
             return (f"no imaginary-axis root on tau = ({a}) + t ({d}) s for t in [0, {self.t_max:g}] "
                     f"(omega <= {self.omega_max:.6g} rad/s)")
         tau = ", ".join(f"{v:.6g}" for v in self.tau)
-        start = {True: "stable", False: "not stable", None: "not certified"}[self.stable_at_start]
         move = {1: "destabilising", -1: "stabilising", 0: "tangent"}[self.root_tendency]
-        return (f"delay margin t* = {self.margin:.8g} along ({d}) s from ({a}) s ({start} there): tau = ({tau}) s, "
+        what = {True: "delay margin", False: "first crossing (not a delay margin: the loop is not stable at the start)",
+                None: "first crossing (a delay margin if the loop is stable at the start, which was not certified)"}
+        return (f"{what[self.stable_at_start]} t* = {self.margin:.8g} along ({d}) s from ({a}) s: tau = ({tau}) s, "
                 f"omega = {self.omega:.8g} rad/s, {move} (RT = {self.root_tendency:+d})")
 
     def plot(self, ax=None):
