@@ -10,7 +10,8 @@ import os
 import numpy as np
 
 from ._files import lock_holder
-from ._io import ResultFileError, _open, checkpoint_progress
+from ._h5read import int_attr, json_attr, read, text_attr
+from ._io import ResultFileError, _open, checkpoint_progress, map_fields
 from ._sweep import checkpoint_status
 
 
@@ -45,16 +46,21 @@ def _attr(v):
 
 
 def describe_file(path: str | os.PathLike) -> dict:
-    """A JSON-able summary of a jaxctcr result file (map, sweep checkpoint, simulation, ...)."""
+    """A JSON-able summary of a jaxctcr result file (map, sweep checkpoint, simulation, ...).
+
+    Nothing in the file is believed: a map's attributes are parsed strictly and its datasets checked
+    against its grid (:func:`jaxctcr._io.map_fields`) before anything is summarised."""
     path = os.fspath(path)
+    err = ResultFileError
     with _open(path) as fh:
-        attrs = {k: _attr(v) for k, v in fh.attrs.items()}
-        if "jaxctcr_version" not in attrs and "sweep_signature" not in attrs:
+        if "jaxctcr_version" not in fh.attrs and "sweep_signature" not in fh.attrs:
             raise ResultFileError(f"{path}: no jaxctcr_version attribute; not a jaxctcr result file")
-        kind = attrs.get("kind", "unknown")
+        attrs = {k: _attr(v) for k, v in fh.attrs.items()
+                 if k not in ("system", "settings", "fixed", "axes", "complete")}
+        kind = text_attr(fh, "kind", path, err, default="unknown")
         info = {"file": path, "kind": kind, "jaxctcr_version": attrs.get("jaxctcr_version")}
-        if "system" in attrs:
-            info["system"] = _system_summary(fh.attrs["system"])
+        if "system" in fh.attrs:
+            info["system"] = _system_summary(text_attr(fh, "system", path, err))
         progress = checkpoint_progress(fh)
         info["complete"] = progress is None
         if progress is not None:
@@ -62,33 +68,28 @@ def describe_file(path: str | os.PathLike) -> dict:
             holder = lock_holder(path[:-len(".partial")] if path.endswith(".partial") else path)
             if holder:
                 info["checkpoint"]["running"] = holder
-        if kind == "map" and "tau1" in fh and "rightmost_re" in fh and progress is not None:
-            t1, t2 = fh["tau1"][()], fh["tau2"][()]
+        if kind == "map" and "tau1" in fh and "rightmost_re" in fh:
+            _, t1, t2, axes, fixed = map_fields(fh, path)
             info["grid"] = {"tau1": [float(t1.min()), float(t1.max()), int(t1.size)],
                             "tau2": [float(t2.min()), float(t2.max()), int(t2.size)],
-                            "axes": attrs.get("axes"), "fixed": attrs.get("fixed")}
-            info["datasets"] = sorted(fh.keys())
-        elif kind == "map" and "tau1" in fh and "rightmost_re" in fh:
-            t1, t2 = fh["tau1"][()], fh["tau2"][()]
-            re = fh["rightmost_re"][()]
-            im = fh["rightmost_im"][()]
-            info["grid"] = {"tau1": [float(t1.min()), float(t1.max()), int(t1.size)],
-                            "tau2": [float(t2.min()), float(t2.max()), int(t2.size)],
-                            "axes": attrs.get("axes"), "fixed": attrs.get("fixed")}
-            if int(np.asarray(attrs.get("neutral", 0) or 0)) and "gamma" in fh:
+                            "axes": list(axes), "fixed": {str(k): v for k, v in fixed.items()}}
+        if kind == "map" and "tau1" in fh and "rightmost_re" in fh and progress is None:
+            re = read(fh, "rightmost_re", path, err, kinds="f")
+            im = read(fh, "rightmost_im", path, err, kinds="f")
+            neutral = int_attr(fh, "neutral", path, err, default=0, allowed=(0, 1))
+            if neutral and "gamma" in fh:
                 # a neutral map: stable where gamma is finite (a point whose abscissa no root attains
                 # may be stable with rightmost NaN; C_D >= 0 is never stable)
-                stable = np.isfinite(fh["gamma"][()])
-                cd = fh["essential_spectrum_bound"][()] if "essential_spectrum_bound" in fh else None
+                stable = np.isfinite(read(fh, "gamma", path, err, kinds="f"))
+                cd = read(fh, "essential_spectrum_bound", path, err, kinds="f") \
+                    if "essential_spectrum_bound" in fh else None
                 if cd is not None and np.isfinite(cd).any():
                     info["essential_spectrum_bound"] = [float(np.nanmin(cd)), float(np.nanmax(cd))]
             else:
-                stable = (fh["stable"][()].astype(bool) if "stable" in fh else re < 0)
+                stable = (read(fh, "stable", path, err, kinds="biu").astype(bool) if "stable" in fh else re < 0)
             info["stable_fraction"] = float(np.mean(stable))
             if np.isfinite(re).any():
                 i, j = np.unravel_index(np.nanargmin(re), re.shape)
-                fixed = {int(k): v for k, v in (attrs.get("fixed") or {}).items()}
-                axes = attrs.get("axes") or [1, 2]
                 tau = [0.0] * (len(fixed) + 2)
                 for k, v in fixed.items():
                     tau[k - 1] = v
@@ -107,7 +108,9 @@ def describe_file(path: str | os.PathLike) -> dict:
             info["datasets"] = sorted(fh.keys())
         else:
             info["datasets"] = sorted(fh.keys())
-        info["settings"] = attrs.get("settings", {k[7:]: v for k, v in attrs.items() if k.startswith("method_")})
+        settings = json_attr(fh, "settings", path, err, default=None)
+        info["settings"] = settings if settings is not None else \
+            {k[7:]: v for k, v in attrs.items() if k.startswith("method_")}
         return info
 
 

@@ -43,7 +43,7 @@ import numpy as np
 from ._errors import REASON_CODES, JaxctcrError, reason_codes
 from ._files import atomic_path, default_file_mode  # noqa: F401  (atomic writes live with the file policy)
 
-from ._system import system_from_json
+from ._h5read import axes_attr, dataset, fixed_attr, grids, int_attr, json_attr, open_h5, read, system_attr
 
 if TYPE_CHECKING:  # annotations only
     import h5py
@@ -203,81 +203,88 @@ def checkpoint_progress(fh):
     if "tile_done" in fh:
         try:
             done = np.asarray(fh["tile_done"][()])
-        except OSError:
+        except (OSError, TypeError, ValueError, AttributeError):
             return (0, 0)
         return int(np.count_nonzero(done)), int(done.size)
-    complete = fh.attrs.get("complete")
-    if complete is not None and np.size(complete) == 1 and int(np.asarray(complete).reshape(-1)[0]) == 0:
+    complete = int_attr(fh, "complete", fh.filename, ResultFileError, default=None, allowed=(0, 1))
+    if complete == 0:
         return (0, 0)
     return None
 
 
 def _open(path):
-    import h5py
-
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise ResultFileError(f"{path}: no such file")
-    try:
-        return h5py.File(path, "r")
-    except OSError as exc:
-        if "lock" in str(exc).lower():          # being written (HDF5's own lock): read it as it stands
-            try:
-                return h5py.File(path, "r", locking=False)
-            except (OSError, TypeError):
-                pass
-        raise ResultFileError(f"{path}: not a readable HDF5 file ({exc}); it may be truncated or foreign") from None
+    """A result file opened for reading through the untrusted-file reader (:mod:`jaxctcr._h5read`):
+    a regular file, no links followed."""
+    return open_h5(path, ResultFileError)
 
 
 def read_system(path: str | os.PathLike) -> DelaySystem:
     """The system stored in a result file's ``system`` attribute."""
     with _open(path) as fh:
-        if "system" not in fh.attrs:
-            raise ResultFileError(f"{os.fspath(path)}: no 'system' attribute; not a jaxctcr result file")
-        try:
-            return system_from_json(json.loads(fh.attrs["system"]), source=f"{os.fspath(path)}:system")
-        except json.JSONDecodeError as exc:
-            raise ResultFileError(f"{os.fspath(path)}: the 'system' attribute is not JSON ({exc})") from None
+        return system_attr(fh, os.fspath(path), ResultFileError)
+
+
+#: The per-point datasets of a map: their dtype kinds.
+MAP_DATASET_KINDS = {"rightmost_re": "f", "rightmost_im": "f", "gamma": "f", "nu_spectral": "f",
+                     "verified": "biu", "order": "iu", "estimate_re": "f", "estimate_im": "f",
+                     "unknown_reason": "iu", "essential_spectrum_bound": "f", "rightmost_attained": "biu",
+                     "certificate_line": "f", "nu": "iu", "stable": "biu"}
+
+
+def map_fields(fh, path, system=None):
+    """(system, tau1, tau2, axes, fixed) of an open map file or checkpoint, every one checked: the
+    grids 1-D and finite, axes and fixed delays consistent with the system, every per-point dataset
+    present of its kind and of shape (n1, n2)."""
+    err = ResultFileError
+    system = system if system is not None else system_attr(fh, path, err)
+    n_delays = int(system.n_delays)
+    if n_delays < 2:
+        raise err(f"{path}: the map's system has {n_delays} delay; a map spans two")
+    tau1, tau2 = grids(fh, path, err)
+    axes = axes_attr(fh, path, err, n_delays)
+    fixed = fixed_attr(fh, path, err, n_delays, axes)
+    for name, kinds in MAP_DATASET_KINDS.items():
+        if name in fh:
+            dataset(fh, name, path, err, kinds=kinds, shape=(tau1.size, tau2.size))
+    return system, tau1, tau2, axes, fixed
 
 
 def read_map(path: str | os.PathLike) -> DominantMap:
     """Read a map file written by :func:`write_map` back into a DominantMap."""
     from ._maps import DominantMap
 
-    system = read_system(path)
+    p = os.fspath(path)
     with _open(path) as fh:
+        system = system_attr(fh, p, ResultFileError)
         progress = checkpoint_progress(fh)
         if progress is not None:
             done, total = progress
             raise ResultFileError(
-                f"{os.fspath(path)}: an incomplete map checkpoint ({done} of {total} tiles done), not a "
+                f"{p}: an incomplete map checkpoint ({done} of {total} tiles done), not a "
                 "finished map; finish it with `jaxctcr map ... --resume` (the same arguments)")
         needed = ("tau1", "tau2", "rightmost_re", "rightmost_im")
         missing = [k for k in needed if k not in fh]
         if missing:
-            raise ResultFileError(f"{os.fspath(path)}: missing datasets {missing}; not a jaxctcr map file")
+            raise ResultFileError(f"{p}: missing datasets {missing}; not a jaxctcr map file")
+        system, tau1, tau2, axes, fixed = map_fields(fh, p, system)
 
         def get(k, default=None):
             if k not in fh:
                 return default
-            try:
-                return fh[k][()]
-            except OSError as exc:
-                raise ResultFileError(f"{os.fspath(path)}: dataset {k!r} cannot be read ({exc}); the file "
-                                      "is corrupt") from None
+            return read(fh, k, p, ResultFileError, kinds=MAP_DATASET_KINDS.get(k, "fiub"))
 
-        tau1, tau2 = get("tau1"), get("tau2")
         rm = get("rightmost_re") + 1j * get("rightmost_im")
-        if rm.shape != (tau1.size, tau2.size):
-            raise ResultFileError(f"{os.fspath(path)}: rightmost_re has shape {rm.shape}, expected "
-                                  f"({tau1.size}, {tau2.size}); the file is corrupt")
-        est = (get("estimate_re") + 1j * get("estimate_im")) if "estimate_re" in fh else rm
+        est = (get("estimate_re") + 1j * get("estimate_im")) if "estimate_re" in fh and "estimate_im" in fh else rm
         diag = _diagnosis(get("unknown_reason")) if "unknown_reason" in fh else None
         nu = np.asarray(get("nu_spectral", np.full(rm.shape, np.nan)), dtype=np.float64)
         if "essential_spectrum_bound" in fh:
+            missing = [k for k in NEUTRAL_MAP_DATASETS if k not in fh]
+            if missing:
+                raise ResultFileError(f"{p}: a neutral map without the datasets {missing}; the file is incomplete "
+                                      "or corrupt")
             neutral = _neutral_fields({k: get(k) for k in NEUTRAL_MAP_DATASETS})
         elif system.is_neutral:
-            raise ResultFileError(f"{os.fspath(path)}: a neutral system's map without the dataset "
+            raise ResultFileError(f"{p}: a neutral system's map without the dataset "
                                   "'essential_spectrum_bound'; the file is incomplete or corrupt")
         else:
             neutral = {}
@@ -286,9 +293,8 @@ def read_map(path: str | os.PathLike) -> DominantMap:
             nu_spectral=nu,
             verified=get("verified", np.zeros(rm.shape, np.uint8)).astype(bool),
             order=get("order", np.zeros(rm.shape, np.int32)),
-            axes=tuple(int(v) for v in fh.attrs.get("axes", (1, 2))),
-            fixed={int(k): float(v) for k, v in json.loads(fh.attrs.get("fixed", "{}")).items()},
-            settings=json.loads(fh.attrs.get("settings", "{}")), **neutral,
+            axes=axes, fixed=fixed,
+            settings=json_attr(fh, "settings", p, ResultFileError, default={}), **neutral,
         )
 
 
@@ -369,7 +375,7 @@ def _read_stability_group(fh, system, CrossingCurves, Curve, StabilityMap, name=
         raise ResultFileError(f"{name}: missing {missing}; not a jaxctcr file with CTCR regions "
                               "(written by `jaxctcr map` or write_stability)")
     if system is None and "system" in fh.attrs:
-        system = system_from_json(json.loads(fh.attrs["system"]), source=f"{name}:system")
+        system = system_attr(fh, name, ResultFileError)
     g = fh["curves"]
     curves = []
     for key in sorted(k for k in g.keys() if k.startswith("curve_")):

@@ -39,6 +39,7 @@ import numpy as np
 
 from ._errors import JaxctcrWarning
 from ._files import check_result_target, output_lock, remove_stale_temporaries
+from ._h5read import axes_attr, check_links, dataset, fixed_attr, int_attr, json_attr, open_h5, read, text_attr
 from ._io import ResultFileError, atomic_h5, map_arrays, map_from_arrays, write_map_datasets
 from ._grid import delay_grid, resolve_mode
 from ._progress import progress_bar
@@ -170,9 +171,16 @@ def _create_partial(path, system, tau1, tau2, axes, fix, signature, n_tiles, til
     return fh
 
 
-def _open_partial(path, signature, n_tiles):
+def _open_partial(path, signature, n_tiles, system=None, tau1=None, tau2=None, axes=None, fix=None,
+                  tile_rows=None):
+    """The checkpoint ``path`` opened for resuming, after everything that decides the final file was
+    checked: no links (:mod:`jaxctcr._h5read`), the signature of this request, the ledger's and every
+    per-point dataset's dtype and shape, and every header attribute equal to what this request
+    writes (so that nothing in the header can change the result)."""
     import h5py
 
+    if not os.path.isfile(path):
+        raise PartialFileError(f"{path}: exists and is not a regular file; remove it or choose another --out")
     try:
         fh = h5py.File(path, "r+")
     except OSError as exc:
@@ -181,11 +189,16 @@ def _open_partial(path, signature, n_tiles):
             "pass --restart to discard it and start afresh (the finished result file, if any, is "
             "untouched)") from None
     try:
-        sig = fh.attrs.get("sweep_signature")
+        check_links(fh, path, PartialFileError)
+    except BaseException:
+        fh.close()
+        raise
+    try:
+        sig = text_attr(fh, "sweep_signature", path, PartialFileError)
         if sig is None or "tile_done" not in fh:
             raise PartialFileError(f"{path}: not a jaxctcr sweep checkpoint (no ledger); pass --restart to "
                                    "discard it or choose another --out")
-        if int(fh.attrs.get("sweep_format", 1)) != SWEEP_FORMAT:
+        if int_attr(fh, "sweep_format", path, PartialFileError, default=1) != SWEEP_FORMAT:
             raise PartialFileError(
                 f"{path}: a checkpoint in an older format (written by an earlier jaxctcr); it cannot be "
                 "resumed: pass --restart to discard it and start afresh")
@@ -193,27 +206,94 @@ def _open_partial(path, signature, n_tiles):
             raise PartialFileError(
                 f"{path}: the checkpoint was made for a different system, grid, --fix or settings; "
                 "rerun with the original arguments, or pass --restart to discard it and start afresh")
-        names = json.loads(fh.attrs.get("tile_datasets", "[]"))
-        for name in ["tile_digest", "tile_settings", *names]:
-            if name not in fh:
-                raise PartialFileError(f"{path}: the checkpoint has no {name!r} dataset; it is damaged: pass "
-                                       "--restart to discard it")
-        if fh["tile_done"].shape != (n_tiles,):
-            raise PartialFileError(f"{path}: ledger has {fh['tile_done'].shape} tiles, expected {n_tiles}; "
-                                   "pass --restart to discard it")
+        _check_partial(fh, path, n_tiles, system, tau1, tau2, axes, fix, tile_rows)
+    except PartialFileError as exc:
+        fh.close()
+        if "--restart" in str(exc):
+            raise
+        raise PartialFileError(f"{exc}; pass --restart to discard the checkpoint and start afresh") from None
     except BaseException:
         fh.close()
         raise
     return fh
 
 
-def _digest(t, rows, arrays: dict) -> bytes:
+def _check_partial(fh, path, n_tiles, system, tau1, tau2, axes, fix, tile_rows):
+    err = PartialFileError
+    dataset(fh, "tile_done", path, err, kinds="u", shape=(n_tiles,))
+    if fh["tile_done"].dtype != np.uint8:
+        raise err(f"{path}: dataset 'tile_done' has dtype {fh['tile_done'].dtype}, expected uint8")
+    dataset(fh, "tile_digest", path, err, kinds="u", shape=(n_tiles, 32))
+    dataset(fh, "tile_settings", path, err, kinds="S", shape=(n_tiles,))
+    if fh["tile_digest"].dtype != np.uint8 or fh["tile_settings"].dtype.itemsize != SETTINGS_BYTES:
+        raise err(f"{path}: the ledger's dtypes are not those of a jaxctcr checkpoint (tile_digest uint8, "
+                  f"tile_settings S{SETTINGS_BYTES})")
+    names = json_attr(fh, "tile_datasets", path, err, default=None, types=(list,))
+    if system is None:                  # the signature alone (preflight without the request's details)
+        if names is None or not all(isinstance(n, str) for n in names):
+            raise err(f"{path}: attribute 'tile_datasets' must list the per-point datasets")
+        return
+    expected = _empty_arrays(system, axes, fix)
+    if names != list(expected):
+        raise err(f"{path}: attribute 'tile_datasets' is not the list of this map's per-point datasets "
+                  f"{list(expected)}; the checkpoint was edited")
+    n1, n2 = int(np.size(tau1)), int(np.size(tau2))
+    for name, arr in expected.items():
+        ds = dataset(fh, name, path, err, kinds=arr.dtype.kind, shape=(n1, n2))
+        if ds.dtype != arr.dtype:
+            raise err(f"{path}: dataset {name!r} has dtype {ds.dtype}, expected {arr.dtype}; the checkpoint "
+                      "was edited")
+    for name, grid in (("tau1", tau1), ("tau2", tau2)):
+        got = read(fh, name, path, err, kinds="f", shape=(np.size(grid),))
+        if not np.array_equal(np.asarray(got, np.float64), np.asarray(grid, np.float64)):
+            raise err(f"{path}: dataset {name!r} differs from the request's grid; the checkpoint was edited")
+    header = {"tile_rows": int_attr(fh, "tile_rows", path, err), "axes": axes_attr(fh, path, err, system.n_delays),
+              "fixed": fixed_attr(fh, path, err, system.n_delays, axes_attr(fh, path, err, system.n_delays)),
+              "kind": text_attr(fh, "kind", path, err), "system": text_attr(fh, "system", path, err)}
+    want = {"tile_rows": int(tile_rows), "axes": tuple(int(a) for a in axes),
+            "fixed": {int(k): float(v) for k, v in (fix or {}).items()}, "kind": "map",
+            "system": json.dumps(system.to_json())}
+    for key, value in want.items():
+        if header[key] != value:
+            raise err(f"{path}: attribute {key!r} differs from what this request writes; the checkpoint was "
+                      "edited")
+
+
+def _digest(t, rows, arrays: dict, settings: bytes = b"") -> bytes:
+    """A tile's digest: its index and rows, every per-point dataset's rows and its method settings
+    (everything of the tile that goes into the final file)."""
     h = hashlib.blake2b(digest_size=32)
     h.update(f"tile {int(t)} rows {rows.start}:{rows.stop}".encode())
     for name in sorted(arrays):
         h.update(name.encode())
         h.update(np.ascontiguousarray(arrays[name]).tobytes())
+    h.update(b"settings")
+    h.update(bytes(settings).rstrip(b"\0"))
     return h.digest()
+
+
+def _unwritten(fh, arrays: dict) -> bool:
+    """True when some point of a tile still holds the fill value (set when the checkpoint was
+    created) of every per-point dataset: a tile marked done that was never written."""
+    blank = None
+    for name, arr in arrays.items():
+        arr = np.asarray(arr)
+        fill = np.asarray(fh[name].fillvalue, dtype=arr.dtype)
+        same = arr == fill
+        if arr.dtype.kind == "f" and np.isnan(fill):
+            same = np.isnan(arr)
+        blank = same if blank is None else blank & same
+    return bool(blank is not None and blank.any())
+
+
+def _tile_settings(raw) -> dict | None:
+    """A tile's settings entry parsed (None when it is not a JSON object)."""
+    try:
+        text = bytes(raw).rstrip(b"\0").decode("utf-8")
+        data = json.loads(text) if text else None
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return None
+    return data if isinstance(data, dict) else None
 
 
 def _tile_names(fh):
@@ -221,7 +301,10 @@ def _tile_names(fh):
 
 
 def verify_tiles(fh, tiles, tile_rows=None):
-    """(tiles whose data does not match their digest, [(tile, error)] for tiles that cannot be read)."""
+    """(tiles whose data does not match their digest, [(tile, error)] for tiles that cannot be read).
+
+    A tile fails when its data, its settings entry or its digest was changed, when its settings are
+    not a JSON object, or when it was never written (a point still holds every fill value)."""
     n1 = fh["tau1"].shape[0]
     tile_rows = int(fh.attrs["tile_rows"]) if tile_rows is None else int(tile_rows)
     names = _tile_names(fh)
@@ -231,10 +314,12 @@ def verify_tiles(fh, tiles, tile_rows=None):
         try:
             arrays = {name: fh[name][rows, :] for name in names}
             stored = bytes(np.asarray(fh["tile_digest"][t], dtype=np.uint8))
-        except OSError as exc:
+            settings = bytes(fh["tile_settings"][t])
+        except (OSError, ValueError, TypeError, KeyError) as exc:
             unreadable.append((int(t), str(exc)))
             continue
-        if _digest(t, rows, arrays) != stored:
+        if (_digest(t, rows, arrays, settings) != stored or _tile_settings(settings) is None
+                or _unwritten(fh, arrays)):
             bad.append(int(t))
     return bad, unreadable
 
@@ -467,7 +552,9 @@ def preflight_checkpoint(system, tau1, tau2, out, *, fix=None, tile_rows: int = 
     tau1 = np.asarray(tau1, dtype=np.float64).reshape(-1)
     tau2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
     n_tiles = -(-tau1.size // tile_rows)
-    fh = _open_partial(part, _signature(system, tau1, tau2, fix, map_kwargs, tile_rows), n_tiles)
+    _, axes = delay_grid(as_linear_dde(system).n_delays, tau1, tau2, fix)
+    fh = _open_partial(part, _signature(system, tau1, tau2, fix, map_kwargs, tile_rows), n_tiles, system, tau1,
+                       tau2, axes, fix, tile_rows)
     fh.close()
 
 
@@ -475,7 +562,7 @@ def _peek(part) -> str:
     import h5py
 
     try:
-        with h5py.File(part, "r") as fh:
+        with open_h5(part, PartialFileError) as fh:
             done = np.asarray(fh["tile_done"][()])
             return f"{int(np.count_nonzero(done))} of {done.size} tiles done"
     except Exception:
@@ -490,7 +577,7 @@ def _leftover(part, out) -> bool:
     if not (os.path.isfile(part) and os.path.isfile(out)):
         return False
     try:
-        with h5py.File(out, "r") as fo, h5py.File(part, "r") as fp:
+        with open_h5(out, PartialFileError) as fo, open_h5(part, PartialFileError) as fp:
             sig = fp.attrs.get("sweep_signature")
             return (sig is not None and fo.attrs.get("sweep_signature") == sig
                     and int(fo.attrs.get("complete", 0)) == 1 and bool(np.all(fp["tile_done"][()])))
@@ -506,7 +593,7 @@ def _checkpoint_for(part, system, tau1, tau2, axes, fix, signature, n_tiles, til
         if not os.path.isfile(part):
             raise PartialFileError(f"{part}: exists and is not a regular file; remove it or choose another --out")
         if resume:
-            return _open_partial(part, signature, n_tiles)
+            return _open_partial(part, signature, n_tiles, system, tau1, tau2, axes, fix, tile_rows)
         if not restart:
             raise PartialFileError(
                 f"{part}: the checkpoint of an unfinished run ({_peek(part)}) is there; pass --resume to "
@@ -562,10 +649,11 @@ def _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, ext
                       for name, arr in map_arrays(tile).items() if name in names}
             for name, arr in arrays.items():
                 fh[name][rows, :] = arr
-            fh["tile_digest"][t] = np.frombuffer(_digest(t, rows, arrays), dtype=np.uint8)
-            fh["tile_settings"][t] = _settings_bytes(
+            settings = _settings_bytes(
                 tile.settings if tile_kwargs.get("mode") == map_kwargs.get("mode")
                 else {"requested_mode": map_kwargs["mode"], **tile.settings})
+            fh["tile_settings"][t] = settings
+            fh["tile_digest"][t] = np.frombuffer(_digest(t, rows, arrays, settings), dtype=np.uint8)
             fh.flush()                                  # the data first ...
             fh["tile_done"][t] = 1
             fh.flush()                                  # ... then the flag that says it is there
@@ -619,7 +707,7 @@ def _finish(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, na
             "sweep (the checkpoint changed while it ran); nothing was written to the result: rerun with "
             "--resume to recompute them")
     arrays = {name: fh[name][()] for name in names}
-    tiles = [json.loads(bytes(fh["tile_settings"][t]).decode() or "{}") for t in range(n_tiles)]
+    tiles = [_tile_settings(fh["tile_settings"][t]) for t in range(n_tiles)]
     settings = _merge_settings(tiles)
     settings["tiles"] = n_tiles
     dmap = map_from_arrays(system, tau1, tau2, arrays, axes, fix, settings)

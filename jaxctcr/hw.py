@@ -15,7 +15,6 @@ Every refusal raises a :class:`RigError` subclass whose message names the proble
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import secrets
@@ -141,21 +140,24 @@ def _map_system(path):
     if not os.path.isfile(p):
         raise MapFileError(f"map file {p!r}: no such file; {hint}")
     digest = sha256_file(p)
+    from ._h5read import int_attr, open_h5, parse_json, system_attr, text_attr
+    from ._io import ResultFileError, map_fields
+
+    def fail(message):
+        return MapFileError(message if message.startswith("map file") else f"map file {message}")
+
     try:
-        fh = h5py.File(p, "r")
-    except OSError as exc:
-        raise MapFileError(f"map file {p!r} is not a readable HDF5 file ({exc}); {hint}") from None
+        fh = open_h5(p, fail, what="map file")
+    except MapFileError as exc:
+        raise MapFileError(f"{exc}; {hint}") from None
     with fh:
         if "system" not in fh.attrs:
             raise MapFileError(f"map file {p!r} has no 'system' attribute, so it was not written by "
                                f"`jaxctcr map`; {hint}")
-        raw = fh.attrs["system"]
-        kind = fh.attrs.get("kind")
-        if isinstance(kind, bytes):
-            kind = kind.decode("utf-8", "replace")
-        complete = fh.attrs.get("complete")
+        kind = text_attr(fh, "kind", p, fail)
+        complete = int_attr(fh, "complete", p, fail, allowed=(0, 1))
         ledger = "tile_done" in fh
-        if ledger or (complete is not None and not bool(np.asarray(complete).reshape(-1)[0])):
+        if ledger or complete == 0:
             done = ""
             if ledger:
                 try:
@@ -168,35 +170,28 @@ def _map_system(path):
                 "it with `jaxctcr map ... --resume` and push with the final map file")
         if kind is not None and kind != "map":
             raise MapFileError(f"map file {p!r} is a jaxctcr {kind!r} file, not a map; {hint}")
-        missing = [k for k in ("tau1", "tau2", "rightmost_re") if k not in fh]
-        shape = None if missing else (fh["rightmost_re"].shape, (fh["tau1"].size, fh["tau2"].size))
-    if isinstance(raw, np.ndarray) and raw.shape == ():
-        raw = raw[()]
-    if isinstance(raw, bytes):
+        raw = text_attr(fh, "system", p, fail)
         try:
-            raw = raw.decode("utf-8")
-        except UnicodeDecodeError:
-            raise MapFileError(f"map file {p!r}: the 'system' attribute is not UTF-8 text") from None
-    if not isinstance(raw, str):
-        raise MapFileError(f"map file {p!r}: the 'system' attribute must be a JSON string; got {type(raw).__name__}")
-    try:
-        data = json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise MapFileError(f"map file {p!r}: the 'system' attribute is not valid JSON ({exc.msg}); the file is "
-                           f"corrupt or foreign; {hint}") from None
-    try:
-        system = system_from_json(data, source=f"map file {p!r}, attribute 'system'")
-    except ValueError as exc:
-        raise MapFileError(str(exc)) from None
-    if system.n_delays != 2:
-        raise MapFileError(f"map file {p!r} is for a system with {system.n_delays} delays; the rig takes a "
-                           "pair (tau1, tau2): give a two-delay map")
-    if missing:
-        raise MapFileError(f"map file {p!r} lacks the map datasets {missing}: it is incomplete or not a map; "
-                           f"{hint}")
-    if shape[0] != shape[1]:
-        raise MapFileError(f"map file {p!r}: rightmost_re has shape {shape[0]}, expected {shape[1]}; the file "
-                           f"is corrupt; {hint}")
+            parse_json(raw, "system", p, fail, types=(dict, list, str, int, float, bool, type(None)))
+        except MapFileError as exc:
+            if "not valid JSON" in str(exc):
+                raise MapFileError(f"{exc}; {hint}") from None
+            raise
+        system = system_attr(fh, p, fail)
+        if system.n_delays != 2:
+            raise MapFileError(f"map file {p!r} is for a system with {system.n_delays} delays; the rig takes a "
+                               "pair (tau1, tau2): give a two-delay map")
+        if kind is None:
+            raise MapFileError(f"map file {p!r} has no 'kind' attribute (a map written by `jaxctcr map` has "
+                               f"kind = 'map'); {hint}")
+        missing = [k for k in ("tau1", "tau2", "rightmost_re") if k not in fh]
+        if missing:
+            raise MapFileError(f"map file {p!r} lacks the map datasets {missing}: it is incomplete or not a map; "
+                               f"{hint}")
+        try:
+            map_fields(fh, p, system)
+        except ResultFileError as exc:
+            raise MapFileError(f"map file {exc}; {hint}") from None
     return system, digest
 
 
