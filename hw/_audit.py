@@ -103,12 +103,16 @@ MAX_READ = 1 << 31
 
 def _lines(path: str) -> list[bytes]:
     """The lines of a file, LF kept (a last line without LF is returned as is: torn)."""
+    from jaxctcr._h5read import read_bounded
+
+    def refuse(message):
+        return LogVerifyError(message, path)
+
     size = os.path.getsize(path)
     if size > MAX_READ:
         raise LogVerifyError(f"{path}: {size} bytes, more than any rig log segment ({MAX_READ}); it is not a rig "
                              "audit log (or give a smaller --log-max-bytes)", path)
-    with open(path, "rb") as fh:
-        data = fh.read()
+    data = read_bounded(path, MAX_READ, "log segment", refuse)      # a regular file, never read past MAX_READ
     out = data.split(b"\n")
     tail = out.pop()
     lines = [x + b"\n" for x in out]
@@ -144,14 +148,16 @@ def _archives(path: str) -> dict[int, str]:
 
 def read_head(path, key: bytes | None = None) -> dict | None:
     """The head record beside the log ``path`` (None when there is none); checks its MAC with a key."""
+    from jaxctcr._h5read import read_bounded
+
     hp = head_path(path)
-    try:
-        with open(hp, "rb") as fh:
-            raw = fh.read(1 << 16)
-    except FileNotFoundError:
+    if not os.path.lexists(hp):
         return None
-    except OSError as exc:
-        raise LogVerifyError(f"{hp}: cannot read the head record ({exc.strerror})", hp) from None
+
+    def refuse(message):
+        return LogVerifyError(f"the head record: {message}", hp)
+
+    raw = read_bounded(hp, 1 << 16, "head record", refuse)
     line = raw if raw.endswith(b"\n") else raw + b"\n"
     try:
         head = json.loads(line)

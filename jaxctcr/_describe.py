@@ -10,7 +10,7 @@ import os
 import numpy as np
 
 from ._files import lock_holder
-from ._h5read import int_attr, json_attr, read, text_attr
+from ._h5read import int_attr, json_attr, read, system_attr, text_attr
 from ._io import ResultFileError, _open, checkpoint_progress, map_fields
 from ._sweep import checkpoint_status
 
@@ -60,6 +60,7 @@ def describe_file(path: str | os.PathLike) -> dict:
         kind = text_attr(fh, "kind", path, err, default="unknown")
         info = {"file": path, "kind": kind, "jaxctcr_version": attrs.get("jaxctcr_version")}
         if "system" in fh.attrs:
+            system_attr(fh, path, err)                  # parsed like a system file: refused if it is not one
             info["system"] = _system_summary(text_attr(fh, "system", path, err))
         progress = checkpoint_progress(fh)
         info["complete"] = progress is None

@@ -21,6 +21,7 @@ import hmac
 import json
 import math
 import os
+import stat
 import socket
 import time
 import urllib.parse
@@ -34,6 +35,8 @@ REPLY_PREFIX = b"CTCR/1 A "
 #: The longest frame (bytes, newline excluded); longer lines are discarded whole.
 MAX_FRAME = 4096
 MIN_KEY_BYTES = 32
+#: The longest key file read: a longer one is refused, never cut.
+MAX_KEY_BYTES = 1 << 16
 MAC_HEX = 64
 #: Marker a :class:`LineBuffer` yields in place of an over-long line.
 TOO_LONG = object()
@@ -58,18 +61,24 @@ def load_key(key) -> bytes:
     elif isinstance(key, (str, os.PathLike)):
         path = os.fspath(key)
         where = f"key file {path!r}"
+        if isinstance(key, str) and not key:
+            raise ValueError("key file: an empty path; give the path of the raw key file")
+        from ._h5read import read_bounded
+
         try:
-            with open(path, "rb") as fh:
-                raw = fh.read(1 << 16)
+            st = os.stat(path)
         except FileNotFoundError:
             raise ValueError(
                 f"{where}: no such file; create one with at least {MIN_KEY_BYTES} random bytes "
                 f"(e.g. `head -c 32 /dev/urandom > {path}`) and give the same file to the rig"
             ) from None
-        except IsADirectoryError:
-            raise ValueError(f"{where} is a directory; give the path of the raw key file") from None
-        except PermissionError:
-            raise ValueError(f"{where}: permission denied; make it readable by this user") from None
+        except OSError as exc:
+            raise ValueError(f"{where}: cannot be read ({exc.strerror or exc})") from None
+        if stat.S_ISDIR(st.st_mode):
+            raise ValueError(f"{where} is a directory; give the path of the raw key file")
+        if not os.access(path, os.R_OK):
+            raise ValueError(f"{where}: permission denied; make it readable by this user")
+        raw = read_bounded(path, MAX_KEY_BYTES, "key file", ValueError)
     else:
         raise TypeError(f"key must be raw bytes or the path of a key file; got {type(key).__name__}")
     if len(raw) < MIN_KEY_BYTES:

@@ -190,10 +190,6 @@ def _open_partial(path, signature, n_tiles, system=None, tau1=None, tau2=None, a
             "untouched)") from None
     try:
         check_links(fh, path, PartialFileError)
-    except BaseException:
-        fh.close()
-        raise
-    try:
         sig = text_attr(fh, "sweep_signature", path, PartialFileError)
         if sig is None or "tile_done" not in fh:
             raise PartialFileError(f"{path}: not a jaxctcr sweep checkpoint (no ledger); pass --restart to "
