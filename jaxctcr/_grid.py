@@ -39,6 +39,10 @@ def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
             f"a 2-D map needs exactly two free delays; the system has {n_delays} and "
             f"{len(fix)} are fixed: fix {n_delays - 2} of them with fix={{J: VALUE}} (--fix J=VALUE)"
         )
+    from ._validate import real_delays
+
+    real_delays(tau1, "tau1")
+    real_delays(tau2, "tau2")
     g1 = np.asarray(tau1, dtype=np.float64).reshape(-1)
     g2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
     for name, g in (("tau1", g1), ("tau2", g2)):

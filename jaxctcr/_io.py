@@ -74,7 +74,9 @@ def h5_options(name: str) -> dict:
 
 @contextlib.contextmanager
 def atomic_h5(path):
-    """Open a temporary HDF5 file next to ``path``; rename it onto ``path`` on success only."""
+    """Open an in-memory HDF5 file for ``path``; on success its image is written to a temporary file
+    next to ``path`` and renamed onto it. The disk is touched only by plain writes, so a full disk is
+    an ordinary error (:class:`DiskFullError`), never a half-flushed HDF5 file."""
     import h5py
 
     path = os.fspath(path)
@@ -82,8 +84,58 @@ def atomic_h5(path):
     if not os.path.isdir(folder):
         raise ResultFileError(f"{path}: folder {folder!r} does not exist; create it first")
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as fh:
+        fh = memory_h5(tmp)
+        try:
             yield fh
+            image = h5_image(fh)
+        finally:
+            fh.close()
+        write_image(tmp, image, path)
+
+
+class DiskFullError(ResultFileError):
+    """The disk filled while a result or checkpoint was written; what was finished before is kept."""
+
+
+def memory_h5(name):
+    """A new HDF5 file held in memory (written to disk only by :func:`write_image`)."""
+    import h5py
+
+    return h5py.File(name, "w", driver="core", backing_store=False)
+
+
+def h5_image(fh) -> bytes:
+    fh.flush()
+    return fh.id.get_file_image()
+
+
+def write_image(tmp, image: bytes, final=None) -> None:
+    """Write the bytes of a file image to ``tmp`` (fsync'd); a full disk is a DiskFullError."""
+    import errno
+
+    final = tmp if final is None else final
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        try:
+            view, done = memoryview(image), 0
+            while done < len(view):
+                done += os.write(fd, view[done:done + (16 << 20)])
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            import shutil
+
+            with contextlib.suppress(OSError):
+                free = shutil.disk_usage(os.path.dirname(os.path.abspath(tmp))).free
+                raise DiskFullError(f"{final}: the disk is full ({len(image)} bytes to write, {free} free); free "
+                                    "some space and rerun (with --resume for a map: its finished tiles are "
+                                    "kept)") from None
+            raise DiskFullError(f"{final}: the disk is full; free some space and rerun") from None
+        raise ResultFileError(f"{final}: cannot be written ({exc.strerror or exc})") from None
 
 
 def _version():

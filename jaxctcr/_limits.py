@@ -47,8 +47,13 @@ BASE_BYTES = 512 * 2**20
 MAP_RESULT_BYTES = 256
 #: Bytes per point of a tile in flight (robust path; fast/certified measured ~360-700 B).
 TILE_BYTES = {"robust": 256, "fast": 1024, "certified": 1024}
-#: Bytes per grid point of the uncompressed checkpoint (rightmost re/im, gamma, NU, verified, order).
-PARTIAL_BYTES = 40
+#: Bytes per grid point of the uncompressed checkpoint: rightmost and estimate re/im, gamma and NU
+#: (float64 each), verified, order and the reason code, and a neutral map's three datasets (71 B).
+PARTIAL_BYTES = 72
+#: Bytes of a checkpoint's ledger per tile: its settings (jaxctcr._sweep.SETTINGS_BYTES), digest, flag.
+TILE_LEDGER_BYTES = 8192 + 32 + 1
+#: Bytes of a file's metadata (attributes, the system, dimension scales) at most, for a small system.
+FILE_OVERHEAD_BYTES = 1 << 20
 #: Bytes per recorded simulation sample (state, V, deviation, copies, file, figure).
 SAMPLE_BYTES = 256
 #: Bytes per delay-buffer slot of a simulation (per delay pair).
@@ -274,9 +279,54 @@ def map_estimate(n_states: int, n1: int, n2: int, tile_rows: int, mode: str, ord
     tile = TILE_BYTES.get(mode, 1024) * tile_pts
     result = MAP_RESULT_BYTES * points * (1.0 if regions else 0.75)
     memory = BASE_BYTES + eig + tile + result
-    disk = 2 * PARTIAL_BYTES * points
-    return {"points": points, "tile_points": tile_pts, "memory": memory, "eig": eig, "disk": disk,
+    n_tiles = -(-int(n1) // max(1, int(tile_rows)))
+    partial = PARTIAL_BYTES * points + TILE_LEDGER_BYTES * n_tiles + FILE_OVERHEAD_BYTES
+    final = (PARTIAL_BYTES + 8) * points + FILE_OVERHEAD_BYTES      # uncompressed, with nu and stable
+    disk = partial + final
+    return {"partial_disk": partial, "points": points, "tile_points": tile_pts, "memory": memory, "eig": eig, "disk": disk,
             "order": first}
+
+
+#: Points of the CTCR regions' seed sweep held at once: 256 omega samples x 256 theta_1 samples
+#: (jaxctcr._cross_loops._loops_general, jaxctcr._cross_problem.Reduced.seed_roots).
+REGIONS_SEED_POINTS = 256 * 256
+#: Frequencies whose z-polynomial roots are found at once on the one-free-delay slices.
+REGIONS_SLICE_BATCH = 256
+
+
+def regions_degrees(system, free) -> tuple:
+    """The degrees of the characteristic quasi-polynomial in each free delay's exponential: the
+    exponents themselves for a quasi-polynomial, at most n for a state-space system of n states."""
+    import numpy as np
+
+    if hasattr(system, "exponents"):
+        e = np.asarray(system.exponents)
+        return tuple(int(e[:, j].max()) if e.size else 0 for j in free)
+    return tuple(system_size(system) for _ in free)
+
+
+def regions_estimate(degrees) -> float:
+    """Peak memory (bytes) of the CTCR regions stage for the free-delay degrees (D_1, D_2): the seed
+    sweep holds, per point, the coefficient tensor ((D_1 + 1)(D_2 + 1) complex entries) and the
+    companion eig of the last delay's polynomial; a one-delay slice the companion eig of degree max D."""
+    degrees = [max(0, int(d)) for d in degrees] or [0]
+    cells = 1.0
+    for d in degrees:
+        cells *= d + 1.0
+    last = float(degrees[-1])
+    seed = REGIONS_SEED_POINTS * (16.0 * cells + EIG_FACTOR * 16.0 * last * last)
+    top = float(max(degrees))
+    one = REGIONS_SLICE_BATCH * EIG_FACTOR * 16.0 * top * top
+    return BASE_BYTES + max(seed, one)
+
+
+def check_regions(system, free, limits: Limits) -> None:
+    """Refuse CTCR regions whose stage does not fit in the memory limit (before anything runs)."""
+    degrees = regions_degrees(system, free)
+    need = regions_estimate(degrees)
+    check_memory(need, limits, "the CTCR regions stage (exponents up to "
+                 + ", ".join(f"{d} in tau{j + 1}" for d, j in zip(degrees, free)) + ")",
+                 "pass --no-regions to map without the CTCR regions (the certified spectral map is unchanged)")
 
 
 def roots_estimate(n_states: int, points: int, count: int, order: int | None) -> dict:

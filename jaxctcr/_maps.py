@@ -10,7 +10,7 @@ import numpy as np
 import warnings
 
 from ._errors import raise_if_uncertified, reason_summary
-from ._results import root_json
+from ._results import freeze_arrays, root_json
 from ._roots import MATRIX_CANDIDATE_ORDER, ORDER_LADDER, CertifiedPoints, rightmost_roots
 from . import _matrix
 # delay_grid, AUTO_ROBUST_MAX_POINTS and resolve_mode live in the JAX-free _grid (the CLI's checks)
@@ -107,6 +107,7 @@ class DominantMap(CertifiedPoints):
             with np.errstate(invalid="ignore"):
                 nu = np.where(verified & (cd >= 0), np.inf, self.nu_spectral)
             object.__setattr__(self, "nu_spectral", nu)
+        freeze_arrays(self)                     # a result is immutable: its arrays are read-only
 
     @property
     def is_neutral(self) -> bool:

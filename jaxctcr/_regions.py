@@ -243,6 +243,12 @@ def _signed(red, X, a, b, ok, direction: int):
 
 
 def _check_grid(g, name):
+    from ._validate import real_delays
+
+    try:
+        real_delays(g, f"{name} grid")
+    except ValueError as exc:
+        raise WindowError(str(exc)) from None
     g = np.asarray(g, dtype=np.float64).reshape(-1)
     if g.size == 0:
         raise WindowError(f"{name} grid is empty; give at least one delay (seconds)")

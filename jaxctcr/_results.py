@@ -132,6 +132,17 @@ def _gamma(re, verified):
     return np.where(np.asarray(verified, dtype=bool) & np.isfinite(re), g, np.nan)
 
 
+def freeze_arrays(obj) -> None:
+    """Replace every ndarray field of the frozen dataclass ``obj`` by a read-only view of it (the
+    caller's arrays stay writable; the result's cannot be changed in place)."""
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, np.ndarray) and v.flags.writeable:
+            v = v.view()
+            v.flags.writeable = False
+            object.__setattr__(obj, f.name, v)
+
+
 class CertifiedPoints:
     """What every result with per-point certificates shares (needs ``rightmost``, ``verified``
     and ``diagnosis``): nothing uncertified looks certified."""
@@ -194,6 +205,9 @@ class RightmostRoots(CertifiedPoints):
     certificate_line: np.ndarray
     candidates: np.ndarray = None
     diagnosis: np.ndarray = None
+
+    def __post_init__(self):
+        freeze_arrays(self)
 
     def to_json(self) -> list:
         """One dict per point (C order), what ``jaxctcr roots --json`` prints: see

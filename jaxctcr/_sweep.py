@@ -38,9 +38,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ._errors import JaxctcrWarning
-from ._files import check_result_target, output_lock, remove_stale_temporaries
+from ._files import check_result_target, default_file_mode, output_lock, remove_stale_temporaries
 from ._h5read import axes_attr, check_links, dataset, fixed_attr, int_attr, json_attr, open_h5, read, text_attr
-from ._io import ResultFileError, atomic_h5, map_arrays, map_from_arrays, write_map_datasets
+from ._io import ResultFileError, atomic_h5, h5_image, memory_h5, write_image, map_arrays, map_from_arrays, write_map_datasets
 from ._grid import delay_grid, resolve_mode
 from ._progress import progress_bar
 from ._system import as_linear_dde
@@ -143,7 +143,9 @@ def _create_partial(path, system, tau1, tau2, axes, fix, signature, n_tiles, til
     tau2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
     if tile_rows is None:
         tile_rows = -(-tau1.size // max(int(n_tiles), 1))
-    fh = h5py.File(path, "w")
+    # built in memory and written by plain writes, then reopened: a full disk is a clear error with
+    # nothing left behind, and every byte a tile overwrites later is allocated on disk already
+    fh = memory_h5(path)
     try:
         fh.create_dataset("tau1", data=tau1)
         fh.create_dataset("tau2", data=tau2)
@@ -164,11 +166,12 @@ def _create_partial(path, system, tau1, tau2, axes, fix, signature, n_tiles, til
         fh.attrs["tile_rows"] = int(tile_rows)
         fh.attrs["tile_datasets"] = json.dumps(names)
         fh.attrs["complete"] = 0
-        fh.flush()
-    except BaseException:
+        image = h5_image(fh)
+    finally:
         fh.close()
-        raise
-    return fh
+    write_image(path, image)
+    os.chmod(path, default_file_mode())
+    return h5py.File(path, "r+")
 
 
 def _open_partial(path, signature, n_tiles, system=None, tau1=None, tau2=None, axes=None, fix=None,
@@ -420,9 +423,17 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
             remove_stale_temporaries(out)
             fh = _checkpoint_for(part, system, tau1, tau2, axes, fix, signature, n_tiles, tile_rows, resume,
                                  restart, out=out)
+            created = not resume or not bool(np.any(fh["tile_done"][()]))
             try:
                 return _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, extras,
                               progress, on_tile, map_kwargs, link)
+            except Exception:
+                # a run refused (or failed) before its first tile leaves no checkpoint: nothing is lost
+                with contextlib.suppress(Exception):
+                    if created and fh.id.valid and not np.any(fh["tile_done"][()]):
+                        fh.close()
+                        os.remove(part)
+                raise
             finally:
                 with contextlib.suppress(Exception):
                     fh.close()
@@ -658,7 +669,12 @@ def _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, ext
             if on_tile is not None:
                 on_tile(int(np.count_nonzero(fh["tile_done"][()])), n_tiles)
     except BaseException as exc:
-        _hint(exc, f"the finished tiles are kept in {part}: rerun with --resume to continue")
+        try:
+            kept = bool(np.any(fh["tile_done"][()]))
+        except Exception:  # noqa: BLE001 - an unreadable ledger: say it is kept
+            kept = True
+        if kept or not isinstance(exc, Exception):     # else nothing is kept: run_tiled_map removes it
+            _hint(exc, f"the finished tiles are kept in {part}: rerun with --resume to continue")
         raise
     finally:
         if bar is not None:

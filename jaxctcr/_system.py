@@ -47,9 +47,14 @@ def max_expansion_states() -> int:
     if v is None or not v.strip():
         return MAX_EXPANSION_STATES
     try:
-        return int(v)
+        n = int(v.strip().replace("_", ""))
     except ValueError:
-        raise SystemError_(f"JAXCTCR_MAX_EXPANSION_STATES={v!r} must be an integer number of states") from None
+        raise SystemError_(f"JAXCTCR_MAX_EXPANSION_STATES={v!r} must be a positive integer number of states "
+                           "(e.g. 14)") from None
+    if n < 1:
+        raise SystemError_(f"JAXCTCR_MAX_EXPANSION_STATES={v!r} must be a positive integer number of states "
+                           "(e.g. 14)")
+    return n
 
 
 class NeutralSystemError(SystemError_):

@@ -7,7 +7,8 @@ names the argument, says what it takes, and shows what it got. One rule for each
 * **integers** (:func:`integer`): a Python or numpy integer, never a bool (``True`` is not "1
   point"), at least the stated minimum;
 * **numbers** (:func:`number`): a finite float (not a bool, not a string), optionally positive;
-* **delays** (:func:`check_taus`): a float64 array (..., m) of finite delays >= 0 seconds;
+* **delays** (:func:`check_taus`): a float64 array (..., m) of finite real delays >= 0 seconds (complex
+  and boolean values refused, never cast);
   :func:`whole_steps` turns checked delays into whole samples with the neighbouring grid values
   in its message; :func:`parse_grid` reads START:STOP:NUM;
 * **fixed delays** (:func:`check_fix`): {1-based index: seconds}, at least one delay left free;
@@ -52,8 +53,43 @@ def number(value: Any, name: str, *, positive: bool = False, unit: str = "") -> 
     return v
 
 
+def real_delays(values: Any, name: str) -> None:
+    """Refuse delays that a float64 cast would silently change: complex numbers (the imaginary part
+    dropped) and booleans (taken as 1 s and 0 s)."""
+    raw = values if isinstance(values, np.ndarray) else None
+    if raw is None:
+        try:
+            raw = np.asarray(values)
+        except (TypeError, ValueError):
+            return
+    kind = raw.dtype.kind
+    if isinstance(values, (list, tuple)) and kind != "b":         # [0.05, True] casts to [0.05, 1.0]
+        stack, seen = [values], 0
+        while stack and seen < 1_000_000:
+            v = stack.pop()
+            seen += 1
+            if isinstance(v, (list, tuple)):
+                stack.extend(v)
+            elif isinstance(v, (bool, np.bool_)):
+                kind = "b"
+                break
+    if kind == "O" and raw.size <= 1_000_000:
+        flat = raw.reshape(-1)
+        if any(isinstance(v, (bool, np.bool_)) for v in flat):
+            kind = "b"
+        elif any(isinstance(v, (complex, np.complexfloating)) for v in flat):
+            kind = "c"
+    if kind == "b":
+        raise ValueError(f"{name} must be delays in seconds (real numbers); got booleans, which are not delays")
+    if kind == "c":
+        raise ValueError(f"{name} must be real delays in seconds; got complex numbers (an imaginary part would be "
+                         "dropped): give the real delays")
+
+
 def check_taus(taus: Any, m: int, name: str = "taus") -> np.ndarray:
-    """Delay points as a float64 array (..., m): finite, non-negative, in seconds."""
+    """Delay points as a float64 array (..., m): real (not complex, not boolean), finite,
+    non-negative, in seconds."""
+    real_delays(taus, name)
     try:
         arr = np.asarray(taus, dtype=np.float64)
     except (TypeError, ValueError):

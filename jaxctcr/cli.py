@@ -60,6 +60,9 @@ def _print_json(obj):
 
 def _limits(args):
     from ._limits import resolve
+    from ._system import max_expansion_states
+
+    max_expansion_states()                  # every JAXCTCR_* limit is checked before anything runs
     return resolve(getattr(args, "max_points", None), getattr(args, "max_samples", None),
                    getattr(args, "max_memory", None))
 
@@ -147,6 +150,12 @@ def _check_map_request(system, tau1, tau2, fix, tile_rows, args, limits):
         tau_max[free[0]], tau_max[free[1]] = tau1.max(), tau2.max()
     flag = "--tau1/--tau2" + ("/--fix" if fix else "")
     check_delays(system, tau_max, limits, flag, omega=_omega_estimate(system))
+    if not args.no_regions:
+        from ._limits import check_regions
+        from ._system import max_expansion_states
+
+        if hasattr(system, "exponents") or system_size(system) <= max_expansion_states():
+            check_regions(system, free, limits)
     return est
 
 
@@ -379,10 +388,19 @@ def _map_regions(system, tau1, tau2, fix, args):
         print(f"jaxctcr map: CTCR regions of a {system.n_states}-state system on its matrices (no "
               "determinant expansion; minutes at n = 20: --no-regions skips them)", file=sys.stderr)
 
+    from ._regions import StabilityMapError
+
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             return stability_map(system, tau1, tau2, fix=fix), ss
+    except StabilityMapError as exc:
+        if "imaginary axis" not in str(exc):
+            raise
+        # NU is not defined at zero delay: no D-subdivision can start there; the spectral map stands
+        print(f"jaxctcr map: the CTCR regions (nu, stable, curves/) are skipped: {' '.join(str(exc).split())}; "
+              "the map holds the certified spectral results (nu_spectral, gamma)", file=sys.stderr)
+        return None, ss
     except (WindowError, MemoryError) as exc:
         msg = "out of memory" if isinstance(exc, MemoryError) else " ".join(str(exc).split())
         raise CLIError(f"the CTCR regions cannot be computed on this grid ({msg}); nothing was computed: "
@@ -517,7 +535,10 @@ def _run_map(args):
     est = _check_map_request(system, tau1, tau2, fix, tile_rows, args, limits)
     plot_fmt = _check_outputs(args, "map", result=args.out, plot=args.plot, partial=True)
     from ._limits import check_disk
-    check_disk(os.path.dirname(os.path.abspath(args.out)), est["disk"], "the map's checkpoint and result")
+    need = est["disk"]
+    if args.resume and os.path.isfile(args.out + ".partial"):       # the checkpoint holds its space already
+        need -= min(est["partial_disk"], os.path.getsize(args.out + ".partial"))
+    check_disk(os.path.dirname(os.path.abspath(args.out)), need, "the map's checkpoint and result")
     preflight_checkpoint(system, tau1, tau2, args.out, fix=fix, tile_rows=tile_rows, resume=args.resume,
                          restart=args.restart, **map_kwargs)
     _preload_grid(system, path)
