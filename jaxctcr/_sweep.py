@@ -6,15 +6,20 @@ The checkpoint (format 2):
   full when the checkpoint is created, uncompressed and contiguous, so that writing a tile only
   overwrites bytes in place: no allocation, no metadata change, nothing a ``kill -9`` can tear;
 * a ledger per tile: ``tile_done`` (uint8), ``tile_digest`` (a BLAKE2b digest of the tile's rows of
-  every per-point dataset, with its index and rows) and ``tile_settings`` (the tile's method
-  settings, JSON). A tile's data is written and flushed before its ``tile_done`` flag is set and
+  every per-point dataset and of its ``tile_settings`` entry, with its index and rows) and
+  ``tile_settings`` (the tile's method settings, JSON). A tile's data is written and flushed before its ``tile_done`` flag is set and
   flushed, so a set flag always has its data on disk;
 * the attribute ``sweep_signature``: a SHA-256 of the system, grids, fixed delays, settings and tile
   size; ``--resume`` continues only a checkpoint of the same request.
 
-On ``resume`` every finished tile is verified against its digest before anything is computed: a
-tile marked done whose data does not match (tampered, or never written) is reported with the file
-and tile and recomputed; a tile whose data cannot be read at all is reported and the run refused.
+On ``resume`` the checkpoint is read as untrusted input (:mod:`jaxctcr._h5read`: no links, every
+dtype and shape, the header equal to this request's) and every finished tile is verified against
+its digest before anything is computed: a tile marked done whose data or settings do not match
+(tampered, or never written: its points still hold the fill values) is reported with the file and
+tile and recomputed; a tile whose data cannot be read at all is reported and the run refused. The
+digest is unkeyed: it does not stop an edit that recomputes it (the README's threat model). The
+checkpoint is built in memory and written with plain writes (a full disk is a clear error that
+leaves nothing), and a run that fails before its first tile removes it.
 After the last tile all tiles are verified again; the finished map is then written to a temporary
 file next to ``FILE.h5`` (compressed, with the extras such as CTCR regions) and renamed onto it,
 and only then is the checkpoint removed. A failure at any point before the rename leaves the

@@ -292,3 +292,174 @@ def test_log_segment_that_is_or_links_to_dev_zero_is_refused(tmp_path):
     box = _no_hang(lambda: verify_log(log))
     assert "error" in box and isinstance(box["error"], (LogVerifyError, ValueError)), box
     signal.getsignal(signal.SIGINT)                    # the test process is still alive and well
+
+
+# ------------------------------------------------------------------------------------------------
+# stages sized up front, a refused run leaves nothing
+# ------------------------------------------------------------------------------------------------
+
+QP_HUGE = {"kind": "quasi-polynomial", "terms": [{"coeffs": [1.0, 2.0], "exponents": [0, 0]},
+                                                 {"coeffs": [0.5], "exponents": [1000000, 0]},
+                                                 {"coeffs": [0.3], "exponents": [0, 1]}]}
+
+
+def test_regions_stage_of_a_huge_exponent_is_refused_at_once(tmp_path, capsys):
+    import time
+
+    from jaxctcr._limits import regions_estimate
+
+    sysfile = tmp_path / "qp.json"
+    sysfile.write_text(json.dumps(QP_HUGE))
+    out = tmp_path / "m.h5"
+    t0 = time.perf_counter()
+    rc = cli.main(["map", str(sysfile), "--tau1", "0:0.001:5", "--tau2", "0:0.1:5", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "CTCR regions stage" in err and "--max-memory" in err and "--no-regions" in err
+    assert time.perf_counter() - t0 < 30
+    assert not out.exists() and not os.path.exists(str(out) + ".partial")
+    # the estimate: the seed sweep's (D1 + 1)(D2 + 1) complex coefficients per point, at least
+    assert regions_estimate((10**6, 1)) >= 256 * 256 * 16 * (10**6 + 1) * 2
+    # a small system's regions fit in a small limit (nothing that worked before is refused)
+    assert regions_estimate((4, 4)) < 2**30
+
+
+@pytest.mark.parametrize("value", ["-1", "0", "1.5", "many"])
+def test_max_expansion_states_is_validated_before_anything_runs(tmp_path, monkeypatch, capsys, value):
+    monkeypatch.setenv("JAXCTCR_MAX_EXPANSION_STATES", value)
+    out = tmp_path / "m.h5"
+    rc = cli.main(["map", "cart-pendulum", "--tau1", "0:0.06:4", "--tau2", "0:0.05:3", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "JAXCTCR_MAX_EXPANSION_STATES" in err and "positive integer" in err
+    assert not os.path.exists(str(out) + ".partial")
+
+
+def test_a_run_refused_in_its_first_tile_leaves_no_checkpoint(tmp_path, monkeypatch):
+    def refuse(*a, **k):
+        raise jaxctcr.JaxctcrError("refused")
+
+    monkeypatch.setattr(_sweep, "dominant_map", refuse)
+    out = tmp_path / "m.h5"
+    with pytest.raises(jaxctcr.JaxctcrError, match="refused"):
+        jaxctcr.run_tiled_map(jaxctcr.cart_pendulum(), G1, G2, out, tile_rows=1, mode="robust")
+    assert not os.path.exists(str(out) + ".partial")
+
+
+# ------------------------------------------------------------------------------------------------
+# a full disk
+# ------------------------------------------------------------------------------------------------
+
+def _enospc_for(monkeypatch, suffix):
+    """os.write raises ENOSPC for files whose name ends in ``suffix`` (Linux: /proc/self/fd)."""
+    import errno
+
+    real = os.write
+
+    def write(fd, data):
+        try:
+            name = os.readlink(f"/proc/self/fd/{fd}")
+        except OSError:
+            name = ""
+        if name.endswith(suffix):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd, data)
+
+    monkeypatch.setattr(os, "write", write)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="Linux")
+def test_disk_full_at_the_final_write_keeps_the_tiles_and_resume_finishes(tmp_path, monkeypatch, capsys, reference):
+    out = tmp_path / "m.h5"
+    _enospc_for(monkeypatch, ".tmp")
+    rc = cli.main(["map", "cart-pendulum", "--tau1", "0:0.06:4", "--tau2", "0:0.05:3", "--tile-rows", "1",
+                   "--mode", "robust", "--no-regions", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "disk is full" in err and "Traceback" not in err
+    assert not out.exists() and not list(tmp_path.glob("m.h5.*.tmp"))
+    info = jaxctcr.describe_file(str(out) + ".partial")
+    assert info["checkpoint"]["tiles_done"] == N_TILES and info["checkpoint"]["corrupt_tiles"] == []
+    monkeypatch.undo()
+    rc = cli.main(["map", "cart-pendulum", "--tau1", "0:0.06:4", "--tau2", "0:0.05:3", "--tile-rows", "1",
+                   "--mode", "robust", "--no-regions", "--out", str(out), "--resume"])
+    err = capsys.readouterr().err
+    assert rc == 0 and "tile " not in err                 # nothing recomputed
+    np.testing.assert_array_equal(jaxctcr.read_map(out).rightmost, reference[0].rightmost)
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="Linux")
+def test_disk_full_at_the_checkpoint_leaves_nothing(tmp_path, monkeypatch):
+    out = tmp_path / "m.h5"
+    _enospc_for(monkeypatch, ".partial")
+    with pytest.raises(jaxctcr.ResultFileError, match="disk is full"):
+        jaxctcr.run_tiled_map(jaxctcr.cart_pendulum(), G1, G2, out, tile_rows=1, mode="robust")
+    assert not os.path.exists(str(out) + ".partial") and not out.exists()
+
+
+def test_disk_space_is_checked_before_starting(tmp_path, monkeypatch, capsys):
+    import shutil
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**6, 10**6 - 1000, 1000))
+    out = tmp_path / "m.h5"
+    rc = cli.main(["map", "cart-pendulum", "--tau1", "0:0.06:4", "--tau2", "0:0.05:3", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "of disk" in err and "free" in err
+    assert not os.path.exists(str(out) + ".partial")
+
+
+# ------------------------------------------------------------------------------------------------
+# inputs never silently changed; results immutable; no state leaks between calls
+# ------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("taus", [np.array([[0.05 + 0.01j, 0.04]]), np.array([[True, False]]), [[0.05, True]],
+                                  [[0.05, 1j]], np.array([[np.nan, 0.04]])])
+def test_delays_must_be_real_finite_numbers(taus):
+    with pytest.raises(ValueError):
+        jaxctcr.rightmost_roots(jaxctcr.cart_pendulum(), taus)
+
+
+def test_complex_or_boolean_grids_are_refused():
+    with pytest.raises(ValueError, match="complex"):
+        jaxctcr.dominant_map(jaxctcr.cart_pendulum(), G1 + 0.001j, G2, mode="robust")
+    with pytest.raises(ValueError, match="boolean"):
+        jaxctcr.dominant_map(jaxctcr.cart_pendulum(), np.array([True, False]), G2, mode="robust")
+
+
+def test_result_arrays_are_read_only_and_float32_delays_leak_nothing(reference):
+    import copy
+
+    s = jaxctcr.cart_pendulum()
+    tau = np.array([[0.054, 0.048]])
+    r32 = jaxctcr.rightmost_roots(s, tau.astype(np.float32))
+    r64 = jaxctcr.rightmost_roots(copy.deepcopy(s), tau)
+    again = jaxctcr.rightmost_roots(jaxctcr.system_from_json(s.to_json()), tau)
+    np.testing.assert_array_equal(r64.roots, again.roots)
+    # float32 delays are widened exactly: the same as their float64 values
+    np.testing.assert_allclose(r32.rightmost, jaxctcr.rightmost_roots(s, tau.astype(np.float32).astype(
+        np.float64)).rightmost, rtol=0, atol=1e-12)
+    for arr in (r64.roots, r64.verified, r64.nu, reference[0].rightmost, reference[0].verified,
+                reference[0].nu_spectral, reference[0].diagnosis):
+        with pytest.raises(ValueError, match="read-only"):
+            arr[...] = arr
+    caller = np.array(G1)
+    dmap = jaxctcr.DominantMap(system=s, tau1=caller, tau2=G2, rightmost=reference[0].rightmost,
+                               nu_spectral=reference[0].nu_spectral, verified=reference[0].verified,
+                               order=reference[0].order)
+    caller[0] = 1.0                                   # the caller's array stays its own and writable
+    assert not dmap.tau1.flags.writeable
+
+
+def test_map_of_a_system_with_a_delay_free_root_on_the_imaginary_axis(tmp_path, capsys):
+    sysfile = tmp_path / "imag.json"
+    sysfile.write_text(json.dumps({"kind": "state-space", "A0": [[0, 1], [-2, 0]],
+                                   "delayed": [[[0, 0], [-1, -0.5]], [[0, 0], [1, 0.5]]]}))
+    out = tmp_path / "m.h5"
+    args = ["map", str(sysfile), "--tau1", "0:0.5:3", "--tau2", "0:0.5:2", "--mode", "robust", "--out", str(out)]
+    rc = cli.main(args)
+    err = capsys.readouterr().err
+    assert rc == 0 and "imaginary axis" in err and "internal error" not in err
+    dmap = jaxctcr.read_map(out)
+    # at zero delay the system is x' = [[0, 1], [-2, 0]] x: roots +-i sqrt(2), on the axis
+    assert abs(dmap.rightmost[0, 0] - 1j * np.sqrt(2)) < 1e-8
+    ref = jaxctcr.rightmost_roots(jaxctcr.load_system(str(sysfile)), np.array([[0.5, 0.5]]))
+    np.testing.assert_allclose(dmap.rightmost[-1, -1], ref.rightmost[0], rtol=1e-10)
