@@ -30,14 +30,26 @@ def _system_summary(text):
     return {"kind": str(data.get("kind"))}
 
 
+def _shallow(obj, depth: int = 16) -> bool:
+    stack = [(obj, 1)]
+    while stack:
+        o, d = stack.pop()
+        if isinstance(o, (dict, list)):
+            if d > depth:
+                return False
+            stack.extend((x, d + 1) for x in (o.values() if isinstance(o, dict) else o))
+    return True
+
+
 def _attr(v):
     if isinstance(v, bytes):
         v = v.decode()
     if isinstance(v, str):
         try:
-            return json.loads(v)
-        except json.JSONDecodeError:
-            return v
+            out = json.loads(v)
+        except (ValueError, RecursionError):
+            return v[:200]
+        return out if _shallow(out) else v[:200]
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, np.generic):

@@ -335,19 +335,32 @@ def _tiles_text(tiles, tile_rows, n1, limit=5):
 
 
 def checkpoint_status(fh, path) -> dict:
-    """How far a checkpoint got, for ``jaxctcr info``: tiles and points done, tiles failing their digest."""
-    done = np.asarray(fh["tile_done"][()]).astype(bool) if "tile_done" in fh else np.zeros(0, bool)
-    n1 = fh["tau1"].shape[0] if "tau1" in fh else 0
-    n2 = fh["tau2"].shape[0] if "tau2" in fh else 0
+    """How far a checkpoint got, for ``jaxctcr info``: tiles and points done, tiles failing their digest
+    (every ledger field checked first: a malformed one is a PartialFileError naming it)."""
+    err = PartialFileError
+    done = (np.asarray(read(fh, "tile_done", path, err, kinds="biu", ndim=1)).astype(bool) if "tile_done" in fh
+            else np.zeros(0, bool))
+    n1 = dataset(fh, "tau1", path, err, kinds="fiu", ndim=1).shape[0] if "tau1" in fh else 0
+    n2 = dataset(fh, "tau2", path, err, kinds="fiu", ndim=1).shape[0] if "tau2" in fh else 0
     out = {"incomplete": True, "tiles_done": int(done.sum()), "tiles": int(done.size),
            "fraction_done": float(done.mean()) if done.size else 0.0}
     if "tile_rows" in fh.attrs and n1:
-        tr = int(fh.attrs["tile_rows"])
+        tr = int_attr(fh, "tile_rows", path, err)
+        if not 1 <= tr <= n1 or -(-n1 // tr) != done.size:
+            raise err(f"{path}: attribute 'tile_rows' is {tr}, which does not split the {n1} tau1 rows into the "
+                      f"ledger's {done.size} tiles; the checkpoint was edited")
         out["tile_rows"] = tr
         out["points_done"] = int(sum((tile_rows_slice(t, tr, n1).stop - tile_rows_slice(t, tr, n1).start) * n2
                                      for t in np.nonzero(done)[0]))
         out["points"] = int(n1 * n2)
-        if int(fh.attrs.get("sweep_format", 1)) == SWEEP_FORMAT and "tile_digest" in fh:
+        if int_attr(fh, "sweep_format", path, err, default=1) == SWEEP_FORMAT and "tile_digest" in fh:
+            dataset(fh, "tile_digest", path, err, kinds="u", shape=(done.size, 32))
+            dataset(fh, "tile_settings", path, err, kinds="S", shape=(done.size,))
+            names = json_attr(fh, "tile_datasets", path, err, default=[], types=(list,))
+            for name in names:
+                if not isinstance(name, str):
+                    raise err(f"{path}: attribute 'tile_datasets' must list dataset names")
+                dataset(fh, name, path, err, shape=(n1, n2))
             bad, unreadable = verify_tiles(fh, np.nonzero(done)[0], tr)
             out["corrupt_tiles"] = sorted(bad + [t for t, _ in unreadable])
         else:

@@ -275,3 +275,143 @@ def draw_info(folder, k):
             fh["tile_done"] = np.array([1, 0], np.uint8)
         return path
     return [os.path.join(folder, "good.json"), folder, "nope.h5", ""][k - 3]
+
+
+# --------------------------------------------------------------------------------------------
+# HDF5 files read back: maps (info, read_map, push --map) and checkpoints (--resume)
+# --------------------------------------------------------------------------------------------
+
+_H5_BASE = {}
+
+
+def _h5_base():
+    """A finished 4 x 3 map and a 2-of-4-tile checkpoint of the cart-pendulum, built once."""
+    if not _H5_BASE:
+        import numpy as np
+
+        import jaxctcr
+
+        folder = tempfile.mkdtemp(prefix="jaxctcr-fuzz-h5-")
+        g1, g2 = np.linspace(0.0, 0.06, 4), np.linspace(0.0, 0.05, 3)
+        done = os.path.join(folder, "map.h5")
+        jaxctcr.run_tiled_map(jaxctcr.cart_pendulum(), g1, g2, done, tile_rows=1, mode="robust")
+
+        class Stop(Exception):
+            pass
+
+        def stop(n, total):
+            if n == 2:
+                raise Stop
+
+        part_out = os.path.join(folder, "cp.h5")
+        with contextlib.suppress(Stop):
+            jaxctcr.run_tiled_map(jaxctcr.cart_pendulum(), g1, g2, part_out, tile_rows=1, on_tile=stop,
+                                  mode="robust")
+        _H5_BASE.update(folder=folder, map=done, partial=part_out + ".partial", grids=(g1, g2))
+    return _H5_BASE
+
+
+H5_NAMES = ["tau1", "tau2", "rightmost_re", "rightmost_im", "gamma", "verified", "order", "nu_spectral",
+            "unknown_reason", "estimate_re", "tile_done", "tile_digest", "tile_settings", "stable", "nu"]
+H5_ATTRS = ["system", "settings", "fixed", "axes", "complete", "kind", "neutral", "tile_rows", "tile_datasets",
+            "sweep_format", "sweep_signature", "jaxctcr_version"]
+h5_dtype = st.sampled_from(["int8", "uint8", "float32", "float64", "int64", "bool", "S4", "complex128"])
+h5_shape = st.lists(st.integers(0, 5), min_size=0, max_size=3).map(tuple)
+json_text = value.map(lambda v: json.dumps(v, allow_nan=True))
+attr_value = st.one_of(
+    json_text, st.integers(-3, 10), st.binary(max_size=8), st.text(max_size=8),
+    st.lists(st.integers(-2, 9), max_size=4), st.just("[" * 3000 + "]" * 3000),
+    st.just('{"a": 1, "a": 2}'), st.just(json.dumps({"kind": "state-space", "A0": [[-1.0]]})))
+
+h5_edit = st.one_of(
+    st.tuples(st.just("dtype"), st.sampled_from(H5_NAMES), h5_dtype),
+    st.tuples(st.just("shape"), st.sampled_from(H5_NAMES), h5_shape),
+    st.tuples(st.just("attr"), st.sampled_from(H5_ATTRS), attr_value),
+    st.tuples(st.just("link"), st.sampled_from(H5_NAMES), st.sampled_from(["soft-loop", "soft-broken",
+                                                                            "soft-other", "external"])),
+    st.tuples(st.just("delete"), st.sampled_from(H5_NAMES + H5_ATTRS), st.none()),
+    st.tuples(st.just("group"), st.sampled_from(H5_NAMES), st.none()),
+)
+
+
+def _apply(path, edits, other):
+    import h5py
+    import numpy as np
+
+    with h5py.File(path, "r+") as fh:
+        for kind, name, arg in edits:
+            if kind == "attr":
+                fh.attrs[name] = np.asarray(arg) if isinstance(arg, list) else (np.void(arg) if isinstance(arg, bytes)
+                                                                               and not arg else arg)
+                continue
+            if kind == "delete":
+                if name in fh:
+                    del fh[name]
+                elif name in fh.attrs:
+                    del fh.attrs[name]
+                continue
+            old = fh[name][()] if name in fh and isinstance(fh[name], h5py.Dataset) else np.zeros((4, 3))
+            if name in fh:
+                del fh[name]
+            if kind == "dtype":
+                with np.errstate(all="ignore"):
+                    data = (np.nan_to_num(np.asarray(old, dtype=np.float64) if old.dtype.kind != "S" else
+                                          np.zeros(old.shape))).astype(arg)
+                fh.create_dataset(name, data=data)
+            elif kind == "shape":
+                fh.create_dataset(name, data=np.zeros(arg))
+            elif kind == "group":
+                fh.create_group(name)
+            elif arg == "soft-loop":
+                fh[name] = h5py.SoftLink("/" + name)
+            elif arg == "soft-broken":
+                fh[name] = h5py.SoftLink("/nowhere")
+            elif arg == "soft-other":
+                fh.create_dataset(name + "_x", data=old)
+                fh[name] = h5py.SoftLink("/" + name + "_x")
+            else:
+                fh[name] = h5py.ExternalLink(other, "rightmost_re")
+
+
+def _clear_or_ok(fn, *errors):
+    try:
+        fn()
+    except errors:
+        pass
+
+
+@settings(FUZZ, max_examples=80)
+@given(edits=st.lists(h5_edit, min_size=1, max_size=3), which=st.sampled_from(["map", "partial"]))
+def test_fuzzed_hdf5_maps_and_checkpoints_are_read_or_refused_in_one_line(edits, which, capsys):
+    import shutil
+
+    import jaxctcr
+    from jaxctcr import _sweep
+    from jaxctcr import hw as H
+
+    base = _h5_base()
+    with tempfile.TemporaryDirectory() as folder:
+        other = os.path.join(folder, "victim.h5")
+        shutil.copyfile(base["map"], other)
+        before = open(other, "rb").read()
+        out = os.path.join(folder, "m.h5")
+        path = out + ".partial" if which == "partial" else out
+        shutil.copyfile(base[which], path)
+        try:
+            _apply(path, edits, other)
+        except (ValueError, TypeError, OSError, KeyError, RuntimeError):
+            return                                         # h5py itself refused to write the edit
+        _clear_or_ok(lambda: jaxctcr.describe_file(path), jaxctcr.ResultFileError)
+        if which == "map":
+            _clear_or_ok(lambda: jaxctcr.read_map(path), jaxctcr.ResultFileError)
+            _clear_or_ok(lambda: H.check_map_file(path), H.MapFileError)
+        else:
+            g1, g2 = base["grids"]
+            _clear_or_ok(lambda: _sweep.preflight_checkpoint(jaxctcr.cart_pendulum(), g1, g2, out, tile_rows=1,
+                                                             resume=True, order=None, mode="robust"),
+                         jaxctcr.ResultFileError)
+        capsys.readouterr()
+        rc = cli.main(["info", path])
+        err = capsys.readouterr().err
+        assert rc in (0, 2) and "internal error" not in err and "Traceback" not in err, err
+        assert open(other, "rb").read() == before
