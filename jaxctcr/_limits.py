@@ -320,13 +320,15 @@ def regions_estimate(degrees) -> float:
     return BASE_BYTES + max(seed, one)
 
 
-def check_regions(system, free, limits: Limits) -> None:
-    """Refuse CTCR regions whose stage does not fit in the memory limit (before anything runs)."""
+def check_regions(system, free, limits: Limits, what: str = "the CTCR regions stage",
+                  cure: str = "pass --no-regions to map without the CTCR regions (the certified spectral map is "
+                              "unchanged)") -> None:
+    """Refuse CTCR regions (or crossing curves) whose stage does not fit in the memory limit, before
+    anything runs."""
     degrees = regions_degrees(system, free)
     need = regions_estimate(degrees)
-    check_memory(need, limits, "the CTCR regions stage (exponents up to "
-                 + ", ".join(f"{d} in tau{j + 1}" for d, j in zip(degrees, free)) + ")",
-                 "pass --no-regions to map without the CTCR regions (the certified spectral map is unchanged)")
+    check_memory(need, limits, f"{what} (exponents up to "
+                 + ", ".join(f"{d} in tau{j + 1}" for d, j in zip(degrees, free)) + ")", cure)
 
 
 def roots_estimate(n_states: int, points: int, count: int, order: int | None) -> dict:

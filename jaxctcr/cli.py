@@ -667,6 +667,13 @@ def _run_curves(args):
     system = _load_system(args.system)
     window, fix = _parse_window(args.window), _parse_fix(args.fix)
     _check_curves_request(system, window)
+    from ._limits import check_regions, system_size
+    from ._system import max_expansion_states
+
+    if hasattr(system, "exponents") or system_size(system) <= max_expansion_states():
+        check_regions(system, [j for j in range(system.n_delays) if (j + 1) not in fix], _limits(args),
+                      "the crossing curves", "the characteristic quasi-polynomial's exponents are too high for "
+                      "the crossing-set sweep")
     from ._crossing import crossing_curves          # JAX: imported once the request is checked
     res = crossing_curves(system, window, fix=fix, method=args.method)
     if args.json:
