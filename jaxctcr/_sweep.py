@@ -6,15 +6,20 @@ The checkpoint (format 2):
   full when the checkpoint is created, uncompressed and contiguous, so that writing a tile only
   overwrites bytes in place: no allocation, no metadata change, nothing a ``kill -9`` can tear;
 * a ledger per tile: ``tile_done`` (uint8), ``tile_digest`` (a BLAKE2b digest of the tile's rows of
-  every per-point dataset, with its index and rows) and ``tile_settings`` (the tile's method
-  settings, JSON). A tile's data is written and flushed before its ``tile_done`` flag is set and
+  every per-point dataset and of its ``tile_settings`` entry, with its index and rows) and
+  ``tile_settings`` (the tile's method settings, JSON). A tile's data is written and flushed before its ``tile_done`` flag is set and
   flushed, so a set flag always has its data on disk;
 * the attribute ``sweep_signature``: a SHA-256 of the system, grids, fixed delays, settings and tile
   size; ``--resume`` continues only a checkpoint of the same request.
 
-On ``resume`` every finished tile is verified against its digest before anything is computed: a
-tile marked done whose data does not match (tampered, or never written) is reported with the file
-and tile and recomputed; a tile whose data cannot be read at all is reported and the run refused.
+On ``resume`` the checkpoint is read as untrusted input (:mod:`jaxctcr._h5read`: no links, every
+dtype and shape, the header equal to this request's) and every finished tile is verified against
+its digest before anything is computed: a tile marked done whose data or settings do not match
+(tampered, or never written: its points still hold the fill values) is reported with the file and
+tile and recomputed; a tile whose data cannot be read at all is reported and the run refused. The
+digest is unkeyed: it does not stop an edit that recomputes it (the README's threat model). The
+checkpoint is built in memory and written with plain writes (a full disk is a clear error that
+leaves nothing), and a run that fails before its first tile removes it.
 After the last tile all tiles are verified again; the finished map is then written to a temporary
 file next to ``FILE.h5`` (compressed, with the extras such as CTCR regions) and renamed onto it,
 and only then is the checkpoint removed. A failure at any point before the rename leaves the
@@ -38,8 +43,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ._errors import JaxctcrWarning
-from ._files import check_result_target, output_lock, remove_stale_temporaries
-from ._io import ResultFileError, atomic_h5, map_arrays, map_from_arrays, write_map_datasets
+from ._files import check_result_target, default_file_mode, output_lock, remove_stale_temporaries
+from ._h5read import axes_attr, check_links, dataset, fixed_attr, int_attr, json_attr, open_h5, read, text_attr
+from ._io import ResultFileError, atomic_h5, h5_image, memory_h5, write_image, map_arrays, map_from_arrays, write_map_datasets
 from ._grid import delay_grid, resolve_mode
 from ._progress import progress_bar
 from ._system import as_linear_dde
@@ -142,7 +148,9 @@ def _create_partial(path, system, tau1, tau2, axes, fix, signature, n_tiles, til
     tau2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
     if tile_rows is None:
         tile_rows = -(-tau1.size // max(int(n_tiles), 1))
-    fh = h5py.File(path, "w")
+    # built in memory and written by plain writes, then reopened: a full disk is a clear error with
+    # nothing left behind, and every byte a tile overwrites later is allocated on disk already
+    fh = memory_h5(path)
     try:
         fh.create_dataset("tau1", data=tau1)
         fh.create_dataset("tau2", data=tau2)
@@ -163,16 +171,24 @@ def _create_partial(path, system, tau1, tau2, axes, fix, signature, n_tiles, til
         fh.attrs["tile_rows"] = int(tile_rows)
         fh.attrs["tile_datasets"] = json.dumps(names)
         fh.attrs["complete"] = 0
-        fh.flush()
-    except BaseException:
+        image = h5_image(fh)
+    finally:
         fh.close()
-        raise
-    return fh
+    write_image(path, image)
+    os.chmod(path, default_file_mode())
+    return h5py.File(path, "r+")
 
 
-def _open_partial(path, signature, n_tiles):
+def _open_partial(path, signature, n_tiles, system=None, tau1=None, tau2=None, axes=None, fix=None,
+                  tile_rows=None):
+    """The checkpoint ``path`` opened for resuming, after everything that decides the final file was
+    checked: no links (:mod:`jaxctcr._h5read`), the signature of this request, the ledger's and every
+    per-point dataset's dtype and shape, and every header attribute equal to what this request
+    writes (so that nothing in the header can change the result)."""
     import h5py
 
+    if not os.path.isfile(path):
+        raise PartialFileError(f"{path}: exists and is not a regular file; remove it or choose another --out")
     try:
         fh = h5py.File(path, "r+")
     except OSError as exc:
@@ -181,11 +197,12 @@ def _open_partial(path, signature, n_tiles):
             "pass --restart to discard it and start afresh (the finished result file, if any, is "
             "untouched)") from None
     try:
-        sig = fh.attrs.get("sweep_signature")
+        check_links(fh, path, PartialFileError)
+        sig = text_attr(fh, "sweep_signature", path, PartialFileError)
         if sig is None or "tile_done" not in fh:
             raise PartialFileError(f"{path}: not a jaxctcr sweep checkpoint (no ledger); pass --restart to "
                                    "discard it or choose another --out")
-        if int(fh.attrs.get("sweep_format", 1)) != SWEEP_FORMAT:
+        if int_attr(fh, "sweep_format", path, PartialFileError, default=1) != SWEEP_FORMAT:
             raise PartialFileError(
                 f"{path}: a checkpoint in an older format (written by an earlier jaxctcr); it cannot be "
                 "resumed: pass --restart to discard it and start afresh")
@@ -193,27 +210,94 @@ def _open_partial(path, signature, n_tiles):
             raise PartialFileError(
                 f"{path}: the checkpoint was made for a different system, grid, --fix or settings; "
                 "rerun with the original arguments, or pass --restart to discard it and start afresh")
-        names = json.loads(fh.attrs.get("tile_datasets", "[]"))
-        for name in ["tile_digest", "tile_settings", *names]:
-            if name not in fh:
-                raise PartialFileError(f"{path}: the checkpoint has no {name!r} dataset; it is damaged: pass "
-                                       "--restart to discard it")
-        if fh["tile_done"].shape != (n_tiles,):
-            raise PartialFileError(f"{path}: ledger has {fh['tile_done'].shape} tiles, expected {n_tiles}; "
-                                   "pass --restart to discard it")
+        _check_partial(fh, path, n_tiles, system, tau1, tau2, axes, fix, tile_rows)
+    except PartialFileError as exc:
+        fh.close()
+        if "--restart" in str(exc):
+            raise
+        raise PartialFileError(f"{exc}; pass --restart to discard the checkpoint and start afresh") from None
     except BaseException:
         fh.close()
         raise
     return fh
 
 
-def _digest(t, rows, arrays: dict) -> bytes:
+def _check_partial(fh, path, n_tiles, system, tau1, tau2, axes, fix, tile_rows):
+    err = PartialFileError
+    dataset(fh, "tile_done", path, err, kinds="u", shape=(n_tiles,))
+    if fh["tile_done"].dtype != np.uint8:
+        raise err(f"{path}: dataset 'tile_done' has dtype {fh['tile_done'].dtype}, expected uint8")
+    dataset(fh, "tile_digest", path, err, kinds="u", shape=(n_tiles, 32))
+    dataset(fh, "tile_settings", path, err, kinds="S", shape=(n_tiles,))
+    if fh["tile_digest"].dtype != np.uint8 or fh["tile_settings"].dtype.itemsize != SETTINGS_BYTES:
+        raise err(f"{path}: the ledger's dtypes are not those of a jaxctcr checkpoint (tile_digest uint8, "
+                  f"tile_settings S{SETTINGS_BYTES})")
+    names = json_attr(fh, "tile_datasets", path, err, default=None, types=(list,))
+    if system is None:                  # the signature alone (preflight without the request's details)
+        if names is None or not all(isinstance(n, str) for n in names):
+            raise err(f"{path}: attribute 'tile_datasets' must list the per-point datasets")
+        return
+    expected = _empty_arrays(system, axes, fix)
+    if names != list(expected):
+        raise err(f"{path}: attribute 'tile_datasets' is not the list of this map's per-point datasets "
+                  f"{list(expected)}; the checkpoint was edited")
+    n1, n2 = int(np.size(tau1)), int(np.size(tau2))
+    for name, arr in expected.items():
+        ds = dataset(fh, name, path, err, kinds=arr.dtype.kind, shape=(n1, n2))
+        if ds.dtype != arr.dtype:
+            raise err(f"{path}: dataset {name!r} has dtype {ds.dtype}, expected {arr.dtype}; the checkpoint "
+                      "was edited")
+    for name, grid in (("tau1", tau1), ("tau2", tau2)):
+        got = read(fh, name, path, err, kinds="f", shape=(np.size(grid),))
+        if not np.array_equal(np.asarray(got, np.float64), np.asarray(grid, np.float64)):
+            raise err(f"{path}: dataset {name!r} differs from the request's grid; the checkpoint was edited")
+    header = {"tile_rows": int_attr(fh, "tile_rows", path, err), "axes": axes_attr(fh, path, err, system.n_delays),
+              "fixed": fixed_attr(fh, path, err, system.n_delays, axes_attr(fh, path, err, system.n_delays)),
+              "kind": text_attr(fh, "kind", path, err), "system": text_attr(fh, "system", path, err)}
+    want = {"tile_rows": int(tile_rows), "axes": tuple(int(a) for a in axes),
+            "fixed": {int(k): float(v) for k, v in (fix or {}).items()}, "kind": "map",
+            "system": json.dumps(system.to_json())}
+    for key, value in want.items():
+        if header[key] != value:
+            raise err(f"{path}: attribute {key!r} differs from what this request writes; the checkpoint was "
+                      "edited")
+
+
+def _digest(t, rows, arrays: dict, settings: bytes = b"") -> bytes:
+    """A tile's digest: its index and rows, every per-point dataset's rows and its method settings
+    (everything of the tile that goes into the final file)."""
     h = hashlib.blake2b(digest_size=32)
     h.update(f"tile {int(t)} rows {rows.start}:{rows.stop}".encode())
     for name in sorted(arrays):
         h.update(name.encode())
         h.update(np.ascontiguousarray(arrays[name]).tobytes())
+    h.update(b"settings")
+    h.update(bytes(settings).rstrip(b"\0"))
     return h.digest()
+
+
+def _unwritten(fh, arrays: dict) -> bool:
+    """True when some point of a tile still holds the fill value (set when the checkpoint was
+    created) of every per-point dataset: a tile marked done that was never written."""
+    blank = None
+    for name, arr in arrays.items():
+        arr = np.asarray(arr)
+        fill = np.asarray(fh[name].fillvalue, dtype=arr.dtype)
+        same = arr == fill
+        if arr.dtype.kind == "f" and np.isnan(fill):
+            same = np.isnan(arr)
+        blank = same if blank is None else blank & same
+    return bool(blank is not None and blank.any())
+
+
+def _tile_settings(raw) -> dict | None:
+    """A tile's settings entry parsed (None when it is not a JSON object)."""
+    try:
+        text = bytes(raw).rstrip(b"\0").decode("utf-8")
+        data = json.loads(text) if text else None
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return None
+    return data if isinstance(data, dict) else None
 
 
 def _tile_names(fh):
@@ -221,7 +305,10 @@ def _tile_names(fh):
 
 
 def verify_tiles(fh, tiles, tile_rows=None):
-    """(tiles whose data does not match their digest, [(tile, error)] for tiles that cannot be read)."""
+    """(tiles whose data does not match their digest, [(tile, error)] for tiles that cannot be read).
+
+    A tile fails when its data, its settings entry or its digest was changed, when its settings are
+    not a JSON object, or when it was never written (a point still holds every fill value)."""
     n1 = fh["tau1"].shape[0]
     tile_rows = int(fh.attrs["tile_rows"]) if tile_rows is None else int(tile_rows)
     names = _tile_names(fh)
@@ -231,10 +318,12 @@ def verify_tiles(fh, tiles, tile_rows=None):
         try:
             arrays = {name: fh[name][rows, :] for name in names}
             stored = bytes(np.asarray(fh["tile_digest"][t], dtype=np.uint8))
-        except OSError as exc:
+            settings = bytes(fh["tile_settings"][t])
+        except (OSError, ValueError, TypeError, KeyError) as exc:
             unreadable.append((int(t), str(exc)))
             continue
-        if _digest(t, rows, arrays) != stored:
+        if (_digest(t, rows, arrays, settings) != stored or _tile_settings(settings) is None
+                or _unwritten(fh, arrays)):
             bad.append(int(t))
     return bad, unreadable
 
@@ -246,19 +335,32 @@ def _tiles_text(tiles, tile_rows, n1, limit=5):
 
 
 def checkpoint_status(fh, path) -> dict:
-    """How far a checkpoint got, for ``jaxctcr info``: tiles and points done, tiles failing their digest."""
-    done = np.asarray(fh["tile_done"][()]).astype(bool) if "tile_done" in fh else np.zeros(0, bool)
-    n1 = fh["tau1"].shape[0] if "tau1" in fh else 0
-    n2 = fh["tau2"].shape[0] if "tau2" in fh else 0
+    """How far a checkpoint got, for ``jaxctcr info``: tiles and points done, tiles failing their digest
+    (every ledger field checked first: a malformed one is a PartialFileError naming it)."""
+    err = PartialFileError
+    done = (np.asarray(read(fh, "tile_done", path, err, kinds="biu", ndim=1)).astype(bool) if "tile_done" in fh
+            else np.zeros(0, bool))
+    n1 = dataset(fh, "tau1", path, err, kinds="fiu", ndim=1).shape[0] if "tau1" in fh else 0
+    n2 = dataset(fh, "tau2", path, err, kinds="fiu", ndim=1).shape[0] if "tau2" in fh else 0
     out = {"incomplete": True, "tiles_done": int(done.sum()), "tiles": int(done.size),
            "fraction_done": float(done.mean()) if done.size else 0.0}
     if "tile_rows" in fh.attrs and n1:
-        tr = int(fh.attrs["tile_rows"])
+        tr = int_attr(fh, "tile_rows", path, err)
+        if not 1 <= tr <= n1 or -(-n1 // tr) != done.size:
+            raise err(f"{path}: attribute 'tile_rows' is {tr}, which does not split the {n1} tau1 rows into the "
+                      f"ledger's {done.size} tiles; the checkpoint was edited")
         out["tile_rows"] = tr
         out["points_done"] = int(sum((tile_rows_slice(t, tr, n1).stop - tile_rows_slice(t, tr, n1).start) * n2
                                      for t in np.nonzero(done)[0]))
         out["points"] = int(n1 * n2)
-        if int(fh.attrs.get("sweep_format", 1)) == SWEEP_FORMAT and "tile_digest" in fh:
+        if int_attr(fh, "sweep_format", path, err, default=1) == SWEEP_FORMAT and "tile_digest" in fh:
+            dataset(fh, "tile_digest", path, err, kinds="u", shape=(done.size, 32))
+            dataset(fh, "tile_settings", path, err, kinds="S", shape=(done.size,))
+            names = json_attr(fh, "tile_datasets", path, err, default=[], types=(list,))
+            for name in names:
+                if not isinstance(name, str):
+                    raise err(f"{path}: attribute 'tile_datasets' must list dataset names")
+                dataset(fh, name, path, err, shape=(n1, n2))
             bad, unreadable = verify_tiles(fh, np.nonzero(done)[0], tr)
             out["corrupt_tiles"] = sorted(bad + [t for t, _ in unreadable])
         else:
@@ -339,9 +441,17 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
             remove_stale_temporaries(out)
             fh = _checkpoint_for(part, system, tau1, tau2, axes, fix, signature, n_tiles, tile_rows, resume,
                                  restart, out=out)
+            created = not resume or not bool(np.any(fh["tile_done"][()]))
             try:
                 return _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, extras,
                               progress, on_tile, map_kwargs, link)
+            except Exception:
+                # a run refused (or failed) before its first tile leaves no checkpoint: nothing is lost
+                with contextlib.suppress(Exception):
+                    if created and fh.id.valid and not np.any(fh["tile_done"][()]):
+                        fh.close()
+                        os.remove(part)
+                raise
             finally:
                 with contextlib.suppress(Exception):
                     fh.close()
@@ -467,7 +577,9 @@ def preflight_checkpoint(system, tau1, tau2, out, *, fix=None, tile_rows: int = 
     tau1 = np.asarray(tau1, dtype=np.float64).reshape(-1)
     tau2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
     n_tiles = -(-tau1.size // tile_rows)
-    fh = _open_partial(part, _signature(system, tau1, tau2, fix, map_kwargs, tile_rows), n_tiles)
+    _, axes = delay_grid(as_linear_dde(system).n_delays, tau1, tau2, fix)
+    fh = _open_partial(part, _signature(system, tau1, tau2, fix, map_kwargs, tile_rows), n_tiles, system, tau1,
+                       tau2, axes, fix, tile_rows)
     fh.close()
 
 
@@ -475,7 +587,7 @@ def _peek(part) -> str:
     import h5py
 
     try:
-        with h5py.File(part, "r") as fh:
+        with open_h5(part, PartialFileError) as fh:
             done = np.asarray(fh["tile_done"][()])
             return f"{int(np.count_nonzero(done))} of {done.size} tiles done"
     except Exception:
@@ -490,7 +602,7 @@ def _leftover(part, out) -> bool:
     if not (os.path.isfile(part) and os.path.isfile(out)):
         return False
     try:
-        with h5py.File(out, "r") as fo, h5py.File(part, "r") as fp:
+        with open_h5(out, PartialFileError) as fo, open_h5(part, PartialFileError) as fp:
             sig = fp.attrs.get("sweep_signature")
             return (sig is not None and fo.attrs.get("sweep_signature") == sig
                     and int(fo.attrs.get("complete", 0)) == 1 and bool(np.all(fp["tile_done"][()])))
@@ -506,7 +618,7 @@ def _checkpoint_for(part, system, tau1, tau2, axes, fix, signature, n_tiles, til
         if not os.path.isfile(part):
             raise PartialFileError(f"{part}: exists and is not a regular file; remove it or choose another --out")
         if resume:
-            return _open_partial(part, signature, n_tiles)
+            return _open_partial(part, signature, n_tiles, system, tau1, tau2, axes, fix, tile_rows)
         if not restart:
             raise PartialFileError(
                 f"{part}: the checkpoint of an unfinished run ({_peek(part)}) is there; pass --resume to "
@@ -562,10 +674,11 @@ def _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, ext
                       for name, arr in map_arrays(tile).items() if name in names}
             for name, arr in arrays.items():
                 fh[name][rows, :] = arr
-            fh["tile_digest"][t] = np.frombuffer(_digest(t, rows, arrays), dtype=np.uint8)
-            fh["tile_settings"][t] = _settings_bytes(
+            settings = _settings_bytes(
                 tile.settings if tile_kwargs.get("mode") == map_kwargs.get("mode")
                 else {"requested_mode": map_kwargs["mode"], **tile.settings})
+            fh["tile_settings"][t] = settings
+            fh["tile_digest"][t] = np.frombuffer(_digest(t, rows, arrays, settings), dtype=np.uint8)
             fh.flush()                                  # the data first ...
             fh["tile_done"][t] = 1
             fh.flush()                                  # ... then the flag that says it is there
@@ -574,7 +687,12 @@ def _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, ext
             if on_tile is not None:
                 on_tile(int(np.count_nonzero(fh["tile_done"][()])), n_tiles)
     except BaseException as exc:
-        _hint(exc, f"the finished tiles are kept in {part}: rerun with --resume to continue")
+        try:
+            kept = bool(np.any(fh["tile_done"][()]))
+        except Exception:  # noqa: BLE001 - an unreadable ledger: say it is kept
+            kept = True
+        if kept or not isinstance(exc, Exception):     # else nothing is kept: run_tiled_map removes it
+            _hint(exc, f"the finished tiles are kept in {part}: rerun with --resume to continue")
         raise
     finally:
         if bar is not None:
@@ -619,7 +737,7 @@ def _finish(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, na
             "sweep (the checkpoint changed while it ran); nothing was written to the result: rerun with "
             "--resume to recompute them")
     arrays = {name: fh[name][()] for name in names}
-    tiles = [json.loads(bytes(fh["tile_settings"][t]).decode() or "{}") for t in range(n_tiles)]
+    tiles = [_tile_settings(fh["tile_settings"][t]) for t in range(n_tiles)]
     settings = _merge_settings(tiles)
     settings["tiles"] = n_tiles
     dmap = map_from_arrays(system, tau1, tau2, arrays, axes, fix, settings)
