@@ -20,10 +20,10 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import numpy as np
 
 import jaxctcr
-from jaxctcr._charfun import x64
-from jaxctcr._crossing import (_affine_kernel2_batch, _residual_batch, crossing_curves, omega_bound,
+from jaxctcr._charfun.quasipoly import x64
+from jaxctcr._ctcr.curves import (_affine_kernel2_batch, _residual_batch, crossing_curves, omega_bound,
                                reduce_system)
-from jaxctcr._regions import stability_map
+from jaxctcr._ctcr.regions import stability_map
 
 
 def timed(fn, *a, repeat=3, **k):

@@ -38,7 +38,9 @@ def dense(n, seed=0):
 
 def clear_caches():
     """Every timed crossing_curves call traces its curves itself (the caches of whichever tree runs)."""
-    from jaxctcr import _cross_loops, _cross_offspring, _cross_set
+    from jaxctcr._ctcr import loops as _cross_loops
+    from jaxctcr._ctcr import offspring as _cross_offspring
+    from jaxctcr._ctcr import crossing_set as _cross_set
 
     _cross_loops._LOOP_CACHE.clear()
     _cross_set._SET_CACHE.clear()

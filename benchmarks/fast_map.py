@@ -42,8 +42,8 @@ import numpy as np  # noqa: E402
 
 import jax  # noqa: E402
 import jaxctcr  # noqa: E402
-from jaxctcr._fastgrid import fast_rightmost_grid  # noqa: E402
-from jaxctcr._spectral import numpy_generator_matrix  # noqa: E402
+from jaxctcr._maps.fastgrid import fast_rightmost_grid  # noqa: E402
+from jaxctcr._roots.spectral import numpy_generator_matrix  # noqa: E402
 
 WINDOW = (0.18, 0.17)
 RIG = jaxctcr.cart_pendulum()
@@ -242,9 +242,9 @@ for order in (12, 16, 20, 24):
           f"misses {orders[-1]['misses']}/{sample.size}", flush=True)
 results["orders"] = orders
 
-# --- NU / stable map (CTCR, jaxctcr._regions.stability_map) ----------------------------------
+# --- NU / stable map (CTCR, jaxctcr._ctcr.regions.stability_map) ----------------------------------
 try:
-    from jaxctcr._regions import stability_map
+    from jaxctcr._ctcr.regions import stability_map
     g1, g2 = np.linspace(0, WINDOW[0], N), np.linspace(0, WINDOW[1], N)
     first, best, cpu, smap = timed(lambda: stability_map(RIG, g1, g2), 2)
     gf = results["grid_certified"]

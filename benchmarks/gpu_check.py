@@ -35,7 +35,7 @@ import numpy as np  # noqa: E402
 
 import jax  # noqa: E402
 import jaxctcr  # noqa: E402
-from jaxctcr._fastgrid import fast_rightmost_grid  # noqa: E402
+from jaxctcr._maps.fastgrid import fast_rightmost_grid  # noqa: E402
 
 RIG = jaxctcr.cart_pendulum()
 out = {"backend": jax.default_backend(), "devices": [str(d) for d in jax.devices()]}

@@ -64,7 +64,7 @@ def main():
         sysm = dense(n)
         taus = np.random.default_rng(n).uniform(0.05, 0.5, (args.points, 2))
         exp_t = np.nan
-        if n <= jaxctcr._system.max_expansion_states():
+        if n <= jaxctcr._core.system.max_expansion_states():
             exp_t, _ = timed(jaxctcr.to_quasi_polynomial, DelaySystem(sysm.A0, sysm.delayed))
         t_roots = t_walk = np.nan
         r = None

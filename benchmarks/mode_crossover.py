@@ -1,5 +1,5 @@
 """Where the certified fast grid overtakes the robust per-point path: the crossover behind
-``dominant_map(mode="auto")`` (jaxctcr._maps.AUTO_ROBUST_MAX_POINTS).
+``dominant_map(mode="auto")`` (jaxctcr._maps.results.AUTO_ROBUST_MAX_POINTS).
 
     python benchmarks/mode_crossover.py [--sizes 2,3,4,6,8,11,16,23,32] [--repeat 2] [--json FILE]
     python benchmarks/mode_crossover.py --fresh cold|warm [--sizes 1,2,3,4,6,10]

@@ -19,7 +19,7 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import numpy as np
 
 import jaxctcr
-from jaxctcr._spectral import numpy_generator_matrix
+from jaxctcr._roots.spectral import numpy_generator_matrix
 
 
 def main():

@@ -44,7 +44,7 @@ def main(argv=None) -> int:
         ap.error("--pairs and --loop-pairs must be >= 1 and --duration > 1 s")
 
     import jax
-    from jaxctcr._simulate import simulate
+    from jaxctcr._sim.simulate import simulate
 
     rng = np.random.default_rng(args.seed)
     # whole milliseconds over the paper's window, the 7 ms inherent delay as the floor

@@ -222,7 +222,7 @@ def baseline(path):
     import numpy as np
 
     import jaxctcr
-    from jaxctcr._spectral import numpy_generator_matrix
+    from jaxctcr._roots.spectral import numpy_generator_matrix
 
     dde = jaxctcr.as_linear_dde(jaxctcr.cart_pendulum())
     with h5py.File(path, "r") as fh:

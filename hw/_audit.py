@@ -43,7 +43,7 @@ try:  # POSIX
 except ImportError:  # pragma: no cover - Windows: no lock
     fcntl = None
 
-from jaxctcr._errors import JaxctcrError
+from jaxctcr._core.errors import JaxctcrError
 
 HEAD_SUFFIX = ".head"
 LOCK_SUFFIX = ".lock"
@@ -103,7 +103,7 @@ MAX_READ = 1 << 31
 
 def _lines(path: str) -> list[bytes]:
     """The lines of a file, LF kept (a last line without LF is returned as is: torn)."""
-    from jaxctcr._h5read import read_bounded
+    from jaxctcr._maps.h5read import read_bounded
 
     def refuse(message):
         return LogVerifyError(message, path)
@@ -148,7 +148,7 @@ def _archives(path: str) -> dict[int, str]:
 
 def read_head(path, key: bytes | None = None) -> dict | None:
     """The head record beside the log ``path`` (None when there is none); checks its MAC with a key."""
-    from jaxctcr._h5read import read_bounded
+    from jaxctcr._maps.h5read import read_bounded
 
     hp = head_path(path)
     if not os.path.lexists(hp):
@@ -391,7 +391,7 @@ def verify_log(path: str | os.PathLike, key: bytes | str | os.PathLike | None = 
     only the hash chain and the head's numbers are checked (so an edit by someone who recomputed the
     chain and the head goes unnoticed)."""
     if key is not None and not isinstance(key, (bytes, bytearray)):
-        from jaxctcr._protocol import load_key
+        from jaxctcr.hw.protocol import load_key
 
         key = load_key(key)
     return check_log(path, None if key is None else bytes(key))["records"]

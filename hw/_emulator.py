@@ -36,7 +36,7 @@ import time
 from typing import NamedTuple
 
 from jaxctcr import INHERENT_DELAY, SAMPLE_PERIOD, cart_pendulum
-from jaxctcr._protocol import (
+from jaxctcr.hw.protocol import (
     MAX_FRAME,
     REPLY_PREFIX,
     REQUEST_PREFIX,
@@ -54,7 +54,7 @@ from jaxctcr._protocol import (
     load_key,
     system_digest,
 )
-from jaxctcr._tolerances import steps_up_to
+from jaxctcr._core.tolerances import steps_up_to
 
 from ._audit import DEFAULT_KEEP, DEFAULT_MAX_BYTES, AuditLog
 from ._plant import V_MAX as _V_MAX

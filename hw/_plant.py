@@ -1,6 +1,6 @@
 """Emulated plants for the rig loop, in plain Python floats (one sample costs a few microseconds).
 
-* :class:`NonlinearPlant`: the same equations as the simulation (:mod:`jaxctcr._simulate`): eqs.
+* :class:`NonlinearPlant`: the same equations as the simulation (:mod:`jaxctcr._sim.simulate`): eqs.
   (1)-(2) with the motor eq. (5), F = alpha V - beta x', cart friction b x' + Coulomb b_0 with a
   Karnopp stiction band, hub friction c theta' + c_0 sgn(theta'); RK4, one step per
   sample. (The simulation itself is JAX, built for whole runs, too slow to dispatch once per sample.)
@@ -41,7 +41,7 @@ class LinearPlant:
     name = "linear"
 
     def __init__(self, A, B, dt: float):
-        from jaxctcr._sampled import zoh_discretise
+        from jaxctcr._schedule.sampled import zoh_discretise
 
         Ad, Bd = zoh_discretise(A, B, dt)
         self._A = [[float(v) for v in row] for row in Ad]

@@ -39,7 +39,7 @@ import sys
 
 import numpy as np
 
-from jaxctcr._rig import RigParams
+from jaxctcr._examples.rig import RigParams
 
 from ._plant import NonlinearPlant
 

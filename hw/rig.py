@@ -17,7 +17,7 @@ import signal
 import sys
 import threading
 
-from jaxctcr._protocol import load_key
+from jaxctcr.hw.protocol import load_key
 
 from ._audit import LogVerifyError, check_log
 from ._emulator import Rig, RigConfig, key_file_warning

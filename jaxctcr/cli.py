@@ -15,7 +15,7 @@ import os
 import re
 import sys
 
-from ._errors import JaxctcrError
+from ._core.errors import JaxctcrError
 
 
 class _LazyNumpy:
@@ -43,12 +43,12 @@ class _Parser(argparse.ArgumentParser):
 
 def _omega_estimate(system) -> float:
     """A bound on the system's crossing frequencies for the delay limits (imports the CTCR layer)."""
-    from ._cross_problem import crossing_frequency_bound
+    from ._ctcr.problem import crossing_frequency_bound
     return crossing_frequency_bound(system)
 
 
 def _load_system(spec):
-    from ._catalog import load_system
+    from ._examples.catalog import load_system
     return load_system(spec)
 
 
@@ -59,8 +59,8 @@ def _print_json(obj):
 # --- bounds on work and the file policy (shared by the verbs) -----------------------------------
 
 def _limits(args):
-    from ._limits import resolve
-    from ._system import max_expansion_states
+    from ._core.limits import resolve
+    from ._core.system import max_expansion_states
 
     max_expansion_states()                  # every JAXCTCR_* limit is checked before anything runs
     return resolve(getattr(args, "max_points", None), getattr(args, "max_samples", None),
@@ -87,8 +87,8 @@ def _hold(cm):
 
 def _grid(text, flag, limits):
     """START:STOP:NUM with NUM checked against --max-points before anything is allocated."""
-    from ._limits import check_points
-    from ._system import parse_grid
+    from ._core.limits import check_points
+    from ._core.system import parse_grid
 
     parts = str(text).split(":")
     if len(parts) == 3:
@@ -116,8 +116,8 @@ def _check_delay_values(values, flag):
 
 def _check_map_request(system, tau1, tau2, fix, tile_rows, args, limits):
     """Points, memory, disk and delays of a map, before anything runs."""
-    from ._limits import check_delays, check_memory, check_points, map_estimate, system_size
-    from ._sweep import MAX_TILES
+    from ._core.limits import check_delays, check_memory, check_points, map_estimate, system_size
+    from ._maps.sweep import MAX_TILES
 
     if tile_rows < 1:
         raise CLIError(f"--tile-rows must be a positive integer (tau1 rows per tile); got {tile_rows}")
@@ -133,7 +133,7 @@ def _check_map_request(system, tau1, tau2, fix, tile_rows, args, limits):
     if system.n_delays < 2:
         raise CLIError(f"a map needs two free delays and this system has {system.n_delays}; for one delay use "
                        "`jaxctcr roots` at delay points or `jaxctcr curves` (the crossing points)")
-    from ._grid import delay_grid
+    from ._core.grid import delay_grid
     delay_grid(system.n_delays, tau1[:1], tau2[:1], fix)       # two free delays, or the reason why not
     n = system_size(system)
     est = map_estimate(n, tau1.size, tau2.size, tile_rows, _map_path(system, tau1, tau2, args), args.order,
@@ -151,8 +151,8 @@ def _check_map_request(system, tau1, tau2, fix, tile_rows, args, limits):
     flag = "--tau1/--tau2" + ("/--fix" if fix else "")
     check_delays(system, tau_max, limits, flag, omega=_omega_estimate(system))
     if not args.no_regions:
-        from ._limits import check_regions
-        from ._system import max_expansion_states
+        from ._core.limits import check_regions
+        from ._core.system import max_expansion_states
 
         if hasattr(system, "exponents") or system_size(system) <= max_expansion_states():
             check_regions(system, free, limits)
@@ -161,7 +161,7 @@ def _check_map_request(system, tau1, tau2, fix, tile_rows, args, limits):
 
 def _check_outputs(args, kind, *, result=None, plot=None, partial=False):
     """The file policy for a command's outputs, under the result's lock (taken here)."""
-    from ._files import check_distinct, check_plot_target, check_result_target, output_lock, remove_stale_temporaries
+    from ._core.files import check_distinct, check_plot_target, check_result_target, output_lock, remove_stale_temporaries
 
     inputs = {"SYSTEM": getattr(args, "system", None)}
     if inputs["SYSTEM"] == "cart-pendulum" or not (inputs["SYSTEM"] and os.path.exists(inputs["SYSTEM"])):
@@ -179,7 +179,7 @@ def _check_outputs(args, kind, *, result=None, plot=None, partial=False):
     if plot is not None:
         fmt = check_plot_target(plot, "--plot", overwrite)
     if result is not None:
-        from ._files import check_folder
+        from ._core.files import check_folder
         check_folder(result, "--out")
         _hold(output_lock(result, kind))
         check_result_target(result, "--out", overwrite)
@@ -192,7 +192,7 @@ def _check_outputs(args, kind, *, result=None, plot=None, partial=False):
 
 def _save_plot(figure, path, fmt, out=None, **kwargs):
     """Draw ``figure()`` and save it atomically; a failure says that the result itself is safe."""
-    from ._files import save_figure
+    from ._core.files import save_figure
 
     fig = None
     try:
@@ -254,7 +254,7 @@ def _run_roots(args):
     _check_roots_request(system, args)
     import warnings
 
-    from ._roots import rightmost_roots             # JAX: imported once the request is checked
+    from ._roots.rightmost import rightmost_roots             # JAX: imported once the request is checked
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)          # counted and printed below
         res = rightmost_roots(system, np.array(args.tau, dtype=np.float64), count=args.count, order=args.order)
@@ -289,7 +289,7 @@ def _run_roots(args):
 
 
 def _check_roots_request(system, args):
-    from ._limits import check_delays, check_memory, check_points, max_count, roots_estimate, system_size
+    from ._core.limits import check_delays, check_memory, check_points, max_count, roots_estimate, system_size
 
     limits = _limits(args)
     _check_order(args.order)
@@ -346,12 +346,12 @@ def _add_map(sub):
 
 def _map_path(system, tau1, tau2, args):
     """The path the map runs: --mode, with auto resolved on the whole grid (robust or certified)."""
-    from ._grid import resolve_mode
+    from ._core.grid import resolve_mode
     return resolve_mode(args.mode, system, tau1.size * tau2.size)
 
 
 def _neutral_system(system) -> bool:
-    from ._grid import is_neutral_system
+    from ._core.grid import is_neutral_system
     return is_neutral_system(system)
 
 
@@ -364,7 +364,7 @@ def _map_regions(system, tau1, tau2, fix, args):
     import warnings
 
     if _neutral_system(system):
-        from ._neutral_ctcr import fan, strong_stability
+        from ._ctcr.neutral import fan, strong_stability
 
         m = system.n_delays
         free = [j for j in range(m) if (j + 1) not in fix]
@@ -380,15 +380,15 @@ def _map_regions(system, tau1, tau2, fix, args):
     else:
         ss = None
 
-    from ._crossing import WindowError
-    from ._regions import stability_map
-    from ._crossing import uses_matrix_ctcr
+    from ._ctcr.curves import WindowError
+    from ._ctcr.regions import stability_map
+    from ._ctcr.curves import uses_matrix_ctcr
 
     if uses_matrix_ctcr(system):
         print(f"jaxctcr map: CTCR regions of a {system.n_states}-state system on its matrices (no "
               "determinant expansion; minutes at n = 20: --no-regions skips them)", file=sys.stderr)
 
-    from ._regions import StabilityMapError
+    from ._ctcr.regions import StabilityMapError
 
     try:
         with warnings.catch_warnings():
@@ -411,11 +411,11 @@ def _map_extras(system, dmap, args, smap=None):
     """More datasets in the map file: the CTCR regions and curves, and the cross-check of the
     certified spectral NU against CTCR (disagreements investigated, see cross_check_nu). Returns
     (writer(fh), plot-overlay(ax), summary dict, the checked DominantMap)."""
-    from ._errors import reason_codes
-    from ._io import write_stability
-    from ._maps import cross_check_nu
-    from ._plot_ctcr import plot_crossing_curves
-    from ._regions import stability_map
+    from ._core.errors import reason_codes
+    from ._maps.io import write_stability
+    from ._maps.results import cross_check_nu
+    from ._plot.ctcr import plot_crossing_curves
+    from ._ctcr.regions import stability_map
 
     if smap is None:
         smap = stability_map(system, dmap.tau1, dmap.tau2, fix=dmap.fixed)
@@ -442,7 +442,7 @@ def _map_extras(system, dmap, args, smap=None):
             st = fh["stable"][()]
             st[check.disagreement] = 0
             fh["stable"][...] = st
-        from ._io import H5_COMPRESSION
+        from ._maps.io import H5_COMPRESSION
         ds = fh.create_dataset("nu_disagreement", data=check.disagreement.astype(np.uint8), **H5_COMPRESSION)
         ds.dims[0].attach_scale(fh["tau1"])
         ds.dims[1].attach_scale(fh["tau2"])
@@ -469,7 +469,7 @@ def _default_tile_rows(system, path: str, n1: int, n2: int, args, limits) -> int
     map's memory estimate exceeds --max-memory (down to 16 rows: the request check then decides)."""
     if path == "robust":
         return 16
-    from ._limits import map_estimate, system_size
+    from ._core.limits import map_estimate, system_size
 
     rows = int(min(max(n1, 1), max(16, TILE_POINTS // max(n2, 1))))
     n_states = system_size(system)
@@ -481,12 +481,12 @@ def _default_tile_rows(system, path: str, n1: int, n2: int, args, limits) -> int
 
 def _preload_grid(system, path: str) -> None:
     """On the fast/certified path: load the grid's kernels in a background thread (the idle core)
-    while the main thread computes the CTCR regions (:func:`jaxctcr._fastgrid.preload`; each
+    while the main thread computes the CTCR regions (:func:`jaxctcr._maps.fastgrid.preload`; each
     kernel's lock makes the grid wait for a kernel still loading instead of loading it twice).
     Best effort, nothing is computed; ``JAXCTCR_PRELOAD=off`` skips it. Only when jaxctcr runs as
     the program: a thread left running by :func:`main` called inside someone's process (a test, a
     notebook) would keep loading after the call returns."""
-    from ._cache import switched_off
+    from ._runtime.cache import switched_off
 
     if not _AS_PROGRAM.get() or path not in ("fast", "certified") or switched_off("JAXCTCR_PRELOAD"):
         return
@@ -496,7 +496,7 @@ def _preload_grid(system, path: str) -> None:
 
     def work():
         try:
-            from ._fastgrid import preload
+            from ._maps.fastgrid import preload
             preload(system, stop=stop)
         except Exception:                       # the grid loads what it needs itself
             pass
@@ -518,7 +518,7 @@ def _preload_grid(system, path: str) -> None:
 
 
 def _run_map(args):
-    from ._sweep import preflight_checkpoint, run_tiled_map
+    from ._maps.sweep import preflight_checkpoint, run_tiled_map
 
     system = _load_system(args.system)
     limits = _limits(args)
@@ -534,7 +534,7 @@ def _run_map(args):
         tile_rows = _default_tile_rows(system, path, tau1.size, tau2.size, args, limits)
     est = _check_map_request(system, tau1, tau2, fix, tile_rows, args, limits)
     plot_fmt = _check_outputs(args, "map", result=args.out, plot=args.plot, partial=True)
-    from ._limits import check_disk
+    from ._core.limits import check_disk
     need = est["disk"]
     if args.resume and os.path.isfile(args.out + ".partial"):       # the checkpoint holds its space already
         need -= min(est["partial_disk"], os.path.getsize(args.out + ".partial"))
@@ -645,13 +645,13 @@ def _add_curves(sub):
     p.set_defaults(func=_run_curves)
 
 
-#: Offspring copies of a kernel curve a window may need (jaxctcr._crossing refuses more).
+#: Offspring copies of a kernel curve a window may need (jaxctcr._ctcr.curves refuses more).
 MAX_OFFSPRING = 200000
 
 
 def _check_curves_request(system, window):
     """A window whose offspring copies (eq. (21): one per 2 pi / omega of delay) cannot be enumerated."""
-    from ._cross_problem import crossing_frequency_bound
+    from ._ctcr.problem import crossing_frequency_bound
 
     his = [hi for lo, hi in window if math.isfinite(lo) and math.isfinite(hi) and hi >= lo >= 0]
     if len(his) != len(window) or not his:
@@ -670,14 +670,14 @@ def _run_curves(args):
     system = _load_system(args.system)
     window, fix = _parse_window(args.window), _parse_fix(args.fix)
     _check_curves_request(system, window)
-    from ._limits import check_regions, system_size
-    from ._system import max_expansion_states
+    from ._core.limits import check_regions, system_size
+    from ._core.system import max_expansion_states
 
     if hasattr(system, "exponents") or system_size(system) <= max_expansion_states():
         check_regions(system, [j for j in range(system.n_delays) if (j + 1) not in fix], _limits(args),
                       "the crossing curves", "the characteristic quasi-polynomial's exponents are too high for "
                       "the crossing-set sweep")
-    from ._crossing import crossing_curves          # JAX: imported once the request is checked
+    from ._ctcr.curves import crossing_curves          # JAX: imported once the request is checked
     res = crossing_curves(system, window, fix=fix, method=args.method)
     if args.json:
         _print_json(res.to_json())
@@ -721,9 +721,9 @@ def _add_simulate(sub):
 
 
 def _check_simulate_request(args):
-    from ._limits import check_memory, simulation_estimate
-    from ._rig import INHERENT_DELAY, SAMPLE_PERIOD
-    from ._simulate import SUBSTEPS
+    from ._core.limits import check_memory, simulation_estimate
+    from ._examples.rig import INHERENT_DELAY, SAMPLE_PERIOD
+    from ._sim.simulate import SUBSTEPS
 
     limits = _limits(args)
     for j, t in enumerate(args.tau):
@@ -739,7 +739,7 @@ def _check_simulate_request(args):
         raise CLIError(f"--duration must be a positive number of seconds; got {d}")
     samples = d / SAMPLE_PERIOD
     if samples > limits.max_samples:
-        from ._limits import ENV_SAMPLES
+        from ._core.limits import ENV_SAMPLES
         raise CLIError(f"--duration {d:g} s is {samples:.4g} samples of {SAMPLE_PERIOD * 1e3:g} ms, above the limit "
                        f"of {limits.max_samples:.4g} (--max-samples N or {ENV_SAMPLES} raises it)")
     steps = max(args.tau) / (SAMPLE_PERIOD / SUBSTEPS)
@@ -749,7 +749,7 @@ def _check_simulate_request(args):
 
 
 def _run_simulate(args):
-    from ._simulate import parse_disturbance, simulate
+    from ._sim.simulate import parse_disturbance, simulate
 
     dists = [parse_disturbance(s) for s in args.disturbance]
     _check_simulate_request(args)
@@ -814,7 +814,7 @@ def _add_schedule(sub):
 
 def _check_schedule_request(system, args, window):
     """The step grid, the uncertainty box and the global stage's grid, before anything runs."""
-    from ._limits import (check_delays, check_memory, check_points, eig_bytes, eig_batch, system_size,
+    from ._core.limits import (check_delays, check_memory, check_points, eig_bytes, eig_batch, system_size,
                           BASE_BYTES, FIRST_ORDER, MAP_RESULT_BYTES)
 
     limits = _limits(args)
@@ -842,7 +842,7 @@ def _check_schedule_request(system, args, window):
             counts.append(max(hi - max(lo, 0.0), 0.0) / args.step + 1)
         total = float(np.prod(counts))
         if max(counts) > limits.max_points or (args.model == "sampled" and total > limits.max_points):
-            from ._limits import ENV_POINTS
+            from ._core.limits import ENV_POINTS
             raise CLIError(f"--step {args.step:g} s puts {total:.4g} grid points in the window, above the limit of "
                            f"{limits.max_points:.4g} (--max-points N or {ENV_POINTS} raises it); give a coarser "
                            "--step (the rig samples at 0.001 s)")
@@ -873,7 +873,7 @@ def _run_schedule(args):
         raise CLIError(f"--uncertainty needs {m} bounds (seconds), one per delay; got {len(unc)}")
     window = _parse_schedule_window(args.window, m)
     _check_schedule_request(system, args, window)
-    from ._schedule import SampledModelUnavailable, schedule      # JAX: once the request is checked
+    from ._schedule.schedule import SampledModelUnavailable, schedule      # JAX: once the request is checked
     try:
         res = schedule(system, args.inherent, window, objective="robust" if unc is not None else "decay",
                        uncertainty=unc, step=args.step, model=args.model)
@@ -975,7 +975,7 @@ def _add_info(sub):
 
 
 def _run_info(args):
-    from ._describe import describe_file
+    from ._maps.describe import describe_file
 
     info = describe_file(args.file)
     if args.json:
@@ -1014,7 +1014,7 @@ def build_parser() -> argparse.ArgumentParser:
     negative = re.compile(r"^-\.?\d")
     for p in (parser, *sub.choices.values()):
         p._negative_number_matcher = negative
-    # bounds on work (see jaxctcr._limits): flag > environment variable > default
+    # bounds on work (see jaxctcr._core.limits): flag > environment variable > default
     for verb, flags in (("roots", ("points", "memory")), ("map", ("points", "memory")),
                         ("schedule", ("points", "memory")), ("simulate", ("samples", "memory"))):
         p = sub.choices[verb]
@@ -1049,7 +1049,7 @@ def _user_error(exc) -> bool:
 
     A :class:`~jaxctcr.StabilityMapError` (two independent counts disagree) is a bug, not the user's:
     it gets the internal-error report although it is a JaxctcrError."""
-    regions = sys.modules.get("jaxctcr._regions")  # loaded whenever one could have been raised
+    regions = sys.modules.get("jaxctcr._ctcr.regions")  # loaded whenever one could have been raised
     if regions is not None and isinstance(exc, regions.StabilityMapError):
         return False
     if isinstance(exc, (CLIError, ValueError, OSError, NotImplementedError, MemoryError)):
@@ -1092,7 +1092,7 @@ def _keep_freed_memory() -> None:
     slower (a warm 10^6 grid 6.7 -> 5.4 s); a NUMPY_MADVISE_HUGEPAGE of the user's stands.
     ``JAXCTCR_MALLOC=default`` leaves both alone; a libc without mallopt (not glibc) is left alone
     too."""
-    from ._cache import switched_off
+    from ._runtime.cache import switched_off
 
     if switched_off("JAXCTCR_MALLOC", "default") or not sys.platform.startswith("linux"):
         return

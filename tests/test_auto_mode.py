@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import jaxctcr
-from jaxctcr._grid import AUTO_ROBUST_MAX_POINTS, MAP_MODES, resolve_mode
+from jaxctcr._core.grid import AUTO_ROBUST_MAX_POINTS, MAP_MODES, resolve_mode
 
 
 def test_resolve_mode(rig):
@@ -86,7 +86,7 @@ def test_default_tile_rows_from_a_point_budget():
     import argparse
 
     from jaxctcr import cli
-    from jaxctcr._limits import map_estimate, resolve
+    from jaxctcr._core.limits import map_estimate, resolve
 
     rig = jaxctcr.cart_pendulum()
     args = argparse.Namespace(order=None, no_regions=False)

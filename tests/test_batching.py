@@ -1,10 +1,10 @@
-"""Issue 15: the one batch-padding scheme (``jaxctcr._batching.bucket`` / ``pad_rows``)."""
+"""Issue 15: the one batch-padding scheme (``jaxctcr._runtime.batching.bucket`` / ``pad_rows``)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from jaxctcr._batching import bucket, pad_rows, pow2_bucket
+from jaxctcr._runtime.batching import bucket, pad_rows, pow2_bucket
 
 
 def test_bucket_picks_the_first_size_that_holds_the_points():
@@ -23,7 +23,7 @@ def test_pad_rows_repeats_the_last_row_and_leaves_full_batches_alone():
 
 
 def test_pow2_bucket_is_the_ladder_of_the_certificate_roots_and_matrix_paths():
-    from jaxctcr._limits import eig_batch
+    from jaxctcr._core.limits import eig_batch
 
     assert [pow2_bucket(n) for n in (0, 1, 8, 9, 100, 5000)] == [8, 8, 8, 16, 128, 8192]
     assert [pow2_bucket(n, 256) for n in (1, 9, 200, 256)] == [8, 16, 256, 256]
@@ -33,7 +33,7 @@ def test_pow2_bucket_is_the_ladder_of_the_certificate_roots_and_matrix_paths():
 
 
 def test_the_crossing_kernels_pad_with_the_shared_helpers():
-    from jaxctcr._cross_kernels import BUCKETS, _bucket, _padded
+    from jaxctcr._ctcr.kernels import BUCKETS, _bucket, _padded
 
     assert [_bucket(n) for n in (1, 256, 257, 20000)] == [256, 256, 2048, 16384]
     calls = []

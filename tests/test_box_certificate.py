@@ -1,6 +1,6 @@
-"""One certificate walk for a box of delays (quasi-polynomial): jaxctcr._walk's "one walk for a box
-of delays", jaxctcr._certificate._walk_counts(ball=) and its use by the certified grid
-(jaxctcr._fastgrid._GridRun.box_certify).
+"""One certificate walk for a box of delays (quasi-polynomial): jaxctcr._certify.walk's "one walk for a box
+of delays", jaxctcr._certify.certificate._walk_counts(ball=) and its use by the certified grid
+(jaxctcr._maps.fastgrid._GridRun.box_certify).
 
 * the box walk's count equals the per-point walk's count at every point of the box (its grid
   points and the corners of its h-box), on rig boxes and on random 2-delay quasi-polynomials, and
@@ -15,11 +15,11 @@ import pytest
 
 import jaxctcr
 from jaxctcr import QuasiPolynomial, rightmost_roots
-from jaxctcr import _fastgrid as F
-from jaxctcr._certificate import _p0_roots, _sampled_counts
-from jaxctcr._certificate import _walk_counts as _walk_counts_raw
-from jaxctcr._charfun import qp_arrays, x64
-from jaxctcr._system import as_linear_dde
+from jaxctcr._maps import fastgrid as F
+from jaxctcr._certify.certificate import _p0_roots, _sampled_counts
+from jaxctcr._certify.certificate import _walk_counts as _walk_counts_raw
+from jaxctcr._charfun.quasipoly import qp_arrays, x64
+from jaxctcr._core.system import as_linear_dde
 
 SP = 0.18 / 999                      # the default 1000 x 1000 map's spacing of tau1 (tau2: 0.17 / 999)
 
@@ -183,8 +183,8 @@ def test_sorting_network_is_the_sort():
     import jax
     import jax.numpy as jnp
 
-    from jaxctcr._charfun import x64
-    from jaxctcr._fastgrid import _sort_descending
+    from jaxctcr._charfun.quasipoly import x64
+    from jaxctcr._maps.fastgrid import _sort_descending
 
     rng = np.random.default_rng(11)
     with x64():
@@ -240,8 +240,8 @@ def test_points_with_every_tracked_root_right_of_0_skip_walk_1(rig, monkeypatch)
 def _resumed_counts(qp, centres, members, sigma, ball):
     """Box walks with states=, then every member of each failed box resumed on the box's line from
     the transferred state (the grid's path, outside the grid)."""
-    from jaxctcr._batching import Runner
-    from jaxctcr._certificate import _walk_transfer_batch
+    from jaxctcr._runtime.batching import Runner
+    from jaxctcr._certify.certificate import _walk_transfer_batch
 
     zb, _, kept = _walk_counts(qp, centres, sigma, ball=ball, max_passes=8, states=True)
     n, k = members.shape[:2]
@@ -346,7 +346,7 @@ def test_expm1_bound_is_an_upper_bound_close_for_small_arguments():
     """The box perturbation's e^x - 1 bound (no transcendental): >= expm1 on [0, 1] (float64,
     against numpy's expm1 and the series' own remainder), within 0.3 % up to x = 0.1 (where the
     grid's boxes walk), infinite beyond 1."""
-    from jaxctcr._walk import _expm1_bound
+    from jaxctcr._certify.walk import _expm1_bound
 
     x = np.concatenate([np.linspace(0.0, 1.0, 200001), np.geomspace(1e-12, 1.0, 2001)])
     with x64():

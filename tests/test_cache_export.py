@@ -1,4 +1,4 @@
-"""Exported kernels (jaxctcr._cache.CachedKernel): the traced and lowered batch kernels kept on disk
+"""Exported kernels (jaxctcr._runtime.cache.CachedKernel): the traced and lowered batch kernels kept on disk
 beside the compilation cache. A file is used only when its key (JAX version, kernel source and
 constants, static arguments, argument shapes) and its payload digest match; a stale, foreign or
 corrupt file is ignored and rebuilt; two processes sharing the folder do not break each other.
@@ -17,8 +17,8 @@ jax = pytest.importorskip("jax")
 import jax.numpy as jnp  # noqa: E402
 
 from jaxctcr import _cache  # noqa: E402
-from jaxctcr import _certificate as C  # noqa: E402
-from jaxctcr._charfun import x64  # noqa: E402
+from jaxctcr._certify import certificate as C  # noqa: E402
+from jaxctcr._charfun.quasipoly import x64  # noqa: E402
 
 ROOTS = np.array([[-1.0 + 2.0j, -2.0 + 0.5j, -3.0 + 0j, np.nan],
                   [0.5 + 1.0j, -0.25 + 3.0j, -4.0 + 1.0j, -5.0 + 0j],
@@ -179,8 +179,8 @@ def test_pytree_arguments_are_exported_and_the_tree_is_in_the_key(folder, monkey
     """The CTCR kernels take a NamedTuple of arrays (PencilArrays) or a tuple (Reduced.arrays()):
     the export runs on the leaves, the result equals plain jit, a new kernel object loads the file,
     and the same leaves under another tree structure are another file."""
-    from jaxctcr import _cross_kernels as K
-    from jaxctcr._pencil import PencilArrays
+    from jaxctcr._ctcr import kernels as K
+    from jaxctcr._ctcr.pencil import PencilArrays
 
     rng = np.random.default_rng(5)
     with x64():

@@ -16,9 +16,9 @@ import pytest
 
 import jaxctcr
 from jaxctcr import DelaySystem, QuasiPolynomial
-from jaxctcr import _certificate as C
-from jaxctcr import _roots as R
-from jaxctcr._charfun import qp_arrays, x64
+from jaxctcr._certify import certificate as C
+from jaxctcr._roots import rightmost as R
+from jaxctcr._charfun.quasipoly import qp_arrays, x64
 
 LONG = QuasiPolynomial([[0], [1]], [[1.0, -1.0], [0.5]])                        # s - 1 + 0.5 e^{-20 s}
 TWO = QuasiPolynomial([[0, 0], [1, 0], [0, 1]], [[1.0, -1.0], [0.3], [0.3]])    # NU = 1 everywhere
@@ -283,7 +283,7 @@ def test_walk_counts_equal_lambert_w_near_every_root(a, tau):
 def test_second_derivative_of_the_line_kernel_against_numpy():
     """_realce._ce_ds2_line's CE, CE', CE'' against numpy (np.polyder, complex exponentials) for a
     random three-term quasi-polynomial of degree 4 at points on a line."""
-    from jaxctcr._realce import _ce_ds2_line
+    from jaxctcr._charfun.realce import _ce_ds2_line
 
     rng = np.random.default_rng(11)
     c = rng.normal(size=(3, 5))

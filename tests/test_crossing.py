@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxctcr
-from jaxctcr._crossing import WindowError, crossing_curves, crossing_set, omega_bound
+from jaxctcr._ctcr.curves import WindowError, crossing_curves, crossing_set, omega_bound
 
 from conftest import det_characteristic
 
@@ -284,7 +284,7 @@ def test_zero_root_for_every_delay_is_reported():
     qp = jaxctcr.QuasiPolynomial([[0, 0], [1, 0], [0, 1]], [[1, 3, 1], [0.5], [-1.5]])
     res = crossing_curves(qp, [(0, 2), (0, 2)])
     assert res.zero_root
-    from jaxctcr._regions import stability_map
+    from jaxctcr._ctcr.regions import stability_map
     with pytest.warns(RuntimeWarning, match="s = 0 is a characteristic root for every delay"):
         sm = stability_map(qp, np.linspace(0.1, 2, 5), np.linspace(0.1, 2, 5))
     assert sm.zero_root and not sm.stable.any()

@@ -9,7 +9,7 @@ import pytest
 
 import jaxctcr
 from jaxctcr import DelaySystem
-from jaxctcr._charfun import x64
+from jaxctcr._charfun.quasipoly import x64
 
 
 @pytest.fixture(autouse=True)
@@ -26,7 +26,7 @@ def _dense(n, seed=0):
 
 @pytest.fixture(scope="module")
 def red7():
-    from jaxctcr._cross_problem import omega_bound, reduce_system
+    from jaxctcr._ctcr.problem import omega_bound, reduce_system
 
     with x64():
         s = _dense(7, 1)
@@ -37,7 +37,7 @@ def red7():
 
 @pytest.fixture(scope="module")
 def loops7(red7):
-    from jaxctcr._cross_loops import _loops_general
+    from jaxctcr._ctcr.loops import _loops_general
 
     _, red, wmax, _ = red7
     with x64():
@@ -49,8 +49,8 @@ def loops7(red7):
 def test_phased_projection_equals_one_loop_kernel(red7, loops7):
     import jax.numpy as jnp
 
-    from jaxctcr._cross_kernels import _padded
-    from jaxctcr._cross_loops import _project_converged, _project_converged_batch
+    from jaxctcr._ctcr.kernels import _padded
+    from jaxctcr._ctcr.loops import _project_converged, _project_converged_batch
 
     _, red, _, ws = red7
     loops, _ = loops7
@@ -65,7 +65,7 @@ def test_phased_projection_equals_one_loop_kernel(red7, loops7):
 
 
 def test_densify_memo_equals_no_memo(red7, loops7):
-    from jaxctcr._cross_offspring import _densify_many
+    from jaxctcr._ctcr.offspring import _densify_many
 
     _, red, _, ws = red7
     loops, _ = loops7
@@ -134,7 +134,7 @@ class _Stub:
 
 
 def test_ray_march_from_proven_radius_equals_full_march():
-    from jaxctcr._sched_margin import _spectral_margin
+    from jaxctcr._schedule.margin import _spectral_margin
 
     tau = np.array([0.1, 0.1])
     full, e1 = _Stub(), _Stub()
@@ -151,7 +151,7 @@ def test_ray_march_from_proven_radius_equals_full_march():
 def test_proven_clear_only_for_complete_retarded_curves():
     from types import SimpleNamespace
 
-    from jaxctcr._sched_margin import _proven_clear
+    from jaxctcr._schedule.margin import _proven_clear
 
     s = _dense(7, 2)
     ok = SimpleNamespace(zero_root=False, crossing_set_exact=True)

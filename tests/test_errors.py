@@ -29,7 +29,7 @@ WARNINGS = {"SystemFileWarning", "CheckpointWarning", "KeyFileWarning"}
 def _public_classes():
     """Exception and warning classes of the public surface: jaxctcr, jaxctcr.hw, the rig side, the frame
     format's ProtocolError and the command line's CLIError."""
-    from jaxctcr import _protocol
+    from jaxctcr.hw import protocol as _protocol
 
     out = {"ProtocolError": _protocol.ProtocolError, "CLIError": cli.CLIError}
     for mod, names in ((jaxctcr, jaxctcr.__all__), (hw, hw.__all__), (jaxctcr_rig, dir(jaxctcr_rig))):
@@ -61,7 +61,7 @@ def test_every_public_warning_has_the_common_base():
 
 def test_a_stability_map_error_is_still_an_internal_error_of_the_cli():
     """It is a JaxctcrError now, but two independent counts disagreeing is a bug (exit 1, traceback)."""
-    from jaxctcr._regions import StabilityMapError
+    from jaxctcr._ctcr.regions import StabilityMapError
 
     assert not cli._user_error(StabilityMapError("counts disagree"))
     assert cli._user_error(jaxctcr.UncertifiedError("x")) and cli._user_error(hw.RigRefused("no"))
@@ -69,10 +69,10 @@ def test_a_stability_map_error_is_still_an_internal_error_of_the_cli():
 
 
 def test_fix_is_checked_once_with_one_rule():
-    """fix= has one check (jaxctcr._grid.check_fix) for the CTCR windows and the map grids: the same
+    """fix= has one check (jaxctcr._core.grid.check_fix) for the CTCR windows and the map grids: the same
     error type and message for a bad index (0, a bool), a non-number, a negative delay."""
-    from jaxctcr._cross_problem import check_window
-    from jaxctcr._grid import delay_grid
+    from jaxctcr._ctcr.problem import check_window
+    from jaxctcr._core.grid import delay_grid
 
     for bad in ({0: 0.1}, {True: 0.1}, {1: "x"}, {1: -1.0}):
         errs = []

@@ -1,4 +1,4 @@
-"""Fast and certified grids (jaxctcr._fastgrid): equal to the robust per-point path, the
+"""Fast and certified grids (jaxctcr._maps.fastgrid): equal to the robust per-point path, the
 certificate's counts equal to the argument principle of jaxctcr.count_right_roots, misses of a
 deliberately too-coarse continuation caught and recomputed, and the map/CLI plumbing."""
 
@@ -10,11 +10,11 @@ import pytest
 
 import jaxctcr
 from jaxctcr import DelaySystem, QuasiPolynomial, count_right_roots, rightmost_roots
-from jaxctcr import _fastgrid as F
-from jaxctcr._batching import Runner
-from jaxctcr._certificate import _line_batch, _p0_roots, _sampled_counts, _walk_radius
-from jaxctcr._charfun import qp_arrays, x64
-from jaxctcr._realce import _sincos
+from jaxctcr._maps import fastgrid as F
+from jaxctcr._runtime.batching import Runner
+from jaxctcr._certify.certificate import _line_batch, _p0_roots, _sampled_counts, _walk_radius
+from jaxctcr._charfun.quasipoly import qp_arrays, x64
+from jaxctcr._charfun.realce import _sincos
 
 TOL = 1e-8
 CHUNK = 512          # one small static chunk: few compilations in the test process
@@ -152,7 +152,7 @@ def test_certificate_rejects_a_list_missing_the_rightmost_root(rig, rig_60):
 
 
 def test_walk_radius_is_a_valid_dominance_radius(rig, second_system):
-    from jaxctcr._roots import _dominance_radius
+    from jaxctcr._roots.rightmost import _dominance_radius
     import jax
     import jax.numpy as jnp
 
@@ -242,7 +242,7 @@ def test_preload_loads_the_signatures_the_grid_then_calls(rig, monkeypatch):
     business. Spied on the kernels' calls: each must find its signature built already."""
     import jax
 
-    from jaxctcr import _cache
+    from jaxctcr._runtime import cache as _cache
 
     n_loaded = F.preload(rig, chunk=2048)
     assert n_loaded >= 20

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from jaxctcr import cli
-from jaxctcr._system import DelaySystem, QuasiPolynomial, SystemFileError, parse_system_text
+from jaxctcr._core.system import DelaySystem, QuasiPolynomial, SystemFileError, parse_system_text
 
 FUZZ = settings(max_examples=200, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -120,15 +120,15 @@ def _reached(*a, **k):
 
 @pytest.fixture
 def stubbed(monkeypatch):
-    import jaxctcr._crossing
-    import jaxctcr._roots
-    import jaxctcr._schedule
-    import jaxctcr._simulate
-    import jaxctcr._sweep
+    import jaxctcr._ctcr.curves
+    import jaxctcr._roots.rightmost
+    import jaxctcr._schedule.schedule
+    import jaxctcr._sim.simulate
+    import jaxctcr._maps.sweep
 
-    for mod, name in ((jaxctcr._roots, "rightmost_roots"), (jaxctcr._sweep, "dominant_map"),
-                      (jaxctcr._schedule, "schedule"), (jaxctcr._simulate, "simulate"),
-                      (jaxctcr._crossing, "crossing_curves")):
+    for mod, name in ((jaxctcr._roots.rightmost, "rightmost_roots"), (jaxctcr._maps.sweep, "dominant_map"),
+                      (jaxctcr._schedule.schedule, "schedule"), (jaxctcr._sim.simulate, "simulate"),
+                      (jaxctcr._ctcr.curves, "crossing_curves")):
         monkeypatch.setattr(mod, name, _reached)
     monkeypatch.setattr(cli, "_map_regions", lambda *a, **k: (None, None))
     return monkeypatch
@@ -386,7 +386,7 @@ def test_fuzzed_hdf5_maps_and_checkpoints_are_read_or_refused_in_one_line(edits,
     import shutil
 
     import jaxctcr
-    from jaxctcr import _sweep
+    from jaxctcr._maps import sweep as _sweep
     from jaxctcr import hw as H
 
     base = _h5_base()

@@ -26,7 +26,7 @@ from hypothesis import strategies as st
 
 import jaxctcr_rig as hw
 import jaxctcr
-from jaxctcr import _protocol as P
+from jaxctcr.hw import protocol as P
 from jaxctcr import hw as H
 from jaxctcr.cli import main as cli_main
 

@@ -20,7 +20,7 @@ import pytest
 
 import jaxctcr_rig as hw
 import jaxctcr
-from jaxctcr import _protocol as P
+from jaxctcr.hw import protocol as P
 from jaxctcr import hw as H
 from jaxctcr.cli import main as cli_main
 from test_hw import KEY, STABLE, Raw, key_file, live_rig, make_map  # noqa: F401  (key_file: a fixture)

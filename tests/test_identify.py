@@ -321,7 +321,7 @@ def test_plant_parameter_file(tmp_path):
 
 def test_emulator_runs_a_plant_and_a_controller_of_ones_choosing(identified):
     import jaxctcr_rig as hw
-    from jaxctcr._protocol import system_digest
+    from jaxctcr.hw.protocol import system_digest
 
     key = b"k" * 32
     r = hw.Rig(key, hw.RigConfig(system=identified.system(), plant_params=TRUE), log=None)

@@ -44,7 +44,7 @@ def test_map_roundtrip(tmp_path, small_map):
         assert np.all(fh["rightmost_im"][()] >= 0)
         # the root values are stored as they are (gzip gains 1.3-1.5x on them at ~100 MB/s), the
         # rest deflated; both kinds read back exactly (the roundtrip above)
-        from jaxctcr._io import H5_UNCOMPRESSED
+        from jaxctcr._maps.io import H5_UNCOMPRESSED
         assert H5_UNCOMPRESSED == {"rightmost_re", "rightmost_im", "estimate_re", "estimate_im"}
         for name in fh:
             if isinstance(fh[name], h5py.Dataset) and fh[name].ndim == 2:

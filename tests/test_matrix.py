@@ -7,9 +7,9 @@ import pytest
 
 import jaxctcr
 from jaxctcr import DelaySystem
-from jaxctcr import _matrix as MX
-from jaxctcr._charfun import x64
-from jaxctcr._roots import characteristic_backend
+from jaxctcr._charfun import matrix as MX
+from jaxctcr._charfun.quasipoly import x64
+from jaxctcr._roots.rightmost import characteristic_backend
 
 from test_certified import _numpy_rightmost
 
@@ -43,7 +43,7 @@ def test_matrix_and_expansion_agree_at_n8():
 
 def test_n16_against_numpy_collocation_and_no_expansion(monkeypatch):
     sysm = _dense(16, 4)
-    monkeypatch.setattr(jaxctcr._system, "_expand", lambda s: pytest.fail("the matrix path expanded det"))
+    monkeypatch.setattr(jaxctcr._core.system, "_expand", lambda s: pytest.fail("the matrix path expanded det"))
     taus = np.random.default_rng(5).uniform(0.05, 0.6, (2, 2))
     r = jaxctcr.rightmost_roots(sysm, taus, count=1)
     assert r.verified.all()
@@ -111,7 +111,7 @@ def test_n24_against_numpy_collocation_at_n_and_1p5n():
     taus = np.vstack([np.random.default_rng(9).uniform(0.05, 0.6, (2, 2)), [[4.0, 0.3]]])
     r = jaxctcr.rightmost_roots(sysm, taus, count=2)
     assert r.verified.all()
-    assert r.order[0] == r.order[1] == jaxctcr._roots.MATRIX_CANDIDATE_ORDER
+    assert r.order[0] == r.order[1] == jaxctcr._roots.rightmost.MATRIX_CANDIDATE_ORDER
     for t, got in zip(taus, r.roots):
         for N in (24, 36):
             ref = _numpy_rightmost(sysm.A0, sysm.delayed, t, N=N)
@@ -122,12 +122,12 @@ def test_n24_against_numpy_collocation_at_n_and_1p5n():
 def test_memory_is_estimated_before_the_run(monkeypatch):
     """n = 50: a memory limit below the first order's eig in batches of 8 is refused in one line
     naming the knobs; a limit that fits only small batches cuts the LAPACK batch (same roots)."""
-    from jaxctcr import _limits
+    from jaxctcr._core import limits as _limits
     sysm = _dense(50, 12)
     monkeypatch.setenv(_limits.ENV_MEMORY, "600M")
     with pytest.raises(_limits.LimitError, match=r"order N = 16 .*JAXCTCR_MAX_MEMORY.*order=") as e:
         jaxctcr.rightmost_roots(sysm, np.array([[0.1, 0.2]]))
-    assert isinstance(e.value, jaxctcr._errors.JaxctcrError) and "\n" not in str(e.value)
+    assert isinstance(e.value, jaxctcr._core.errors.JaxctcrError) and "\n" not in str(e.value)
     assert _limits.fit_eig_chunk(50, 8, 1024, _limits.resolve()) == 8
     assert _limits.fit_eig_chunk(50, 8, 1024, _limits.resolve(max_memory="64G")) == 1024
 
@@ -136,7 +136,7 @@ def test_continuation_from_seed_points_equals_point_by_point():
     """>= WARM_MIN_POINTS points on the matrix path: most start Newton from a seed's roots; the
     certified roots, NU and the unknown points equal those of calls too small to continue (rows of
     8 points), including a long-delay corner where neighbours' roots are far apart."""
-    from jaxctcr import _roots
+    from jaxctcr._roots import rightmost as _roots
     sysm = _dense(10, 21)
     g1 = np.linspace(0.05, 3.0, 9)
     g2 = np.linspace(0.05, 0.6, 8)
@@ -223,7 +223,7 @@ def test_count_right_roots_budget_on_the_matrix_path():
     of the rightmost root needs many steps, so a one-pass budget gives NaN (not certified, never a
     wrong count), the default gives the count, which the certified rightmost roots confirm."""
     sysm = jaxctcr.platoon(4)                        # n = 8: the matrix path
-    assert MX.uses_matrix_path(jaxctcr._system.as_linear_dde(sysm))
+    assert MX.uses_matrix_path(jaxctcr._core.system.as_linear_dde(sysm))
     taus = np.array([[0.3, 0.2], [0.5, 0.1]])
     r = jaxctcr.rightmost_roots(sysm, taus, count=1)
     assert r.verified.all()

@@ -1,7 +1,7 @@
-"""jaxctcr._memo.Memo: the one bounded memo of the CTCR stages (crossing sets, kernel loops,
+"""jaxctcr._runtime.memo.Memo: the one bounded memo of the CTCR stages (crossing sets, kernel loops,
 offspring pieces, finished curves)."""
 
-from jaxctcr._memo import Memo
+from jaxctcr._runtime.memo import Memo
 
 
 def test_made_once_bounded_and_the_dependent_memo_cleared():

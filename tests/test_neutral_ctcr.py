@@ -14,7 +14,7 @@ under test:
   |s| <= (|a| + |b|) / (1 - |c|) (|s| |1 - c e^{-s tau}| = |a + b e^{-s tau}|), so a plain argument
   principle on the rectangle [0, R] x [-R, R] counts NU;
 * two delays: the same bound with D = 1 - c1 e^{-s tau1} - c2 e^{-s tau2}, |c1| + |c2| < 1, and the
-  neutral argument-principle walk of jaxctcr._neutral (walk_counts) as a second count;
+  neutral argument-principle walk of jaxctcr._roots.neutral (walk_counts) as a second count;
 * the crossing points: |CE(i w)| by a numpy determinant, relative to the size of its terms.
 
 A not-strongly-stable system, E1 = E2 = 0.6 (|E1| + |E2| > 1): D = 1 - 0.6 z1 - 0.6 z2 vanishes on the
@@ -41,8 +41,8 @@ import pytest
 
 import jaxctcr
 from jaxctcr import DelaySystem, NeutralSystemError
-from jaxctcr._neutral import walk_counts
-from jaxctcr._system import to_quasi_polynomial
+from jaxctcr._roots.neutral import walk_counts
+from jaxctcr._core.system import to_quasi_polynomial
 
 
 def one_delay(a, b, c):
@@ -101,7 +101,7 @@ def test_omega_bound_closed_form_and_refusal():
 
 
 def test_torus_lower_bound_against_closed_forms():
-    from jaxctcr._neutral_ctcr import torus_min_lower
+    from jaxctcr._ctcr.neutral import torus_min_lower
 
     # 1 - sum_j c_j z_j with independent z_j: the phases align, min = 1 - sum |c_j| (4 delays)
     K4 = np.vstack([np.zeros(4, int), np.eye(4, dtype=int)])
@@ -283,8 +283,8 @@ def test_schedule_neutral_gamma_from_certified_roots():
 
 
 def test_schedule_neutral_points_without_rightmost_root_are_infeasible():
-    from jaxctcr._sched_engine import _Engine
-    from jaxctcr._schedule import ScheduleError
+    from jaxctcr._schedule.engine import _Engine
+    from jaxctcr._schedule.schedule import ScheduleError
 
     eng = _Engine(one_delay(-1.0, 0.5, -1.5))                # C_D = ln(1.5) / tau > 0
     roots, ver = eng.roots(np.array([[0.5], [1.0]]))

@@ -120,7 +120,7 @@ def test_map_file_roundtrip_and_tiles(dmap, tmp_path):
     for k in ("gamma", "nu_spectral", "essential_spectrum_bound", "certificate_line", "stable", "rightmost_attained"):
         np.testing.assert_array_equal(getattr(back, k), getattr(dmap, k))
     # the tiled sweep (several tiles, a checkpoint) gives the same map
-    from jaxctcr._sweep import run_tiled_map
+    from jaxctcr._maps.sweep import run_tiled_map
     tiled = run_tiled_map(system(A, B, C), T1, T2, tmp_path / "t.h5", tile_rows=2)
     for k in ("gamma", "nu_spectral", "essential_spectrum_bound", "certificate_line"):
         np.testing.assert_array_equal(getattr(tiled, k), getattr(dmap, k))

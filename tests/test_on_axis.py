@@ -18,8 +18,8 @@ import pytest
 
 import jaxctcr
 from jaxctcr import DelaySystem, QuasiPolynomial
-from jaxctcr import _axis
-from jaxctcr._errors import REASON_CODES, reason_codes
+from jaxctcr._roots import axis as _axis
+from jaxctcr._core.errors import REASON_CODES, reason_codes
 
 JORDAN = DelaySystem(np.zeros((2, 2)), [-np.array([[1.0, 1.0], [0.0, 1.0]])])
 SQUARE = QuasiPolynomial([[0], [1], [2]], [[1.0, 0.0, 0.0], [2.0, 0.0], [1.0]])   # (s + e^{-s tau})^2
@@ -113,7 +113,7 @@ def test_root_radii_and_the_grid_trigger():
     np.testing.assert_allclose(rad[1, 0], 1e-4 * abs(roots[1, 0]))
     assert np.isnan(rad[1, 1])
     assert list(_axis.near_axis(roots, rad)) == [True, False]   # 1e-10 < 5e-9; 1e-3 > 2.2e-4
-    from jaxctcr._fastgrid import _grid_near_axis
+    from jaxctcr._maps.fastgrid import _grid_near_axis
     tracked = np.array([[1e-7 + 5j, -1.0 + 0j], [2e-5 + 1j, 2e-5 + 1.00001j], [1e-3 + 1j, -2 + 0j]])
     assert list(_grid_near_axis(tracked)) == [True, True, False]   # the second: a cluster
 

@@ -1,4 +1,4 @@
-"""CTCR on the matrices (jaxctcr._pencil): against the quasi-polynomial path where both run, against
+"""CTCR on the matrices (jaxctcr._ctcr.pencil): against the quasi-polynomial path where both run, against
 independent numpy checks of every reported point (sigma_min(Delta(i omega; tau)) ~ 0), against
 argument-principle counts, and against the closed form of a block-triangular platoon."""
 
@@ -12,8 +12,8 @@ import pytest
 
 import jaxctcr
 from jaxctcr import DelaySystem
-from jaxctcr._crossing import absent_delays, uses_matrix_ctcr
-from jaxctcr._platoon import KAPPA, platoon
+from jaxctcr._ctcr.curves import absent_delays, uses_matrix_ctcr
+from jaxctcr._examples.platoon import KAPPA, platoon
 
 
 def _dense(n, seed, shift=1.0, g=0.4):
@@ -148,7 +148,7 @@ def test_platoon_map_against_counts():
 
 def test_thread_settings_before_jax(tmp_path):
     """The package asks for one OpenBLAS thread and a wide XLA pool before any BLAS loads (the
-    jaxlib 0.10 batched-LAPACK deadlock, see jaxctcr._blas); values the user set are kept."""
+    jaxlib 0.10 batched-LAPACK deadlock, see jaxctcr._runtime.blas); values the user set are kept."""
     code = ("import os, jaxctcr; print(os.environ['OPENBLAS_NUM_THREADS'], os.environ['NPROC'])")
     env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "NPROC")}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)

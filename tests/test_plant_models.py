@@ -1,4 +1,4 @@
-"""Issue 15: the rig's two plant models agree. The simulation's (``jaxctcr._sim_kernel._rhs``, JAX, for
+"""Issue 15: the rig's two plant models agree. The simulation's (``jaxctcr._sim.kernel._rhs``, JAX, for
 whole runs) and the rig emulator's (``jaxctcr_rig._plant``, plain floats, one sample at a time) are
 written twice on purpose (one JAX dispatch per 1 ms sample would be too slow for the emulator);
 this test holds them to the same equations: eqs. (1)-(2) with the motor eq. (5), viscous and Coulomb
@@ -9,10 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from jaxctcr import _sim_kernel as K
-from jaxctcr import _simulate as S
+from jaxctcr._sim import kernel as K
+from jaxctcr._sim import simulate as S
 from jaxctcr import cart_pendulum
-from jaxctcr._charfun import x64
+from jaxctcr._charfun.quasipoly import x64
 from jaxctcr_rig import _plant as P
 
 RIG = cart_pendulum()

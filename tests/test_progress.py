@@ -1,10 +1,10 @@
-"""Issue 15: the one progress-bar helper (``jaxctcr._progress``) behind every progress= argument."""
+"""Issue 15: the one progress-bar helper (``jaxctcr._runtime.progress``) behind every progress= argument."""
 
 from __future__ import annotations
 
 import io
 
-from jaxctcr._progress import progress_bar, show_progress
+from jaxctcr._runtime.progress import progress_bar, show_progress
 
 
 def test_progress_none_follows_the_size_and_a_bool_forces_it():
@@ -23,7 +23,7 @@ def test_a_bar_not_shown_is_a_silent_stand_in_and_a_shown_one_is_tqdm():
 
 
 def test_rightmost_roots_asks_the_helper(monkeypatch, rig):
-    import jaxctcr._roots as roots
+    import jaxctcr._roots.rightmost as roots
 
     seen = []
     monkeypatch.setattr(roots, "progress_bar",

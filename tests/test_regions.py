@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import jaxctcr
-from jaxctcr._crossing import WindowError
-from jaxctcr._regions import StabilityMapError, stability_map, validate_map
+from jaxctcr._ctcr.curves import WindowError
+from jaxctcr._ctcr.regions import StabilityMapError, stability_map, validate_map
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +101,7 @@ def test_plot_reproduces_fig3(rig_map):
 def test_map_file_gains_regions_and_curves(tmp_path, capsys, rig):
     """`jaxctcr map` writes nu, stable and curves/ next to the spectral map, and they agree."""
     import h5py
-    from jaxctcr._io import read_stability
+    from jaxctcr._maps.io import read_stability
     from jaxctcr.cli import main
 
     out = tmp_path / "m.h5"
@@ -128,7 +128,7 @@ def test_map_file_gains_regions_and_curves(tmp_path, capsys, rig):
     assert len(back.curves.curves) == len(keys)
     assert back.plot()["pockets"] is not None
     # a stand-alone file (write_stability on an empty group writes its own grids)
-    from jaxctcr._io import write_stability
+    from jaxctcr._maps.io import write_stability
     with h5py.File(tmp_path / "s.h5", "w") as fh:
         write_stability(fh.create_group("regions"), fresh)
     with h5py.File(tmp_path / "s.h5", "r") as fh:

@@ -257,7 +257,7 @@ def test_failure_after_the_sweep_keeps_it_resumable(sysfile, reference, tmp_path
 
 
 def test_plot_failure_after_the_sweep_keeps_the_map(sysfile, tmp_path, capsys, monkeypatch):
-    import jaxctcr._files as files
+    import jaxctcr._core.files as files
 
     def broken(*a, **k):
         raise OSError(28, "No space left on device")
@@ -336,13 +336,13 @@ def test_simulate_output_policies(tmp_path, capsys):
 
 
 def test_lock_is_reentrant_and_released(tmp_path):
-    from jaxctcr._files import OutputLockedError, output_lock
+    from jaxctcr._core.files import OutputLockedError, output_lock
 
     out = tmp_path / "x.h5"
     with output_lock(out):
         with output_lock(out):
             assert (tmp_path / "x.h5.lock").exists()
-        code = ("import sys; from jaxctcr._files import output_lock\n"
+        code = ("import sys; from jaxctcr._core.files import output_lock\n"
                 f"try:\n    output_lock({str(out)!r}).__enter__()\nexcept Exception as e:\n"
                 "    print(type(e).__name__, e); sys.exit(3)\n")
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=ENV, timeout=60)
@@ -403,7 +403,7 @@ def test_limits_from_the_environment(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("JAXCTCR_MAX_MEMORY", "lots")
     rc, _, err = run_cli(capsys, *argv, "--max-points", "100")
     assert rc == 2 and "JAXCTCR_MAX_MEMORY" in one_line(err)
-    from jaxctcr._limits import parse_size, resolve
+    from jaxctcr._core.limits import parse_size, resolve
     assert parse_size("8G") == 8 * 2**30 and parse_size("512MiB") == 512 * 2**20 and parse_size("1e3") == 1000
     lim = resolve(environ={"JAXCTCR_MAX_MEMORY": "2G", "JAXCTCR_MAX_SAMPLES": "1e3"})
     assert lim.max_memory == 2 * 2**30 and lim.max_samples == 1000 and lim.max_points == 10**8
@@ -489,7 +489,7 @@ def test_command_contexts_live_for_one_command(tmp_path, capsys):
     import contextlib
 
     from jaxctcr import cli
-    from jaxctcr._files import output_lock
+    from jaxctcr._core.files import output_lock
 
     target = tmp_path / "r.h5"
     with contextlib.ExitStack() as stack:

@@ -1,4 +1,4 @@
-"""The result conventions of issue 15 (jaxctcr._results): every public result is an immutable value
+"""The result conventions of issue 15 (jaxctcr._core.results): every public result is an immutable value
 with ``to_json()``, and that JSON is the one the command line prints. References: Lambert W for the
 scalar roots (Corless et al. 1996; x' = -x(t - tau) has its rightmost root W_0(-tau)/tau), and each
 result's own arrays for the JSON (the JSON must say what the arrays say, NaN as null)."""
@@ -12,7 +12,7 @@ import scipy.special
 
 import jaxctcr
 from jaxctcr import DelaySystem
-from jaxctcr._results import jsonable
+from jaxctcr._core.results import jsonable
 
 #: public result classes: (name, "dataclass" or "namedtuple")
 RESULTS = [
@@ -120,7 +120,7 @@ def test_stability_map_json_and_replace():
 
 
 def test_fast_grid_json_and_settings():
-    from jaxctcr._grid import delay_grid
+    from jaxctcr._core.grid import delay_grid
     pts = delay_grid(2, np.linspace(0.0, 0.12, 12), np.linspace(0.0, 0.1, 12))[0]
     fg = jaxctcr.fast_rightmost_grid(jaxctcr.cart_pendulum(), pts, mode="certified", coarse_stride=(4, 4))
     out = fg.to_json()

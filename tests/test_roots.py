@@ -7,7 +7,7 @@ import scipy.special
 
 import jaxctcr
 from jaxctcr import DelaySystem, QuasiPolynomial, rightmost_roots, count_right_roots
-from jaxctcr._spectral import numpy_generator_matrix
+from jaxctcr._roots.spectral import numpy_generator_matrix
 
 from conftest import det_characteristic
 
@@ -153,8 +153,8 @@ def test_batched_equals_single_point(rig):
 
 
 def test_second_call_does_not_recompile(rig):
-    from jaxctcr._roots import _polish_kernel
-    from jaxctcr._spectral import rightmost_eigenvalues
+    from jaxctcr._roots.rightmost import _polish_kernel
+    from jaxctcr._roots.spectral import rightmost_eigenvalues
     taus = np.array([[0.01, 0.02], [0.03, 0.04]])
     rightmost_roots(rig, taus)
     sizes = (_polish_kernel(30)._cache_size(), rightmost_eigenvalues._cache_size())
@@ -165,7 +165,7 @@ def test_second_call_does_not_recompile(rig):
 
 def test_float32_refused_by_kernels(rig):
     import jax.numpy as jnp
-    from jaxctcr._charfun import characteristic, QPArrays
+    from jaxctcr._charfun.quasipoly import characteristic, QPArrays
     qp32 = QPArrays(jnp.ones((2, 3), dtype=jnp.float32), jnp.zeros((2, 2), dtype=jnp.float32))
     with pytest.raises(TypeError, match="float64"):
         characteristic(qp32, 1.0 + 0j, jnp.zeros(2, dtype=jnp.float32))
@@ -206,7 +206,7 @@ def test_double_root_is_flagged():
 def test_certificate_line_never_above_zero_or_the_kth_root():
     # the line may sit in any gap below min(Re s_k, 0) (even one that straddles Re s = 0 must be cut
     # at 0, so that NU is covered by the count), away from every root, with a consistent count
-    from jaxctcr._roots import _certificate_lines
+    from jaxctcr._roots.rightmost import _certificate_lines
     mult = np.ones((1, 4), dtype=np.int64)
     for roots, bound in ((np.array([[5.0 + 0j, -0.1 + 0j, -3.0 + 1j, np.nan]]), 0.0),
                          (np.array([[5.0 + 0j, -3.0 + 1j, np.nan, np.nan]]), 0.0),

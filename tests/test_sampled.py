@@ -1,4 +1,4 @@
-"""Sampled-data stability (jaxctcr._sampled) against independent references.
+"""Sampled-data stability (jaxctcr._schedule.sampled) against independent references.
 
 * the lifted state matrix of the digital loop, built here from its one-step map (no polynomial);
 * the discrete closed loop Ad - Bd K at zero delay;
@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 
 from jaxctcr import cart_pendulum, rightmost_roots
-from jaxctcr._sampled import (
+from jaxctcr._schedule.sampled import (
     sampled_characteristic_polynomial,
     sampled_map,
     sampled_spectral_radius,
     zoh_discretise,
 )
-from jaxctcr._simulate import simulate
+from jaxctcr._sim.simulate import simulate
 
 H = 1e-3
 RIG = cart_pendulum()
@@ -141,7 +141,7 @@ def test_bad_input_names_the_fix():
 
 
 def test_compare_with_continuous():
-    from jaxctcr._sampled import compare_with_continuous
+    from jaxctcr._schedule.sampled import compare_with_continuous
 
     pts = np.array([[0.007, 0.007], [0.030, 0.007], [0.030, 0.009]])
     cmp = compare_with_continuous(sampled_spectral_radius(pts))

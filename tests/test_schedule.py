@@ -17,8 +17,8 @@ import pytest
 
 import jaxctcr
 from jaxctcr import cli
-from jaxctcr._sched_margin import _spectral_margin
-from jaxctcr._schedule import (SampledModelUnavailable, ScheduleError, SnapError, _Engine, decay_gradient,
+from jaxctcr._schedule.margin import _spectral_margin
+from jaxctcr._schedule.schedule import (SampledModelUnavailable, ScheduleError, SnapError, _Engine, decay_gradient,
                                schedule)
 
 from conftest import det_characteristic
@@ -160,7 +160,7 @@ def test_robust_box_lies_in_one_pocket(rig, robust):
     # NU = 0 over the box by the argument principle ...
     assert np.all(jaxctcr.count_right_roots(rig, pts, 0.0) == 0)
     # ... and by the CTCR NU map (D-subdivision over the crossing curves)
-    from jaxctcr._regions import stability_map
+    from jaxctcr._ctcr.regions import stability_map
     smap = stability_map(rig, g1, g2)
     assert np.all(smap.nu == 0)
     # the reported worst case is not optimistic: no grid point of the box is worse
@@ -222,7 +222,7 @@ def test_snapping_says_when_it_cannot():
 
 def test_sampled_model_reselects_on_the_digital_loop(rig):
     try:
-        from jaxctcr._sampled import sampled_spectral_radius
+        from jaxctcr._schedule.sampled import sampled_spectral_radius
     except ImportError:
         with pytest.raises(SampledModelUnavailable, match="sampled"):
             schedule(rig, T1, SMALL, model="sampled", grid=30)
@@ -323,7 +323,7 @@ def test_cli_schedule_json(capsys):
 
 
 def test_cli_uncertainty_selects_robust(capsys, monkeypatch, robust):
-    import jaxctcr._schedule as sched
+    import jaxctcr._schedule.schedule as sched
     seen = {}
 
     def fake(system, inherent, window, **kwargs):
@@ -361,8 +361,8 @@ def test_schedule_on_the_matrix_path_equals_the_expansion_path():
     matrix path (det Delta by LU, no expansion; the engine sends its points unpadded there): the
     same delay and the same certified Re(s_dom) as the same system given as its expanded
     quasi-polynomial (the second method)."""
-    from jaxctcr import _matrix
-    from jaxctcr._system import as_linear_dde, to_quasi_polynomial
+    from jaxctcr._charfun import matrix as _matrix
+    from jaxctcr._core.system import as_linear_dde, to_quasi_polynomial
 
     plat = jaxctcr.platoon(4)
     assert _matrix.uses_matrix_path(as_linear_dde(plat))
@@ -376,8 +376,8 @@ def test_schedule_on_the_matrix_path_equals_the_expansion_path():
 def test_nonsmooth_note_lists_only_the_tied_roots():
     # a local model whose active tolerance (2 |grad| radius) takes in a root far below the tie: the
     # note, nonsmooth and active_roots name only the two pieces that share the worst real part
-    from jaxctcr._sched_local import _Model
-    from jaxctcr._schedule import _optimum
+    from jaxctcr._schedule.local import _Model
+    from jaxctcr._schedule.schedule import _optimum
     roots = np.array([-2.2518321 + 0.0016j, -2.2518319 + 0.0j, -5.83607 + 0.0j])
     grads = np.array([[40.0, -3.0], [-25.0, 8.0], [90.0, 60.0]])
     mdl = _Model(tau=np.array([0.03, 0.02]), value=-2.2518319, values=roots.real, grads=grads, roots=roots,

@@ -13,7 +13,7 @@ import pytest
 SCRIPT = textwrap.dedent("""
     import json, numpy as np, jax, jaxctcr
     from jax.sharding import Mesh
-    from jaxctcr._fastgrid import fast_rightmost_grid
+    from jaxctcr._maps.fastgrid import fast_rightmost_grid
     assert len(jax.devices()) == 4, jax.devices()
     rig = jaxctcr.cart_pendulum()
     pts = jaxctcr.delay_grid(2, np.linspace(0, 0.18, 37), np.linspace(0, 0.17, 29))[0]

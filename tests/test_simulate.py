@@ -1,4 +1,4 @@
-"""The time-domain rig (jaxctcr._simulate): physics sanity, model agreement, the paper's claims.
+"""The time-domain rig (jaxctcr._sim.simulate): physics sanity, model agreement, the paper's claims.
 
 References, each independent of the simulator:
 * the Lagrangian of eqs. (1)-(2): energy and horizontal momentum are conserved without friction,
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from jaxctcr import RigParams, cart_pendulum, rightmost_roots
-from jaxctcr._simulate import (
+from jaxctcr._sim.simulate import (
     BOUNDS,
     DISTURBANCE_SIZES,
     STICK_VELOCITY,

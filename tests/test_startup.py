@@ -62,14 +62,14 @@ def test_import_is_lazy_and_the_public_names_are_unchanged():
         from jaxctcr import DelaySystem, load_system
         light = "jax" not in sys.modules
         from jaxctcr import dominant_map, x64
-        import jaxctcr._maps as M, jaxctcr._charfun as C
+        import jaxctcr._maps.results as M, jaxctcr._charfun.quasipoly as C
         same = dominant_map is M.dominant_map and x64 is C.x64
         resolved = all(getattr(jaxctcr, n) is not None for n in names + ['x64', 'LinearDDE', 'zero_delay_matrix', 'parse_grid', 'delay_grid', 'certify_counts', 'check_proposition2', 'Proposition2Check', 'zoh_discretise', 'sampled_characteristic_polynomial', 'describe_file', 'parse_disturbance', 'linear_model', 'lqr_gain', 'BOUNDS', 'DISTURBANCE_SIZES', 'VELOCITY_BANDWIDTH', 'VOLTAGE_LIMIT', 'THETA_RESOLUTION', 'X_RESOLUTION'])
         star = {}
         exec("from jaxctcr import *", star)
         star = sorted(n for n in star if not n.startswith("_"))
         print("RESULT " + json.dumps(dict(lazy=lazy, light=light, names=names, same=same, resolved=resolved,
-                                          star=star, roots_module=type(jaxctcr._roots).__name__,
+                                          star=star, roots_module=type(jaxctcr._roots.rightmost).__name__,
                                           version=jaxctcr.__version__)))
     """)
     assert out["lazy"] and out["light"]
@@ -146,7 +146,7 @@ def test_compilation_cache_is_on_before_the_first_compile(tmp_path):
         print("RESULT " + json.dumps(dict(on=on, files=len(files), n=float(n[0]))))
     """, JAXCTCR_CACHE_DIR=str(folder))
     assert out["on"] == str(folder) and out["files"] > 0 and out["n"] == 2.0
-    for code in ("from jaxctcr._batching import Runner\nimport jax", "import jax\nimport jaxctcr",
+    for code in ("from jaxctcr._runtime.batching import Runner\nimport jax", "import jax\nimport jaxctcr",
                  "import jaxctcr.cli\nimport jax.numpy"):
         got = _python(code + "\nimport json\nprint('RESULT ' + json.dumps(jax.config.jax_compilation_cache_dir))",
                       JAXCTCR_CACHE_DIR=str(tmp_path / "other"))

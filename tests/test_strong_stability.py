@@ -1,5 +1,5 @@
 """The rigorous closed-polydisc strong-stability test of a quasi-polynomial's difference operator
-(jaxctcr._neutral_ctcr.polydisc_test, strong_stability). References are independent of the code:
+(jaxctcr._ctcr.neutral.polydisc_test, strong_stability). References are independent of the code:
 
 * P = 1 - a z1 - b z2 (real a, b): zero-free on the closed bidisc iff |a| + |b| < 1 (|a z1 + b z2| <= |a| + |b|
   with equality at z = (sgn a, sgn b)).
@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from jaxctcr import DelaySystem, NeutralSystemError, to_quasi_polynomial
-from jaxctcr._neutral_ctcr import disc_zero_count, polydisc_test, strong_stability, fan
-from jaxctcr._system import QuasiPolynomial
+from jaxctcr._ctcr.neutral import disc_zero_count, polydisc_test, strong_stability, fan
+from jaxctcr._core.system import QuasiPolynomial
 
 K2 = [[0, 0], [1, 0], [0, 1]]
 
@@ -43,7 +43,7 @@ def test_cross_term_closed_form(a, b, c):
 
 
 def test_torus_passes_but_interior_zero():
-    from jaxctcr._neutral_ctcr import torus_min_lower
+    from jaxctcr._ctcr.neutral import torus_min_lower
     for a, K in [([1.0, 0.5, -2.0], K2), ([1.0, -2.0], [[0, 0], [1, 1]])]:
         assert torus_min_lower(a, K)[0] > 0.4                   # zero-free on T^2
         r = polydisc_test(a, K)

@@ -68,7 +68,7 @@ def test_corrupt_checkpoint_is_reported_not_overwritten(tmp_path, capsys):
 
 def test_checkpoint_of_another_grid_is_refused(tmp_path, capsys):
     out = tmp_path / "m.h5"
-    jaxctcr._sweep._create_partial(str(out) + ".partial", jaxctcr.cart_pendulum(), np.linspace(0, 0.1, 3),
+    jaxctcr._maps.sweep._create_partial(str(out) + ".partial", jaxctcr.cart_pendulum(), np.linspace(0, 0.1, 3),
                                    np.linspace(0, 0.1, 3), (1, 2), {}, "other", 2).close()
     assert cli.main(["map", "cart-pendulum", *GRID, "--out", str(out), "--resume"]) == 2
     assert "different system, grid" in capsys.readouterr().err

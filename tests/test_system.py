@@ -174,7 +174,7 @@ def test_strict_system_files(tmp_path, content, msg):
 
 
 def test_unknown_fields_warn_naming_them(tmp_path):
-    from jaxctcr._system import SystemFileWarning
+    from jaxctcr._core.system import SystemFileWarning
 
     path = tmp_path / "s.json"
     path.write_text('{' + _SS + ', "delays": [0.1], "name": "mine"}')
@@ -197,7 +197,8 @@ def test_the_system_is_prepared_once_and_shared_by_every_layer(monkeypatch, tmp_
     map with its CTCR regions builds one LinearDDE and expands the determinant once (issue 15:
     it was re-derived 16 times)."""
     import jaxctcr
-    from jaxctcr import _charfun, _system
+    from jaxctcr._charfun import quasipoly as _charfun
+    from jaxctcr._core import system as _system
 
     rig = jaxctcr.cart_pendulum()
     d = _system.as_linear_dde(rig)

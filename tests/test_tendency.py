@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 import jaxctcr
-from jaxctcr._charfun import newton_polish, qp_arrays, x64
-from jaxctcr._crossing import crossing_curves
-from jaxctcr._tendency import check_proposition2, root_tendency
+from jaxctcr._charfun.quasipoly import newton_polish, qp_arrays, x64
+from jaxctcr._ctcr.curves import crossing_curves
+from jaxctcr._ctcr.tendency import check_proposition2, root_tendency
 
 TWO_PI = 2 * np.pi
 
@@ -115,7 +115,7 @@ def test_large_point_sets_reuse_one_compiled_size(rig):
     17000 and 17001 points compile no shape of their own (the old code passed them whole: a new
     compilation for every curve count, ~1 s each), and chunking changes no value (each point against
     the same point computed in a small batch)."""
-    from jaxctcr import _tendency
+    from jaxctcr._ctcr import tendency as _tendency
 
     rng = np.random.default_rng(3)
     taus = rng.uniform(0.0, 0.2, (17001, 2))

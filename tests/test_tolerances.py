@@ -1,10 +1,10 @@
-"""Issue 15: the one "whole number of steps" rule (``jaxctcr._tolerances``)."""
+"""Issue 15: the one "whole number of steps" rule (``jaxctcr._core.tolerances``)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from jaxctcr._tolerances import steps_from, steps_up_to, whole_multiple
+from jaxctcr._core.tolerances import steps_from, steps_up_to, whole_multiple
 
 
 def test_whole_multiple_allows_one_ppm_and_no_more():

@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 import jaxctcr
-from jaxctcr import _sweep, cli
+from jaxctcr import cli
+from jaxctcr._maps import sweep as _sweep
 from jaxctcr import hw as H
-from jaxctcr._protocol import load_key
+from jaxctcr.hw.protocol import load_key
 
 G1, G2 = np.linspace(0.0, 0.06, 4), np.linspace(0.0, 0.05, 3)
 N_TILES = 4
@@ -306,7 +307,7 @@ QP_HUGE = {"kind": "quasi-polynomial", "terms": [{"coeffs": [1.0, 2.0], "exponen
 def test_regions_stage_of_a_huge_exponent_is_refused_at_once(tmp_path, capsys):
     import time
 
-    from jaxctcr._limits import regions_estimate
+    from jaxctcr._core.limits import regions_estimate
 
     sysfile = tmp_path / "qp.json"
     sysfile.write_text(json.dumps(QP_HUGE))

@@ -1,4 +1,4 @@
-"""One validation module (issue 15): the argument checks live in jaxctcr._validate, with one rule for
+"""One validation module (issue 15): the argument checks live in jaxctcr._core.validate, with one rule for
 each kind of value, and the public functions refuse bad values before computing anything.
 
 Before the move the integer checks differed per function: ``schedule(starts=True)``,
@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 import jaxctcr
-from jaxctcr import _grid, _system, _validate
+from jaxctcr._core import grid as _grid
+from jaxctcr._core import system as _system
+from jaxctcr._core import validate as _validate
 
 
 @pytest.mark.parametrize("bad", [True, False, 0, -3, 2.0, "2", None, np.bool_(True)])
@@ -52,7 +54,7 @@ def test_one_home_for_each_check():
     assert _grid.check_fix is _validate.check_fix
     assert _grid.check_mode is _validate.check_mode
     assert _grid.MAP_MODES is _validate.MAP_MODES
-    from jaxctcr import _cross_problem
+    from jaxctcr._ctcr import problem as _cross_problem
     assert _cross_problem.check_fix is _validate.check_fix
 
 

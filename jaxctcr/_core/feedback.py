@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 # the private system layer, in one place
-from .. import _system as _S
+from . import system as _S
 
 DelaySystem = _S.DelaySystem
 SystemFileError = _S.SystemFileError

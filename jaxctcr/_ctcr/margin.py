@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 
 # the package's private layers, in one place
-from .. import _system as _S
-from .._results import FieldsJson, json_number
+from .._core import system as _S
+from .._core.results import FieldsJson, json_number
 
 #: The largest phase change of any term between neighbouring grid samples (rad).
 PHASE_STEP = 0.25

@@ -50,7 +50,7 @@ def add_parser(subparsers):
 
 
 def _check_out(path, overwrite):
-    from .._files import FilePolicyError, check_folder
+    from .._core.files import FilePolicyError, check_folder
 
     check_folder(path, "--out")
     if not os.path.lexists(path):
@@ -72,8 +72,8 @@ def _check_out(path, overwrite):
 def run(args) -> int:
     import numpy as np
 
-    from .._errors import JaxctcrError
-    from .._files import atomic_path, check_distinct, check_plot_target, save_figure
+    from .._core.errors import JaxctcrError
+    from .._core.files import atomic_path, check_distinct, check_plot_target, save_figure
     from .pipeline import identify
 
     try:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .._errors import JaxctcrError, JaxctcrWarning
+from .._core.errors import JaxctcrError, JaxctcrWarning
 
 
 class IdentificationError(JaxctcrError, ValueError):

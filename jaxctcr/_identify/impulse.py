@@ -1,7 +1,7 @@
 """Fig. 2's validation: the identified model's response to the recorded voltage, against the
 recorded impulse response of the whole uncontrolled rig (from rest at theta = pi).
 
-The model is the simulation's plant (:mod:`jaxctcr._sim_kernel`: eqs. (1)-(2), the motor eq. (5),
+The model is the simulation's plant (:mod:`jaxctcr._sim.kernel`: eqs. (1)-(2), the motor eq. (5),
 the cart's Coulomb friction with Karnopp stiction, eq. (7), and the hub's eqs. (11)-(12)), the
 recorded V held over each sample, RK4 at h / ``SUBSTEPS``, started from the first recorded sample
 at rest. The validation error is the RMS difference of x and of theta over the recording.
@@ -16,9 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._charfun import x64
-from .._sim_kernel import _Config, _Params, _rhs
-from .._simulate import STICK_VELOCITY
+from .._charfun.quasipoly import x64
+from .._sim.kernel import _Config, _Params, _rhs
+from .._sim.simulate import STICK_VELOCITY
 from .estimate import rms
 
 SUBSTEPS = 10

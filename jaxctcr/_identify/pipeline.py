@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .._rig import RigParams
+from .._examples.rig import RigParams
 from .cart import combine_steps, fit_ramp, fit_step
 from .errors import IdentificationError
 from .estimate import Estimate, measured

@@ -12,8 +12,8 @@ from typing import Mapping
 
 import numpy as np
 
-from .._rig import RigParams, cart_pendulum
-from .._system import SystemFileError
+from .._examples.rig import RigParams, cart_pendulum
+from .._core.system import SystemFileError
 from .errors import IdentificationWarning
 from .estimate import Estimate
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.optimize
 
-from .._charfun import x64
+from .._charfun.quasipoly import x64
 from .errors import IdentificationError
 from .estimate import jacobian_cov, ols, rms
 

@@ -96,7 +96,7 @@ def _points(args, m: int):
 
 
 def _check_json_target(path, overwrite: bool):
-    from .._files import check_folder
+    from .._core.files import check_folder
     from .linear import FORMAT
 
     check_folder(path, "--out")

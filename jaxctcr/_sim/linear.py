@@ -35,9 +35,9 @@ from typing import Any, Callable
 import numpy as np
 
 # the package's private layers, in one place
-from .. import _system as _S
-from .._results import json_number
-from .._validate import check_taus, integer, number
+from .._core import system as _S
+from .._core.results import json_number
+from .._core.validate import check_taus, integer, number
 
 #: The forcings of :func:`simulate_linear`.
 FORCINGS = (None, "step", "impulse")
@@ -327,7 +327,7 @@ def simulate_linear(system, taus, duration: float, *, history=None, forcing: str
 # --------------------------------------------------------------------------------------------
 
 def _run(A0, A, N, w, jump, hist, h, dt, steps, nh):
-    from .._charfun import x64
+    from .._charfun.quasipoly import x64
 
     with x64():
         return np.asarray(_compiled(steps, nh, N is not None)(
@@ -419,8 +419,8 @@ def write_linear_simulation(path: str | os.PathLike, sim: LinearSimulation) -> s
     renamed into place). HDF5: datasets t (s), taus (s), x (P, N + 1, n), summary/decay_rate_fit
     (1/s), summary/max_abs_state; attributes format, kind ("simulation"), system, settings, labels,
     notes, jaxctcr_version. Returns the path."""
-    from .._files import atomic_path
-    from .._io import atomic_h5, _version
+    from .._core.files import atomic_path
+    from .._maps.io import atomic_h5, _version
 
     path = os.fspath(path)
     if path.lower().endswith(".json"):

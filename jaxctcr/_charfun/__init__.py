@@ -1,0 +1,1 @@
+"""The characteristic function: quasi-polynomials, real-coefficient forms, the matrix path."""

@@ -1,0 +1,149 @@
+"""Real-arithmetic single-point kernels of the characteristic quasi-polynomial (eq. (20)).
+
+CE(s; tau) = sum_k p_k(s) e^{-s h_k} and dCE/ds at s = x + iy in real arithmetic, Horner form,
+terms unrolled: the form the grid continuation (:mod:`jaxctcr._maps.fastgrid`) and the rigorous
+argument-principle walk (:mod:`jaxctcr._certify.certificate`) evaluate millions of times. The complex
+twin used by the per-point path is :mod:`jaxctcr._charfun.quasipoly`; tests check that the two agree.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+# sin and cos together (fdlibm's Cody-Waite reduction by pi/2 in three parts and its kernel
+# polynomials on [-pi/4, pi/4]): within 1 ulp of libm for |x| < 1e6, ~10x cheaper than XLA's
+# separate sin and cos on CPU, which dominated every evaluation of CE.
+_PIO2 = (1.57079632673412561417e+00, 6.07710050630396597660e-11, 2.02226624871116645580e-21)
+_SIN = (-1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04,
+        2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10)
+_COS = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05,
+        -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11)
+
+
+def _sincos(x):
+    """(sin x, cos x) for float64 x."""
+    k = jnp.round(x * (2.0 / np.pi))
+    r = ((x - k * _PIO2[0]) - k * _PIO2[1]) - k * _PIO2[2]
+    z = r * r
+    ps = _SIN[5]
+    for c in _SIN[4::-1]:
+        ps = ps * z + c
+    pc = _COS[5]
+    for c in _COS[4::-1]:
+        pc = pc * z + c
+    sr = r + r * z * ps
+    cr = 1.0 - 0.5 * z + z * z * pc
+    q = k - 4.0 * jnp.floor(k * 0.25)
+    s = jnp.where(q == 0, sr, jnp.where(q == 1, cr, jnp.where(q == 2, -sr, -cr)))
+    c = jnp.where(q == 0, cr, jnp.where(q == 1, -sr, jnp.where(q == 2, -cr, sr)))
+    return s, c
+
+
+def _horner_real(row, x, y):
+    """p(s) and p'(s) at s = x + iy in real arithmetic (Horner); row: coefficients, highest first.
+    Returns (pr, pi, dr, di) (:func:`_horner_real2` without the second derivative, which the
+    compiler drops: the same operations)."""
+    return _horner_real2(row, x, y)[:4]
+
+
+def _ce_ds(coeffs, h, x, y):
+    """CE, dCE/ds and the backward-error scale sum_k sum_i |c_ki| |s|^i |e^{-s h_k}| at s = x + iy
+    for one delay point.
+
+    coeffs (K, n+1) highest degree first, term 0 delay-free; h (K,) the term delays.
+    Returns (fr, fi, gr, gi, scale)."""
+    K, n1 = coeffs.shape
+    trig = [None]
+    mags = [None]
+    for k in range(1, K):
+        mag = jnp.exp(-x * h[k])
+        sn, cs = _sincos(y * h[k])
+        trig.append((mag * cs, -mag * sn))
+        mags.append(mag)
+    r = jnp.sqrt(x * x + y * y)
+    fr = fi = gr = gi = scale = None
+    for k in range(K):
+        pr, pi, dr, di = _horner_real([coeffs[k, i] for i in range(n1)], x, y)
+        # backward-error scale of the term: sum_i |c_ki| |s|^i |e^{-s h_k}| (see
+        # jaxctcr._charfun.quasipoly.characteristic_and_ds)
+        a = _hpoly(jnp.abs(coeffs[k]), r)
+        if k == 0:
+            tr, ti, qr, qi = pr, pi, dr, di
+        else:
+            er, ei = trig[k]
+            tr, ti = pr * er - pi * ei, pr * ei + pi * er
+            ur, ui = dr - h[k] * pr, di - h[k] * pi
+            qr, qi = ur * er - ui * ei, ur * ei + ui * er
+            a = a * mags[k]
+        if k == 0:
+            fr, fi, gr, gi, scale = tr, ti, qr, qi, a
+        else:
+            fr, fi, gr, gi, scale = fr + tr, fi + ti, gr + qr, gi + qi, scale + a
+    return fr, fi, gr, gi, scale
+
+
+def _ce_ds_line(coeffs, h, mags, scale_poly, x, y):
+    """:func:`_ce_ds` on a vertical line Re s = x where the per-line factors are known:
+    mags (K,) = e^{-x h_k} (mags[0] unused) and scale_poly (n+1,) = sum_k |c_k| mags_k (so the
+    scale is one Horner). CE and dCE/ds are computed exactly as by :func:`_ce_ds` (the same
+    operations, bit for bit); the scale may differ from it by rounding."""
+    K, n1 = coeffs.shape
+    fr = fi = gr = gi = None
+    for k in range(K):
+        pr, pi, dr, di = _horner_real([coeffs[k, i] for i in range(n1)], x, y)
+        if k == 0:
+            fr, fi, gr, gi = pr, pi, dr, di
+            continue
+        sn, cs = _sincos(y * h[k])
+        er, ei = mags[k] * cs, -mags[k] * sn
+        tr, ti = pr * er - pi * ei, pr * ei + pi * er
+        ur, ui = dr - h[k] * pr, di - h[k] * pi
+        qr, qi = ur * er - ui * ei, ur * ei + ui * er
+        fr, fi, gr, gi = fr + tr, fi + ti, gr + qr, gi + qi
+    return fr, fi, gr, gi, _hpoly(scale_poly, jnp.sqrt(x * x + y * y))
+
+
+def _horner_real2(row, x, y):
+    """:func:`_horner_real` with the second derivative: (pr, pi, dr, di, d2r, d2i), p'' = 2 * the
+    third accumulator of the Horner scheme."""
+    pr = jnp.zeros_like(x)
+    pi = jnp.zeros_like(x)
+    dr = jnp.zeros_like(x)
+    di = jnp.zeros_like(x)
+    er = jnp.zeros_like(x)
+    ei = jnp.zeros_like(x)
+    for c in row:
+        er, ei = er * x - ei * y + dr, er * y + ei * x + di
+        dr, di = dr * x - di * y + pr, dr * y + di * x + pi
+        pr, pi = pr * x - pi * y + c, pr * y + pi * x
+    return pr, pi, dr, di, 2.0 * er, 2.0 * ei
+
+
+def _ce_ds2_line(coeffs, h, mags, scale_poly, x, y):
+    """:func:`_ce_ds_line` with the second derivative: (fr, fi, gr, gi, g2r, g2i, scale), where
+    d^2 CE / ds^2 = sum_k (p_k'' - 2 h_k p_k' + h_k^2 p_k) e^{-s h_k}."""
+    K, n1 = coeffs.shape
+    fr = fi = gr = gi = qr = qi = None
+    for k in range(K):
+        pr, pi, dr, di, er, ei = _horner_real2([coeffs[k, i] for i in range(n1)], x, y)
+        if k == 0:
+            fr, fi, gr, gi, qr, qi = pr, pi, dr, di, er, ei
+            continue
+        sn, cs = _sincos(y * h[k])
+        cr, ci = mags[k] * cs, -mags[k] * sn
+        hk = h[k]
+        ur, ui = dr - hk * pr, di - hk * pi
+        vr, vi = er - 2.0 * hk * dr + hk * hk * pr, ei - 2.0 * hk * di + hk * hk * pi
+        fr, fi = fr + pr * cr - pi * ci, fi + pr * ci + pi * cr
+        gr, gi = gr + ur * cr - ui * ci, gi + ur * ci + ui * cr
+        qr, qi = qr + vr * cr - vi * ci, qi + vr * ci + vi * cr
+    return fr, fi, gr, gi, qr, qi, _hpoly(scale_poly, jnp.sqrt(x * x + y * y))
+
+
+def _hpoly(c, r):
+    """Horner evaluation of a real polynomial (coefficients c, highest first) at real r."""
+    v = jnp.zeros_like(r)
+    for i in range(c.shape[0]):
+        v = v * r + c[i]
+    return v

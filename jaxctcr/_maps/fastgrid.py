@@ -1,0 +1,1113 @@
+"""Fast and certified rightmost-root grids: eig on a coarse grid, Newton everywhere else.
+
+The per-point robust path (:func:`jaxctcr.rightmost_roots`) spends ~0.7 ms a point in LAPACK's
+eig. On a grid most of that is wasted: the roots move continuously with the delays, so the
+roots of a point's neighbours are excellent Newton starts. This module computes a grid in three
+stages:
+
+1. **coarse** -- the ``keep`` rightmost roots (one per conjugate pair) on a coarse sub-grid
+   (every ``stride``-th index of each axis, plus the last) by the certified robust path;
+2. **hierarchical refinement** -- the stride is halved axis by axis; each new point polishes,
+   by Newton on CE(s; tau) (eq. (20), Horner form in real arithmetic), the roots of its two
+   already-known neighbours at distance ``stride/2`` along the refined axis, deduplicates them
+   and keeps the ``keep`` rightmost. Every point of the final grid is computed once, from
+   neighbours at most half a stride away (so the roots move little and 5-8 iterations suffice);
+3. **certificate** (``certified`` mode) -- for every point an argument-principle count of the
+   roots right of a line Re s = sigma placed in a gap below the tracked roots (and below 0, so
+   that NU is exact), along the line with *rigorous adaptive steps*: on [w, w + t] a Taylor bound
+   |CE(w + t) - CE(w)| <= |CE'(w)| t + M t^2 / 2, with M a bound on |CE''| over the segment
+   from the absolute values of the coefficients, is kept below |CE(w)| / 2, so CE cannot vanish
+   on the segment and its phase moves by less than pi/6: the unwrapped phase is exact, not
+   sampled. Past the dominance radius the delay-free term dominates and the rest of the phase
+   change is closed-form (as in :func:`jaxctcr.count_right_roots`). A point is certified when
+   the count equals the tracked roots right of sigma; every other point (a missed root, a line
+   too close to a root, a multiple root) is recomputed on the robust path. The points are first
+   grouped into boxes of GRID_BOX x GRID_BOX neighbours with one walk per box, at its centre and on
+   a line in the gap common to the box, that proves the count right of the line for every delay
+   point of the box (:mod:`jaxctcr._certify.walk`, "one walk for a box of delays"); a point is certified
+   by it only where that count equals its own tracked roots right of the line and the line lies
+   below 0 and below its rightmost root; every other point is walked on its own.
+
+Every per-point kernel is a single-point function vmapped once and run in fixed-size chunks
+(static shapes, one compilation per chunk size), float64 / complex128 throughout. With
+``mesh=`` (a :class:`jax.sharding.Mesh`) the chunks are split over the mesh's devices by
+``shard_map`` (no communication: points are independent); the coarse eig stage runs on the
+default device (on a GPU the eig is the slow part, so it is kept to the coarse grid). The mesh may
+span processes (``jax.distributed``): each process then runs this driver on the whole grid, the
+kernels' results are all-gathered, and what a process computes by itself (the coarse eig, the robust
+recomputations) is replaced by process 0's copy (:meth:`Runner.agree`), so that every process
+holds the same grid and makes the same calls.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+import warnings
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._roots.axis import AXIS_CLUSTER
+from .._runtime.batching import Runner, to_device
+from .._runtime.cache import CachedKernel
+from .._core.results import jsonable
+from .._certify.certificate import (DEFAULT_CHUNK, _line_batch, _no_states, _p0_roots, _walk_counts, _walk_start_batch,
+                           _walk_transfer_batch)
+from .._charfun.quasipoly import qp_arrays, require_f64, with_x64
+from .._runtime.progress import progress_bar
+from .._charfun.realce import _ce_ds, _horner_real, _sincos
+from .._roots.rightmost import ORDER_LADDER, RESIDUAL_TOL, rightmost_roots
+from .._core.system import as_linear_dde
+from .._core.validate import check_taus, integer
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+    from .._core.system import DelaySystem
+    from .._core.system import QuasiPolynomial
+
+#: The error bound of a tracked root (relative to max(1, |r|)) below which NU is counted on
+#: Re s = 0 rather than read from its sign (:func:`_grid_near_axis`).
+GRID_AXIS_SIMPLE = 1e-6
+#: Certificate budget per grid point, in passes of 16 adaptive steps (1024 steps).
+GRID_AP_PASSES = 64
+#: The certificate walks once per box of GRID_BOX x GRID_BOX neighbouring grid points (at the box's
+#: centre, on a line common to the box; :meth:`_GridRun.box_certify`); boxes of fewer than
+#: GRID_BOX_MIN points to walk go the per-point way (GRID_BOX_MIN above GRID_BOX^2: no boxes).
+GRID_BOX = 3
+GRID_BOX_MIN = 2
+#: The box walks' step budget (units of 16 steps; 128 steps: on the rig's 1000 x 1000 window a box
+#: walk that needs more nearly never finishes, and its points walk on their own anyway).
+GRID_BOX_PASSES = 8
+#: The points of a box whose walk failed resume their own walks where the box walk left off
+#: (:meth:`_GridRun.box_certify`); False: they walk from w = 0.
+GRID_RESUME = True
+#: ... where the box walk got at least this fraction of its way to omega_max (before that, the
+#: point's own per-point line from w = 0 is the cheaper walk: the box's line is lower).
+GRID_RESUME_FROM = 0.1
+#: Points per block of a refinement round (:meth:`_GridRun._refine_level`).
+REFINE_BLOCK = 65536
+#: Roots tracked per point (one member of each conjugate pair).
+DEFAULT_KEEP = 4
+#: Minimum number of coarse (eig) nodes per axis.
+DEFAULT_COARSE = 33
+#: Newton iterations: (refinement rounds with stride > 2, the last round).
+DEFAULT_ITERATIONS = (8, 6)
+#: Extra Newton iterations on the kept roots of every point.
+POLISH_ITERATIONS = 2
+#: Real predicted starts get this relative imaginary part (so Newton can leave the real axis).
+IMAG_NUDGE = 1e-3
+#: Neighbours "agree" when their predicted roots pair up within this (relative to max(1, |s|)).
+PAIR_TOL = 0.02
+#: Newton iterations from the averaged prediction of two agreeing neighbours.
+PAIR_ITERATIONS = 4
+#: Two roots closer than this (relative to max(1, |s|)) are the same root.
+DEDUPE_TOL = 1e-6
+#: The coarse grid is refined until one coarse step turns e^{-s h} by at most this (radians) at
+#: the largest |Im| of the rightmost root found on it (the rig window needs ~1.1 at 5.6 ms).
+COARSE_PHASE = 1.25
+#: A coarse node gets the smallest ladder order N >= omega * h_max / COARSE_RESOLUTION (omega: the
+#: largest |Im| of the rightmost root on the coarse grid; the rig window: 191 * 0.18 s / 2.5 < 16).
+COARSE_RESOLUTION = 2.5
+COARSE_MAX_ORDER = 48
+#: Collocation order of the coarse eig (68 x 68 for the rig: below LAPACK's cost jump at ~72).
+COARSE_ORDER = 16
+
+
+# --------------------------------------------------------------------------------------------
+# Single-point kernels (real arithmetic, Horner, terms unrolled)
+# --------------------------------------------------------------------------------------------
+
+def _newton(coeffs, h, s0, iterations: int):
+    """Newton on CE(.; tau) from s0 (complex scalar). Returns (s folded to Im >= 0, relative
+    residual). The loop carries one complex value, so XLA fuses each iteration into one loop."""
+
+    def body(_, s):
+        x, y = jnp.real(s), jnp.imag(s)
+        fr, fi, gr, gi, _ = _ce_ds(coeffs, h, x, y)
+        den = gr * gr + gi * gi
+        sr = (fr * gr + fi * gi) / den
+        si = (fi * gr - fr * gi) / den
+        ok = jnp.isfinite(sr) & jnp.isfinite(si)
+        sr = jnp.where(ok, sr, 0.0)
+        si = jnp.where(ok, si, 0.0)
+        # limit wild steps far from a root (keeps iterates bounded), as newton_polish does
+        step = jnp.sqrt(sr * sr + si * si)
+        lim = 10.0 * jnp.maximum(1.0, jnp.sqrt(x * x + y * y))
+        fac = jnp.where(step > lim, lim / jnp.where(step > 0, step, 1.0), 1.0)
+        return jax.lax.complex(x - sr * fac, y - si * fac)
+
+    s = jax.lax.fori_loop(0, iterations, body, jnp.asarray(s0, jnp.complex128))
+    x, y = jnp.real(s), jnp.imag(s)
+    fr, fi, _, _, scale = _ce_ds(coeffs, h, x, y)
+    resid = jnp.hypot(fr, fi) / jnp.maximum(scale, jnp.finfo(jnp.float64).tiny)
+    return jax.lax.complex(x, jnp.abs(y)), resid
+
+
+def _top_distinct(z, valid, keep: int):
+    """The `keep` distinct values of z (S,) of largest real part, rightmost first, NaN-padded."""
+    re = jnp.where(valid, jnp.real(z), -jnp.inf)
+    out = []
+    for _ in range(keep):
+        i = jnp.argmax(re)
+        zi = z[i]
+        ok = re[i] > -jnp.inf
+        out.append(jnp.where(ok, zi, jnp.nan + 0j))
+        close = jnp.abs(z - zi) <= DEDUPE_TOL * jnp.maximum(1.0, jnp.abs(zi))
+        re = jnp.where(close | ~ok, -jnp.inf, re)
+    return jnp.stack(out)
+
+
+def _pad4(z):
+    """Pad the last axis with NaN to a multiple of 4: XLA's CPU loops vectorise along the minor
+    axis, and a ragged one (e.g. 10 starts) ran 3x slower per start than 8 or 12."""
+    extra = -z.shape[-1] % 4
+    if not extra:
+        return z
+    return jnp.concatenate([z, jnp.full(z.shape[:-1] + (extra,), jnp.nan + 0j, z.dtype)], axis=-1)
+
+
+def _select_roots(coeffs, h, starts, iterations, keep: int):
+    """Newton from every start (S,), then the `keep` rightmost distinct converged roots, polished
+    once more (full precision even where convergence was slow); NaN-padded."""
+    starts = _pad4(starts)
+    ok0 = jnp.isfinite(starts)
+    s, resid = jax.vmap(lambda s0: _newton(coeffs, h, s0, iterations))(jnp.where(ok0, starts, 0.0))
+    valid = ok0 & jnp.isfinite(s) & (resid < RESIDUAL_TOL)
+    top = _pad4(_top_distinct(s, valid, keep))
+    ok = jnp.isfinite(top)
+    sp, rp = jax.vmap(lambda s0: _newton(coeffs, h, s0, POLISH_ITERATIONS))(jnp.where(ok, top, 0.0))
+    good = ok & jnp.isfinite(sp) & (rp < RESIDUAL_TOL)
+    return jnp.where(good, sp, jnp.where(ok, top, jnp.nan + 0j))[:keep]
+
+
+def _predict(coeffs, exponents, z, tau_from, tau_to):
+    """Euler predictor of a root z of CE(.; tau_from) at tau_to: z + ds/dtau . (tau_to - tau_from),
+    ds/dtau . dtau = -(dCE/dtau . dtau) / (dCE/ds),  dCE/dtau . dtau = -s sum_k p_k e^{-s h_k} dh_k
+    (eq. (22) with its sign). Real roots are nudged off the real axis, so that Newton (which
+    stays on the axis from a real start) can follow a pair of real roots that merge."""
+    h = exponents @ tau_from
+    dh = exponents @ (tau_to - tau_from)
+    x, y = jnp.real(z), jnp.imag(z)
+    K, n1 = coeffs.shape
+    dr_ = di_ = gr = gi = None
+    for k in range(K):
+        pr, pi, qr, qi = _horner_real([coeffs[k, i] for i in range(n1)], x, y)
+        if k > 0:
+            mag = jnp.exp(-x * h[k])
+            sn, cs = _sincos(y * h[k])
+            er, ei = mag * cs, -mag * sn
+            pr, pi = pr * er - pi * ei, pr * ei + pi * er          # p_k e_k
+            ur, ui = qr * er - qi * ei, qr * ei + qi * er          # p_k' e_k
+            qr, qi = ur - h[k] * pr, ui - h[k] * pi                # (p_k' - h_k p_k) e_k
+        tr, ti = pr * dh[k], pi * dh[k]
+        if k == 0:
+            dr_, di_, gr, gi = tr, ti, qr, qi
+        else:
+            dr_, di_, gr, gi = dr_ + tr, di_ + ti, gr + qr, gi + qi
+    # D = dCE/dtau . dtau = -z * sum_k p_k e_k dh_k ; step = -D / g = z * S / g
+    nr, ni = x * dr_ - y * di_, x * di_ + y * dr_
+    den = gr * gr + gi * gi
+    sr = (nr * gr + ni * gi) / den
+    si = (ni * gr - nr * gi) / den
+    mod = jnp.sqrt(sr * sr + si * si)
+    lim = 0.5 * jnp.maximum(1.0, jnp.sqrt(x * x + y * y))
+    fac = jnp.where(mod > lim, lim / jnp.where(mod > 0, mod, 1.0), 1.0)
+    ok = jnp.isfinite(sr) & jnp.isfinite(si)
+    xn = x + jnp.where(ok, sr * fac, 0.0)
+    yn = y + jnp.where(ok, si * fac, 0.0)
+    scale = jnp.maximum(1.0, jnp.sqrt(xn * xn + yn * yn))
+    yn = jnp.where(jnp.abs(yn) <= 1e-9 * scale, IMAG_NUDGE * scale, yn)
+    return jax.lax.complex(xn, yn)
+
+
+def _refine_point(coeffs, exponents, starts_lo, starts_hi, tau_lo, tau_hi, tau, iterations, keep: int):
+    """One grid point between two known neighbours: their roots, carried to tau by the Euler
+    predictor, then Newton and the `keep` rightmost distinct roots."""
+    ok = jnp.isfinite(starts_lo)
+    p_lo = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_lo, tau))(jnp.where(ok, starts_lo, 0.0))
+    p_lo = jnp.where(ok, p_lo, jnp.nan + 0j)
+    ok = jnp.isfinite(starts_hi)
+    p_hi = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_hi, tau))(jnp.where(ok, starts_hi, 0.0))
+    p_hi = jnp.where(ok, p_hi, jnp.nan + 0j)
+    # a complex rightmost pair x +- iy may split into two real roots near x +- y: Newton from
+    # x + iy finds one of them; start both from x +- y (real)
+    split = []
+    for p in (p_lo, p_hi):
+        x, y = jnp.real(p[0]), jnp.abs(jnp.imag(p[0]))
+        real_top = y <= 2.0 * IMAG_NUDGE * jnp.maximum(1.0, jnp.abs(p[0]))
+        split += [jnp.where(real_top, jnp.nan, x + y) + 0j, jnp.where(real_top, jnp.nan, x - y) + 0j]
+    starts = jnp.concatenate([p_lo, p_hi, jnp.stack(split)])
+    return _select_roots(coeffs, exponents @ tau, starts, iterations, keep)
+
+
+def _refine_pair_point(coeffs, exponents, starts_lo, starts_hi, tau_lo, tau_hi, tau, iterations, keep: int):
+    """The cheap refinement of a point whose two neighbours agree: every tracked root of one
+    neighbour, carried to tau by the predictor, has a mutual nearest partner among the other's
+    (within PAIR_TOL), the two predictions are averaged into one start per root, and Newton from
+    it stays close (within PAIR_TOL) and converges to distinct roots. Returns (roots, ok); where
+    ok is False the point goes to :func:`_refine_point` (all starts of both sides)."""
+    okl = jnp.isfinite(starts_lo)
+    okh = jnp.isfinite(starts_hi)
+    p_lo = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_lo, tau))(jnp.where(okl, starts_lo, 0.0))
+    p_hi = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_hi, tau))(jnp.where(okh, starts_hi, 0.0))
+    d = jnp.abs(p_lo[:, None] - p_hi[None, :])
+    d = jnp.where(okl[:, None] & okh[None, :], d, jnp.inf)
+    j_of_i = jnp.argmin(d, axis=1)
+    i_of_j = jnp.argmin(d, axis=0)
+    mutual = i_of_j[j_of_i] == jnp.arange(starts_lo.shape[0])
+    scale = jnp.maximum(1.0, jnp.abs(p_lo))
+    close = jnp.take_along_axis(d, j_of_i[:, None], axis=1)[:, 0] <= PAIR_TOL * scale
+    matched = ~okl | (mutual & close)
+    start = jnp.where(okl, 0.5 * (p_lo + p_hi[j_of_i]), jnp.nan + 0j)
+    start = jnp.where(jnp.abs(jnp.imag(start)) <= 1e-9 * scale, jnp.real(start) + 0j, start)
+    h = exponents @ tau
+    s, resid = jax.vmap(lambda s0: _newton(coeffs, h, s0, iterations))(jnp.where(okl, start, 0.0))
+    conv = ~okl | ((resid < RESIDUAL_TOL) & (jnp.abs(s - (jnp.real(start) + 1j * jnp.abs(jnp.imag(start))))
+                                            <= PAIR_TOL * scale))
+    top = _top_distinct(s, okl & jnp.isfinite(s), keep)
+    n_distinct = jnp.sum(jnp.isfinite(top))
+    ok = (jnp.all(matched) & jnp.all(conv) & (jnp.sum(okl) == jnp.sum(okh))
+          & (n_distinct == jnp.minimum(jnp.sum(okl), keep)) & (jnp.sum(okl) > 0))
+    return top, ok
+
+
+def _nu_numpy(roots, block: int = 65536):
+    """Roots with Re s > 0 among tracked roots (P, K): complex ones count twice (in blocks of rows:
+    the temporaries stay a few MB)."""
+    out = np.empty(roots.shape[0], dtype=np.int64)
+    with np.errstate(invalid="ignore"):
+        for b0 in range(0, roots.shape[0], block):
+            r = roots[b0:b0 + block]
+            re = r.real
+            valid = np.isfinite(re)
+            is_real = np.abs(r.imag) <= 1e-9 * np.maximum(1.0, np.abs(r))
+            out[b0:b0 + block] = np.sum(np.where(valid & (re > 0), np.where(is_real, 1, 2), 0), axis=1)
+    return out
+
+
+def _grid_near_axis(roots, block: int = 65536):
+    """(P,) True where a tracked root's error bound reaches Re s = 0 (:mod:`jaxctcr._roots.axis`):
+    GRID_AXIS_SIMPLE * max(1, |r|) for a root, AXIS_CLUSTER * max(1, |r|) where two tracked roots
+    lie that close together (a cluster). The tracked roots carry no backward error: the simple
+    bound is the one of :func:`jaxctcr._roots.axis.root_radii` at a backward error of 1e-12."""
+    out = np.zeros(roots.shape[0], dtype=bool)
+    with np.errstate(invalid="ignore"):
+        for b0 in range(0, roots.shape[0], block):
+            r = roots[b0:b0 + block]
+            sc = np.maximum(1.0, np.abs(r))
+            d = np.abs(r[:, :, None] - r[:, None, :])
+            k = np.arange(r.shape[1])
+            d[:, k, k] = np.inf
+            clustered = np.any(d <= AXIS_CLUSTER * np.maximum(sc[:, :, None], sc[:, None, :]), axis=2)
+            rad = np.where(clustered, AXIS_CLUSTER, GRID_AXIS_SIMPLE) * sc
+            out[b0:b0 + block] = np.any(np.isfinite(r) & (np.abs(r.real) <= rad), axis=1)
+    return out
+
+
+def _rows(a, idx):
+    """a[idx] along axis 0, a view where idx is every row in order (the common case: no point
+    was recomputed), else the gathered copy."""
+    n = a.shape[0]
+    if idx.size == n and (n == 0 or (idx[0] == 0 and idx[-1] == n - 1)):
+        return a
+    return a[idx]
+
+
+# --------------------------------------------------------------------------------------------
+# Batched, jitted entry points (vmapped once), optionally sharded over a mesh
+# --------------------------------------------------------------------------------------------
+
+def _refine_batch(coeffs, exponents, iterations, starts_lo, starts_hi, taus_lo, taus_hi, taus, *, keep):
+    # iterations is a traced scalar: one compilation serves every refinement round
+    return jax.vmap(lambda a, b, ta, tb, t: _refine_point(coeffs, exponents, a, b, ta, tb, t, iterations, keep))(
+        starts_lo, starts_hi, taus_lo, taus_hi, taus)
+
+
+def _refine_pair_batch(coeffs, exponents, iterations, starts_lo, starts_hi, taus_lo, taus_hi, taus, *, keep):
+    return jax.vmap(lambda a, b, ta, tb, t: _refine_pair_point(coeffs, exponents, a, b, ta, tb, t, iterations, keep))(
+        starts_lo, starts_hi, taus_lo, taus_hi, taus)
+
+
+def _sort_descending(v):
+    """v (N,) sorted descending by a bitonic network (padded with -inf to a power of two): the same
+    values as ``-jnp.sort(-v)`` for inputs without NaN (the box features mask theirs to -inf), ~3x
+    faster than XLA's sort on the CPU for the box's 37 values (14.7 against 45.8 ms per 16384
+    rows)."""
+    n = v.shape[0]
+    size = 1 << max(0, (n - 1).bit_length())
+    if size > n:
+        v = jnp.concatenate([v, jnp.full((size - n,), -jnp.inf, dtype=v.dtype)])
+    k = 2
+    while k <= size:
+        j = k // 2
+        while j >= 1:
+            # the pairs (i, i + j) of each block of 2 j as two halves (slices, no gathers: vmapped
+            # gathers are ~25x slower); a block sorts descending where its start has bit k clear
+            w = v.reshape(size // (2 * j), 2, j)
+            a, b = w[:, 0, :], w[:, 1, :]
+            hi, lo = jnp.maximum(a, b), jnp.minimum(a, b)
+            desc = ((np.arange(size // (2 * j)) * 2 * j) & k == 0)[:, None]
+            v = jnp.stack([jnp.where(desc, hi, lo), jnp.where(desc, lo, hi)], axis=1).reshape(size)
+            j //= 2
+        k *= 2
+    return v[:n]
+
+
+def _box_features_one(E, sg, re, pts, *, gmin):
+    """One box of Q = GRID_BOX^2 grid points (:meth:`_GridRun.box_certify`): sg (Q,) their
+    per-point lines (NaN: not walked), re (Q, K) their tracked roots' real parts (NaN: none),
+    pts (Q, m) their delays. Returns the box's line, whether it walks, its centre (m,) and the
+    half-widths (terms,) of its term delays h = E tau about the centre's."""
+    use = jnp.isfinite(sg) & jnp.isfinite(re[:, 0])
+    finite = jnp.where(jnp.isfinite(re), re, jnp.inf)
+    lowest = jnp.min(finite, axis=1)
+    L = jnp.max(jnp.where(use, lowest, -jnp.inf))           # above every point's lowest root
+    smin = jnp.min(jnp.where(use, sg, jnp.inf))
+    T = jnp.minimum(smin, 0.0)                 # the box's lowest line (each below 0 and its s_1)
+    R = jnp.where(use[:, None] & (re < T) & (re >= L), re, -jnp.inf)
+    # each point's lowest root is <= L, so it is a candidate only where it equals L: the box's
+    # values are T, L (where below T) and each point's other K - 1 roots (its lowest dropped by
+    # K - 1 selects, no gather): 1 + 1 + Q (K - 1) values, 32 for the 3 x 3 box of 4 roots (64
+    # with every root); duplicates of L only add gaps of width 0, which never score
+    first = jnp.argmin(finite, axis=1)
+    R = jnp.stack([jnp.where(j < first, R[:, j], R[:, j + 1]) for j in range(re.shape[1] - 1)], axis=1)
+    Lc = jnp.where(L < T, L, -jnp.inf)
+    vals = _sort_descending(jnp.concatenate([T[None], Lc[None], R.reshape(-1)]))  # descending, T first
+    gaps = vals[:-1] - vals[1:]
+    mids = 0.5 * (vals[:-1] + vals[1:])
+    # a gap's width over the square root of its depth below T (1 + T - mid >= 1)
+    score = jnp.where(jnp.isfinite(gaps) & (gaps > 0), gaps / jnp.sqrt(1.0 + T - mids), -1.0)
+    best = jnp.max(score)
+    pick = jnp.argmax(score >= 0.9 * best)
+    sig_b = jnp.where(best > 0, mids[pick], smin)
+    walk = (jnp.sum(use) >= gmin) & jnp.isfinite(sig_b)
+    h = pts @ E.T
+    lo_p = jnp.min(jnp.where(use[:, None], pts, jnp.inf), axis=0)
+    hi_p = jnp.max(jnp.where(use[:, None], pts, -jnp.inf), axis=0)
+    lo_h = jnp.min(jnp.where(use[:, None], h, jnp.inf), axis=0)
+    hi_h = jnp.max(jnp.where(use[:, None], h, -jnp.inf), axis=0)
+    centre = jnp.where(walk, 0.5 * (lo_p + hi_p), 0.0)
+    hc = centre @ E.T
+    delta = jnp.where(walk, jnp.maximum(jnp.maximum(hi_h - hc, hc - lo_h), 0.0), 0.0)
+    return sig_b, walk, centre, delta
+
+
+def _box_features_batch(E, sg, re, pts, *, gmin):
+    return jax.vmap(lambda a, b, c: _box_features_one(E, a, b, c, gmin=gmin))(sg, re, pts)
+
+
+def _box_check_one(lb, zb, sg, roots):
+    """One grid point against its box's walk (line lb, count zb; -1: none): certified where the
+    count equals its tracked roots right of the line (complex ones twice, as in
+    :func:`jaxctcr._certify.certificate._gap_line`), the line is below 0 and below its rightmost root,
+    and the point was to be walked (a finite per-point line sg, a tracked root)."""
+    re = roots.real
+    is_real = jnp.abs(roots.imag) <= 1e-9 * jnp.maximum(1.0, jnp.abs(roots))
+    right = jnp.isfinite(re) & (re > lb)
+    expected = jnp.sum(jnp.where(right, jnp.where(is_real, 1, 2), 0))
+    use = jnp.isfinite(sg) & jnp.isfinite(re[0])
+    return use & (zb >= 0) & (zb == expected) & (lb < 0) & (lb < re[0])
+
+
+def _box_check_batch(lb, zb, sg, roots):
+    return jax.vmap(_box_check_one)(lb, zb, sg, roots)
+
+
+# --------------------------------------------------------------------------------------------
+# The grid driver
+# --------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FastGrid:
+    """Result of :func:`fast_rightmost_grid` on an (n1, n2) delay grid.
+
+    Every point is certified (``verified``) or unknown: at an unknown point ``roots`` and ``nu``
+    are NaN and ``diagnosis`` says why; ``candidates`` keeps the tracked roots everywhere (in
+    "fast" mode they are the whole result: estimates, never certified).
+
+    Attributes:
+        roots: (n1, n2, keep) certified roots, rightmost first, Im >= 0, NaN-padded; NaN where unknown.
+        rightmost: (n1, n2) the rightmost root (NaN where unknown).
+        nu: (n1, n2) float64 roots with Re s > 0, exact where ``verified``, NaN elsewhere.
+        verified: (n1, n2) the point is certified (argument-principle count in certified mode,
+            the robust path's certificate at coarse and recomputed points).
+        recomputed: (n1, n2) the point was recomputed on the robust path.
+        order: (n1, n2) collocation order used at the point; 0 where the point came from Newton
+            continuation only.
+        certificate_line: (n1, n2) sigma of the certificate (NaN where none ran).
+        info: dict of settings and counts (mode, coarse nodes, recomputed points, timings).
+        candidates: (n1, n2, keep) the tracked roots at every point, certified or not.
+        diagnosis: (n1, n2) '' where certified, else why not (see :class:`RightmostRoots`).
+    """
+
+    roots: np.ndarray
+    nu: np.ndarray
+    verified: np.ndarray
+    recomputed: np.ndarray
+    order: np.ndarray
+    certificate_line: np.ndarray
+    info: dict
+    candidates: np.ndarray = None
+    diagnosis: np.ndarray = None
+
+    @property
+    def rightmost(self) -> np.ndarray:
+        return self.roots[..., 0]
+
+    @property
+    def settings(self) -> dict:
+        """What ran (the result convention's name for ``info``, which stays)."""
+        return self.info
+
+    def to_json(self) -> dict:
+        """A summary (the grid itself goes to HDF5 through :class:`jaxctcr.DominantMap`): points,
+        certified and recomputed points, the unknown reasons and ``info``."""
+        from .._core.errors import reason_summary
+
+        verified = np.asarray(self.verified, dtype=bool)
+        return {"points": int(verified.size), "certified_points": int(verified.sum()),
+                "recomputed_points": int(np.count_nonzero(self.recomputed)),
+                "unknown_reasons": reason_summary(self.diagnosis) if self.diagnosis is not None else {},
+                "info": jsonable(self.info)}
+
+
+def _known(n: int, stride: int) -> np.ndarray:
+    return np.unique(np.concatenate([np.arange(0, n, stride), [n - 1]]))
+
+
+def _coarse_stride(n: int, coarse: int) -> int:
+    stride = 1
+    while len(_known(n, stride * 2)) >= coarse:
+        stride *= 2
+    return stride
+
+
+def _neighbours(known: np.ndarray, new: np.ndarray):
+    pos = np.searchsorted(known, new)
+    return known[pos - 1], known[pos]
+
+
+def _phase_step(along, exponents) -> float:
+    """Largest change of any term delay h_k = k . tau between neighbouring coarse nodes (along:
+    (nodes, m) delay points of one axis)."""
+    if along.shape[0] < 2:
+        return 0.0
+    d = np.abs(np.diff(along, axis=0)) @ np.abs(np.asarray(exponents, dtype=np.float64)).T
+    return float(d.max(initial=0.0))
+
+
+def _eig_device():
+    """Where LAPACK eig runs: the CPU, also when the default backend is an accelerator (jaxlib's
+    CUDA eig loops over the matrices one at a time)."""
+    import contextlib
+
+    if jax.default_backend() == "cpu":
+        return contextlib.nullcontext()
+    try:
+        return jax.default_device(jax.devices("cpu")[0])
+    except RuntimeError:
+        return contextlib.nullcontext()
+
+
+def _polish_candidates_batch(coeffs, exponents, cands, taus, *, iterations: int, keep: int):
+    return jax.vmap(lambda c, t: _select_roots(coeffs, exponents @ t, c, iterations, keep))(cands, taus)
+
+
+@functools.lru_cache(maxsize=None)
+def _polish_kernel(iterations: int, keep: int):
+    return CachedKernel(_polish_candidates_batch, (("iterations", int(iterations)), ("keep", int(keep))))
+
+
+def _polish_candidates(coeffs, exponents, cands, taus, iterations: int, keep: int):
+    """Newton polish of eigenvalue candidates (P, C) at points taus (P, m): the `keep` rightmost
+    distinct roots (jitted, exported once per shape: :class:`jaxctcr._runtime.cache.CachedKernel`)."""
+    return _polish_kernel(iterations, keep)(coeffs, exponents, cands, taus)
+
+
+def _coarse_roots(dde, qp, pts, keep: int, order: int, chunk: int = 256):
+    """The `keep` rightmost roots at coarse points (P, m): collocation eigenvalues at one order
+    (uncertified; certified mode checks every point later), Newton-polished. On the default
+    device: eig is not sharded (batched eig under shard_map deadlocked on fake CPU devices)."""
+    from .._roots.spectral import rightmost_eigenvalues
+
+    A0, A, E = to_device(dde.A0), to_device(dde.A), to_device(np.asarray(dde.E, dtype=np.float64))
+    n_cand = min(3 * keep + 6, dde.n * (order + 1))
+    out = np.empty((pts.shape[0], keep), dtype=np.complex128)
+    for start in range(0, pts.shape[0], chunk):
+        blk = pts[start:start + chunk]
+        pad = chunk - blk.shape[0]
+        bp = to_device(np.concatenate([blk, np.repeat(blk[-1:], pad, 0)]) if pad else blk)
+        ev = rightmost_eigenvalues(A0, A, E, bp, order, n_cand)
+        r = _polish_candidates(qp.coeffs, qp.exponents, ev, bp, 20, keep)
+        out[start:start + blk.shape[0]] = np.asarray(r)[: blk.shape[0]]
+    return out
+
+
+@dataclasses.dataclass(eq=False)
+class _GridRun:
+    """The working state of one :func:`fast_rightmost_grid` call, staged coarse -> refine ->
+    certify -> recompute: each stage is a method that fills the arrays below; the robust fallback
+    (:meth:`robust_fill`) is shared by all of them."""
+
+    system: object
+    pts: np.ndarray
+    keep: int
+    runner: Runner
+    bar: object
+    robust_chunk: int
+    roots: np.ndarray = None
+    order: np.ndarray = None
+    verified: np.ndarray = None
+    recomputed: np.ndarray = None
+    nu_robust: np.ndarray = None
+    diagnosis: np.ndarray = None
+    lost_total: int = 0
+    n_hard: int = 0
+    n_boxes: int = 0
+    n_box_points: int = 0
+    n_resumed: int = 0
+    n_axis: int = 0
+    timings: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        self.dde = as_linear_dde(self.system)
+        self.qp_np = self.dde.qp
+        self.qp = qp_arrays(self.qp_np)
+        require_f64(self.qp.coeffs)
+        n1, n2, _ = self.pts.shape
+        self.roots = np.full((n1, n2, self.keep), np.nan + 0j)
+        self.order = np.zeros((n1, n2), dtype=np.int64)
+        self.verified = np.zeros((n1, n2), dtype=bool)
+        self.recomputed = np.zeros((n1, n2), dtype=bool)
+        self.nu_robust = np.full((n1, n2), np.nan)
+        self.diagnosis = np.full((n1, n2), "", dtype=object)
+
+    def robust_fill(self, ii, jj):
+        """The certified per-point path at points (ii, jj); returns their certificate lines."""
+        with _eig_device(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)     # counted and reported by the caller
+            res = rightmost_roots(self.system, self.pts[ii, jj], count=self.keep, chunk=self.robust_chunk,
+                                  progress=False)
+        cand, ordr, ok, nu_r, line_r = self.runner.agree(res.candidates, res.order, res.verified, res.nu,
+                                                         res.certificate_line)
+        self.roots[ii, jj] = cand                    # the best guess keeps the continuation going
+        self.order[ii, jj] = ordr
+        self.verified[ii, jj] = ok
+        self.nu_robust[ii, jj] = nu_r
+        self.diagnosis[ii, jj] = res.diagnosis
+        self.recomputed[ii, jj] = True
+        return line_r
+
+    def _eig_at(self, ii, jj, N):
+        """Collocation eig of order N + Newton polish at (ii, jj); lost points go the robust way."""
+        with _eig_device():
+            self.roots[ii, jj] = self.runner.agree(_coarse_roots(self.dde, self.qp, self.pts[ii, jj], self.keep, N))
+        self.order[ii, jj] = N
+        lost = ~np.isfinite(self.roots[ii, jj, 0])
+        self.lost_total += int(lost.sum())
+        if lost.any():
+            self.robust_fill(ii[lost], jj[lost])
+
+    def coarse(self, s1, s2, forced: bool, coarse_order: int):
+        """1. coarse nodes: collocation eig + Newton polish on every (s1, s2)-th point, the strides
+        halved while a coarse step turns e^{-s h_k} by more than COARSE_PHASE at the rightmost
+        root, then the order raised where the collocation must resolve it. Returns the final
+        strides, the coarse node counts and the orders used."""
+        n1, n2, _ = self.pts.shape
+        t0 = time.perf_counter()
+        done = np.zeros((n1, n2), dtype=bool)
+        while True:
+            k1, k2 = _known(n1, s1), _known(n2, s2)
+            ci, cj = (a.ravel() for a in np.meshgrid(k1, k2, indexing="ij"))
+            fresh = ~done[ci, cj]
+            ci, cj = ci[fresh], cj[fresh]
+            self._eig_at(ci, cj, int(coarse_order))
+            done[ci, cj] = True
+            self.bar.update(ci.size)
+            if forced:
+                break
+            # the coarse spacing must resolve the rotation of e^{-s h_k}: halve the stride of an
+            # axis while a coarse step turns it by more than COARSE_PHASE at the rightmost root
+            kk1, kk2 = np.meshgrid(k1, k2, indexing="ij")
+            omega = float(np.nanmax(np.abs(self.roots[kk1, kk2, 0].imag), initial=0.0))
+            ph1 = _phase_step(self.pts[k1, 0, :], self.qp_np.exponents) * omega
+            ph2 = _phase_step(self.pts[0, k2, :], self.qp_np.exponents) * omega
+            grow = False
+            if ph1 > COARSE_PHASE and s1 > 1:
+                s1, grow = s1 // 2, True
+            if ph2 > COARSE_PHASE and s2 > 1:
+                s2, grow = s2 // 2, True
+            if not grow:
+                break
+        n_coarse = (len(k1), len(k2))
+        # the collocation must resolve e^{-s theta} over [-h_max, 0] at the rightmost roots'
+        # frequencies: nodes whose largest term delay needs it are recomputed at a higher order
+        orders_used = [int(coarse_order)]
+        if not forced:
+            kk1, kk2 = (a.ravel() for a in np.meshgrid(k1, k2, indexing="ij"))
+            omega = float(np.nanmax(np.abs(self.roots[kk1, kk2, 0].imag), initial=0.0))
+            hmax = (self.pts[kk1, kk2] @ np.asarray(self.qp_np.exponents, dtype=np.float64).T).max(axis=1)
+            need = omega * hmax / COARSE_RESOLUTION
+            ladder = [N for N in ORDER_LADDER if N > coarse_order and N <= COARSE_MAX_ORDER]
+            for lo_N, N in zip([int(coarse_order)] + ladder[:-1], ladder):
+                sel = need > lo_N
+                if not sel.any():
+                    break
+                self._eig_at(kk1[sel], kk2[sel], N)
+                orders_used.append(N)
+        self.timings["coarse_s"] = time.perf_counter() - t0
+        return s1, s2, n_coarse, orders_used
+
+    def refine(self, s1, s2, it_coarse: int, it_fine: int):
+        """2. hierarchical refinement, axis by axis: the points half-way between known ones by
+        Newton from both neighbours' roots (the cheap pair kernel first, the full one where it
+        does not settle)."""
+        n1, n2, _ = self.pts.shape
+        t0 = time.perf_counter()
+        while s1 > 1 or s2 > 1:
+            for axis in (0, 1):
+                s = s1 if axis == 0 else s2
+                if s <= 1:
+                    continue
+                n = n1 if axis == 0 else n2
+                known_old = _known(n, s)
+                new = np.setdiff1d(_known(n, s // 2), known_old)
+                lo, hi = _neighbours(known_old, new)
+                other = _known(n2, s2) if axis == 0 else _known(n1, s1)
+                if axis == 0:
+                    grids = [np.meshgrid(a, other, indexing="ij") for a in (new, lo, hi)]
+                else:
+                    grids = [np.meshgrid(other, a, indexing="ij") for a in (new, lo, hi)]
+                (pi_, pj_), (li, lj), (hi_, hj) = [(a.ravel(), b.ravel()) for a, b in grids]
+                iters = it_fine if s == 2 else it_coarse
+                lost = self._refine_level((pi_, pj_), (li, lj), (hi_, hj), iters)
+                if lost.size:
+                    self.lost_total += int(lost.size)
+                    self.robust_fill(pi_[lost], pj_[lost])
+                if axis == 0:
+                    s1 //= 2
+                else:
+                    s2 //= 2
+        self.timings["refine_s"] = time.perf_counter() - t0
+
+    def _refine_level(self, new, lo, hi, iters: int):
+        """One refinement round: the points ``new`` (index arrays) from their neighbours ``lo`` and
+        ``hi``, in blocks of REFINE_BLOCK points (the gathered starts and delays, a few MB, reuse
+        the same memory block after block: whole-round arrays cost more in fresh pages than the
+        gathers themselves), the cheap pair kernel first, then the full kernel on every point of
+        the round where it did not settle (one batch). Returns the positions (in ``new``) of the
+        points the continuation lost."""
+        qp, roots, pts, K = self.qp, self.roots, self.pts, self.keep
+        (pi_, pj_), (li, lj), (hi_, hj) = new, lo, hi
+        P = pi_.size
+        hard_pos, hard_args = [], []
+        for b0 in range(0, P, REFINE_BLOCK):
+            sl = slice(b0, min(P, b0 + REFINE_BLOCK))
+            il, jl, ih, jh = li[sl], lj[sl], hi_[sl], hj[sl]
+            args = (roots[il, jl], roots[ih, jh], pts[il, jl], pts[ih, jh], pts[pi_[sl], pj_[sl]])
+            out, easy = self.runner.run(_refine_pair_batch, (qp.coeffs, qp.exponents, np.int32(PAIR_ITERATIONS)),
+                                        args, static=(("keep", K),), bar=self.bar)
+            roots[pi_[sl], pj_[sl]] = out
+            hard = np.nonzero(~easy)[0]
+            if hard.size:
+                hard_pos.append(b0 + hard)
+                hard_args.append(tuple(a[hard] for a in args))
+        if hard_pos:
+            hp = np.concatenate(hard_pos)
+            self.n_hard += hp.size
+            args = tuple(np.concatenate(parts) for parts in zip(*hard_args))
+            roots[pi_[hp], pj_[hp]] = self.runner.run(_refine_batch, (qp.coeffs, qp.exponents, np.int32(iters)),
+                                                      args, static=(("keep", K),))
+        return np.nonzero(~np.isfinite(roots[pi_, pj_, 0]))[0]
+
+    def box_certify(self, todo, sig0, mesh, chunk):
+        """3a. one walk per box of GRID_BOX x GRID_BOX neighbouring grid points (those of ``todo``,
+        flat indices, with their per-point lines sig0), at the centre of the box's delays (the
+        middle of their range per axis), on a line common to the box: the middle of the highest gap
+        of the box's tracked roots (their real parts, all its points together) that scores at least
+        0.9 of the best, a gap's score its width over sqrt(1 + its depth below T) (deeper lines walk
+        further, and miss roots more often), below T = the lowest of the box's per-point lines (each below 0 and
+        below its point's Re s_1) and above every point's lowest tracked root (a line there stays
+        far from every tracked root of the box); without one, T itself. The line is never above a
+        point's own per-point line, so a point it certifies has every root right of its per-point
+        line tracked too: what the per-point walk would prove, and more. delta_k = the largest
+        |h_k - h_k(centre)| over the box
+        (:func:`_walk_counts` with ``ball=``: the count then holds for every delay point of the
+        box). A point is certified where that count equals its own tracked roots right of the line
+        and the line is below 0 and below its rightmost root (so that, as on the per-point path,
+        every root right of the line is tracked and NU is exact). Returns (certified, line) over
+        todo, and the walks' most steps. The box features and the per-point check are single-box
+        and single-point kernels (:func:`_box_features_one`, :func:`_box_check_one`) vmapped once;
+        the grid goes to them box-major (its points padded to whole boxes, NaN where none)."""
+        n1, n2 = self.roots.shape[:2]
+        K, B, m = self.keep, GRID_BOX, self.pts.shape[-1]
+        P = todo.size
+        good = np.zeros(P, dtype=bool)
+        line = np.full(P, np.nan)
+        if P == 0:
+            return good, line, 0
+        nb1, nb2 = -(-n1 // B), -(-n2 // B)
+        ii, jj = np.unravel_index(todo, (n1, n2))
+        # the grid box-major (box (b1, b2) at b1 * nb2 + b2, its points row by row), padded to
+        # whole boxes: one gather per array through a box-major index map (no padded copies)
+        R = (np.arange(nb1)[:, None, None, None] * B + np.arange(B)[None, None, :, None])
+        C = (np.arange(nb2)[None, :, None, None] * B + np.arange(B)[None, None, None, :])
+        inside = ((R < n1) & (C < n2)).reshape(nb1 * nb2, B * B)
+        flat = np.where(inside, (np.minimum(R, n1 - 1) * n2 + np.minimum(C, n2 - 1)).reshape(nb1 * nb2, B * B), 0)
+        sg_flat = np.full(n1 * n2, np.nan)
+        sg_flat[todo] = sig0
+        sg_b = np.where(inside, sg_flat[flat], np.nan)
+        re_b = self.roots.reshape(-1, K).real[flat]
+        with np.errstate(invalid="ignore"):
+            re_b[~(inside[:, :, None] & np.isfinite(re_b))] = np.nan
+        pts_b = self.pts.reshape(-1, m)[flat]
+        pts_b[~inside] = 0.0
+        E = np.asarray(self.qp_np.exponents, dtype=np.float64)
+        sig_b, walk, centre, delta = self.runner.run(_box_features_batch, (E,), (sg_b, re_b, pts_b),
+                                                     static=(("gmin", GRID_BOX_MIN),))
+        wk = np.nonzero(walk)[0]
+        zb = np.full(nb1 * nb2, -1, dtype=np.int64)
+        steps, kept = 0, None
+        if wk.size:
+            zb[wk], steps, kept = _walk_counts(self.qp_np, centre[wk], sig_b[wk], mesh=mesh, chunk=chunk,
+                                               max_passes=GRID_BOX_PASSES, ball=delta[wk], states=True)
+        self.n_boxes = int(wk.size)
+        box = (ii // B) * nb2 + jj // B
+        lb = sig_b[box]
+        roots_t = _rows(self.roots.reshape(-1, K), todo)
+        good = self.runner.run(_box_check_batch, (), (lb, zb[box], sig0, roots_t))
+        good = np.asarray(good, dtype=bool)
+        line[good] = lb[good]
+        # the points of a box whose walk failed (or ran out of steps) resume their own walks, on
+        # the box's line, from the box walk's state at the start of the pass it failed in
+        # (:func:`jaxctcr._certify.certificate._walk_transfer`); only the box's points (those its
+        # half-widths cover: a per-point line and a tracked root)
+        resume = None
+        if kept is not None and GRID_RESUME:
+            at_box = np.full(nb1 * nb2, -1, dtype=np.int64)
+            at_box[wk] = np.arange(wk.size)
+            kb = at_box[box]
+            with np.errstate(invalid="ignore"):
+                pos = np.nonzero(~good & (kb >= 0) & np.isfinite(sig0) & np.isfinite(roots_t[:, 0].real))[0]
+            kb = kb[pos]
+            with np.errstate(invalid="ignore"):
+                failed = (zb[wk][kb] < 0) & (kept[1][kb].real >= GRID_RESUME_FROM * kept[0][kb])
+            pos, kb = pos[failed], kb[failed]
+            if pos.size:
+                start = self._transfer(centre[wk][kb], self.pts.reshape(-1, m)[todo[pos]], lb[pos], kept, kb)
+                resume = (pos, lb[pos], start)
+        return good, line, steps, resume
+
+    def _transfer(self, centres, pts, lines, kept, at):
+        """The walk states of points pts on their lines from their boxes' walks (centres, and
+        their kept states ``kept[.][at]``; :func:`jaxctcr._certify.certificate._walk_transfer`)."""
+        return self.runner.run(_walk_transfer_batch, (self.qp.coeffs, self.qp.exponents, _p0_roots(self.qp_np)),
+                               (centres, pts, lines, kept[1][at], kept[2][at]))
+
+    def _nu_walks(self, flat, mesh, chunk):
+        """Walk B: the number of roots right of Re s = 0 (NU) at the grid points ``flat`` (flat
+        indices), one box walk per GRID_BOX x GRID_BOX box of them (at the centre of their delays,
+        its half-widths over them: the count then holds at each of them), the points of a box
+        whose walk fails resuming their own walks where it left off (as in :meth:`box_certify`),
+        a point alone in its box walking on its own. Returns (counts, the walks' most steps)."""
+        n1, n2 = self.roots.shape[:2]
+        B, m = GRID_BOX, self.pts.shape[-1]
+        P = flat.size
+        ii, jj = np.unravel_index(flat, (n1, n2))
+        ub, inv, cnt = np.unique((ii // B) * (-(-n2 // B)) + jj // B, return_inverse=True, return_counts=True)
+        pts = self.pts.reshape(-1, m)[flat]
+        E = np.asarray(self.qp_np.exponents, dtype=np.float64)
+        lo = np.full((ub.size, m), np.inf)
+        hi = np.full((ub.size, m), -np.inf)
+        np.minimum.at(lo, inv, pts)
+        np.maximum.at(hi, inv, pts)
+        centre = 0.5 * (lo + hi)
+        delta = np.zeros((ub.size, E.shape[0]))
+        np.maximum.at(delta, inv, np.abs(pts @ E.T - (centre @ E.T)[inv]))
+        counts = np.full(P, -1, dtype=np.int64)
+        start = _no_states(P)
+        walk = np.nonzero(cnt >= GRID_BOX_MIN)[0]
+        steps = 0
+        if walk.size:
+            zw, steps, kept = _walk_counts(self.qp_np, centre[walk], np.zeros(walk.size), mesh=mesh, chunk=chunk,
+                                           max_passes=GRID_BOX_PASSES, ball=delta[walk], states=True)
+            at = np.full(ub.size, -1, dtype=np.int64)
+            at[walk] = np.arange(walk.size)
+            k = at[inv]
+            boxed = np.nonzero(k >= 0)[0]
+            zk = zw[k[boxed]]
+            counts[boxed[zk >= 0]] = zk[zk >= 0]
+            res = boxed[(zk < 0) & np.isfinite(kept[1][k[boxed]].real)]
+            if res.size:
+                tr = self._transfer(centre[inv[res]], pts[res], np.zeros(res.size), kept, k[res])
+                for a, b in zip(start, tr):
+                    a[res] = b
+        own = np.nonzero((counts < 0) & ~np.isfinite(start[1].real))[0]
+        if own.size:
+            st0 = self.runner.run(_walk_start_batch, (self.qp.coeffs, self.qp.exponents, _p0_roots(self.qp_np)),
+                                  (pts[own], np.zeros(own.size)))
+            for a, b in zip(start, st0):
+                a[own] = b
+        rest = np.nonzero(counts < 0)[0]
+        if rest.size:
+            zr, st_r = _walk_counts(self.qp_np, pts[rest], np.zeros(rest.size), mesh=mesh, chunk=chunk,
+                                    max_passes=GRID_AP_PASSES, start=tuple(a[rest] for a in start))
+            counts[rest] = zr
+            steps = max(steps, st_r)
+        return counts, steps
+
+    def certify(self, mesh, chunk):
+        """3. certificate. First one walk per box of neighbouring points (:meth:`box_certify`); the
+        points it does not certify are walked one by one: walk 1 on a line below min(Re s_1, 0)
+        certifies the rightmost root and NU at once when the tracked roots are all the roots right
+        of it (a point of a failed box resumes its walk on the box's line instead). Where it does
+        not, and the point is unstable: walk A below s_1 (the rightmost root) and walk B on
+        Re s = 0 (NU is its count; box walks, :meth:`_nu_walks`); a point whose tracked roots are
+        all right of 0 skips walk 1 (it seldom succeeds there). Returns (certificate lines, NU,
+        the walks' most steps, the points walked twice) over the flattened grid, and the
+        unconfirmed points' flat indices."""
+        t0 = time.perf_counter()
+        total = self.roots.shape[0] * self.roots.shape[1]
+        flat_roots = self.roots.reshape(-1, self.keep)
+        flat_pts = self.pts.reshape(-1, self.pts.shape[-1])
+        line = np.full(total, np.nan)
+        nu = _nu_numpy(flat_roots)
+        todo = np.nonzero(~self.recomputed.reshape(-1))[0]
+        sig0, exp0 = self.runner.run(_line_batch, (), (_rows(flat_roots, todo),), static=(("cut_at_zero", True),))
+        good, line_t, walk_steps, resume = self.box_certify(todo, sig0, mesh, chunk)
+        self.n_box_points = int(good.sum())
+        self.timings["certificate_box_s"] = time.perf_counter() - t0
+        self.bar.update(self.n_box_points)
+        # a point whose tracked roots all lie right of 0 has its walk-1 line 1 below 0, under all of
+        # them, and rarely no other root right of it (5,277 of 42,009 such points left by the box
+        # stage on the rig's 1000 x 1000 window): it goes to walks A and B at once
+        re_t = _rows(flat_roots, todo).real
+        with np.errstate(invalid="ignore"):
+            beyond = np.isfinite(re_t[:, 0]) & np.all(~np.isfinite(re_t) | (re_t > 0), axis=1)
+        if resume is not None:
+            pos, lb, start = resume
+            keep = ~beyond[pos]
+            pos, lb, start = pos[keep], lb[keep], tuple(a[keep] for a in start)
+            if pos.size:
+                zr, st_r = _walk_counts(self.qp_np, flat_pts[todo[pos]], lb, mesh=mesh, chunk=chunk,
+                                        max_passes=GRID_AP_PASSES, start=start)
+                ok_r = np.asarray(self.runner.run(_box_check_batch, (), (lb, zr, sig0[pos], flat_roots[todo[pos]])),
+                                  dtype=bool)
+                good[pos] = ok_r
+                line_t[pos] = np.where(ok_r, lb, np.nan)
+                walk_steps = max(walk_steps, st_r)
+                self.n_resumed = int(ok_r.sum())
+                self.bar.update(self.n_resumed)
+        rest = np.nonzero(~good & ~beyond)[0]
+        self.bar.update(int(np.count_nonzero(~good & beyond)))
+        if rest.size:
+            # a short budget: a point whose walk is hard is recomputed on the robust path anyway
+            z0, st1 = _walk_counts(self.qp_np, flat_pts[todo[rest]], sig0[rest], mesh=mesh, chunk=chunk,
+                                   bar=self.bar, max_passes=GRID_AP_PASSES)
+            ok0 = (z0 >= 0) & (z0 == exp0[rest])
+            good[rest] = ok0
+            line_t[rest] = np.where(ok0, sig0[rest], np.nan)
+            walk_steps = max(walk_steps, st1)
+        nu_t = nu[todo]                      # (the roots are unchanged since)
+        retry = np.nonzero(~good & (flat_roots[todo, 0].real > 0))[0]
+        if retry.size:
+            ir = todo[retry]
+            sig_a, exp_a = self.runner.run(_line_batch, (), (flat_roots[ir],), static=(("cut_at_zero", False),))
+            za, st2 = _walk_counts(self.qp_np, flat_pts[ir], sig_a, mesh=mesh, chunk=chunk, max_passes=GRID_AP_PASSES)
+            zb, st3 = self._nu_walks(ir, mesh, chunk)
+            st2 = max(st2, st3)
+            ok = (za >= 0) & (za == exp_a) & (zb >= 0) & (zb >= nu_t[retry])
+            good[retry] = ok
+            nu_t[retry] = np.where(ok, zb, nu_t[retry])
+            line_t[retry] = np.where(ok, sig_a, np.nan)
+            walk_steps = max(walk_steps, st2)
+        # NU from the tracked roots' signs only where their error bounds exclude Re s = 0
+        # (:mod:`jaxctcr._roots.axis`); elsewhere the count on Re s = 0 (walk B's points have it already),
+        # and a point whose walk there cannot pass goes to the robust path (the on-axis rule)
+        counted = np.zeros(todo.size, dtype=bool)
+        counted[retry] = True
+        gi = np.nonzero(good & ~counted)[0]
+        sel = gi[_grid_near_axis(flat_roots[todo[gi]])]
+        self.n_axis = int(sel.size)
+        if sel.size:
+            zc, st4 = _walk_counts(self.qp_np, flat_pts[todo[sel]], np.zeros(sel.size), mesh=mesh, chunk=chunk,
+                                   max_passes=GRID_AP_PASSES)
+            okc = zc >= 0
+            nu_t[sel[okc]] = zc[okc]
+            good[sel[~okc]] = False
+            line_t[sel[~okc]] = np.nan
+            walk_steps = max(walk_steps, st4)
+        nu[todo] = nu_t
+        line[todo] = line_t
+        self.verified.reshape(-1)[todo] = good
+        self.timings["certificate_s"] = time.perf_counter() - t0
+        self.bar.update(total - todo.size)
+        return line, nu, walk_steps, int(retry.size), todo[~good]
+
+    def recompute(self, bad, line):
+        """4. recompute what the certificate did not confirm (the robust path), in place in line."""
+        t0 = time.perf_counter()
+        if bad.size:
+            bi, bj = np.unravel_index(bad, self.roots.shape[:2])
+            line[bad] = self.robust_fill(bi, bj).reshape(-1)
+        self.timings["recompute_s"] = time.perf_counter() - t0
+
+
+@with_x64
+def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK, stop=None) -> int:
+    """Load (or export and compile once) the certified grid's batch kernels for ``system`` at the
+    chunk sizes a large grid uses, without computing anything. The map command runs this on the
+    idle core while the CTCR regions are computed, so that each kernel's first call in the grid
+    finds its executable loaded (~1.5 s of a warm 10^6 map was loading them). Best effort: a
+    kernel whose signature differs from the later call's is simply loaded again then. Returns the
+    number of (kernel, size) pairs loaded; 0 for a neutral system (other kernels). ``stop`` (a
+    ``threading.Event``): set, the kernels left are skipped (the one loading is finished)."""
+    from .._runtime.batching import _compiled
+    from .._certify.certificate import _walk_ball_start_batch, _walk_count_batch
+    from .._roots.spectral import rightmost_eigenvalues
+    from .._certify.walk import _walk_ball_batch, _walk_batch
+
+    dde = as_linear_dde(system)
+    qp = dde.qp
+    if qp.is_neutral:
+        return 0
+    f64, c128, i32, i64 = np.float64, np.complex128, np.int32, np.int64
+    S = jax.ShapeDtypeStruct
+    Kt, nc = qp.coeffs.shape
+    m, K, Q = qp.exponents.shape[1], int(keep), GRID_BOX * GRID_BOX
+    n0 = np.roots(np.trim_zeros(np.asarray(qp.coeffs[0]), "f")).size
+    co, ex, p0, absp, it = S((Kt, nc), f64), S((Kt, m), f64), S((n0,), c128), S((4, Kt, nc), f64), S((), i32)
+
+    def per(C, *cols):
+        return tuple(S((C,) + tuple(shape), dt) for shape, dt in cols)
+
+    pt, sc, cx, rt = ((m,), f64), ((), f64), ((), c128), ((K,), c128)
+    jobs = []
+    C0 = Runner(None, chunk).chunk
+    for C in (C0, C0 // 8):
+        jobs += [(_refine_pair_batch, (co, ex, it), per(C, rt, rt, pt, pt, pt), (("keep", K),)),
+                 (_refine_batch, (co, ex, it), per(C, rt, rt, pt, pt, pt), (("keep", K),)),
+                 (_walk_start_batch, (co, ex, p0), per(C, pt, sc), ()),
+                 (_walk_batch, (co, ex, absp, it), per(C, pt, sc, sc, cx, cx, cx), ()),
+                 (_walk_count_batch, (co, ex, p0), per(C, pt, sc, sc, cx), ()),
+                 (_walk_ball_batch, (co, ex, absp, it), per(C, pt, sc, ((Kt,), f64), sc, cx, cx, cx), ()),
+                 (_walk_transfer_batch, (co, ex, p0), per(C, pt, pt, sc, cx, cx), ()),
+                 (_line_batch, (), per(C, rt), (("cut_at_zero", False),))]
+    jobs += [(_walk_ball_start_batch, (co, ex, p0), per(C0, pt, sc, ((Kt,), f64)), ()),
+             (_line_batch, (), per(C0, rt), (("cut_at_zero", True),)),
+             (_box_features_batch, (ex,), per(C0, ((Q,), f64), ((Q, K), f64), ((Q, m), f64)),
+              (("gmin", GRID_BOX_MIN),)),
+             (_box_check_batch, (), per(C0, sc, ((), i64), sc, rt), ())]
+    # the coarse nodes: collocation eig (plain jit) and the Newton polish, in chunks of 256
+    n_cand = min(3 * K + 6, dde.n * (COARSE_ORDER + 1))
+    A0, A, E = (np.asarray(a, dtype=np.float64) for a in (dde.A0, dde.A, dde.E))
+    coarse = [lambda: rightmost_eigenvalues.lower(S(A0.shape, f64), S(A.shape, f64), S(E.shape, f64),
+                                                  S((256, m), f64), COARSE_ORDER, n_cand).compile(),
+              lambda: _polish_kernel(20, K).preload(co, ex, S((256, n_cand), c128), S((256, m), f64))]
+    done = 0
+    for job in coarse + [functools.partial(_compiled(fn, None, len(rep), tuple(sorted(static))).preload,
+                                           *rep, *batched) for fn, rep, batched, static in jobs]:
+        if stop is not None and stop.is_set():
+            break
+        try:
+            job()
+            done += 1
+        except Exception:                          # best effort: that kernel loads at its first call
+            pass
+    return done
+
+
+@with_x64
+def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *, mode: str = "fast", keep: int = DEFAULT_KEEP,
+                        coarse: int = DEFAULT_COARSE, iterations: tuple[int, int] = DEFAULT_ITERATIONS,
+                        chunk: int = DEFAULT_CHUNK, mesh: jax.sharding.Mesh | None = None,
+                        progress: bool | None = None,
+                        coarse_stride: tuple | None = None, coarse_order: int = COARSE_ORDER,
+                        robust_chunk: int = 1024) -> FastGrid:
+    """Rightmost roots on a 2-D grid of delay points by coarse eig + hierarchical Newton.
+
+    Arguments:
+        system: DelaySystem or QuasiPolynomial.
+        pts: (n1, n2, m) delay points, seconds (e.g. from :func:`jaxctcr.delay_grid`); the grid
+            must be ordered along both axes (neighbouring indices are neighbouring delays).
+        mode: "fast" (Newton continuation, no certificate) or "certified" (a rigorous
+            argument-principle count on every point; points it does not confirm are recomputed
+            on the robust path) (default "fast").
+        keep: roots tracked per point (conjugate pairs once) (default 4).
+        coarse: minimum number of eig nodes per axis (the coarse stride is a power of two) (default 33).
+        iterations: Newton iterations (rounds with stride > 2, the last round) (default (8, 6)).
+        chunk: points per kernel call (default 16384).
+        mesh: a jax.sharding.Mesh; the per-point kernels are shard_mapped over all its axes (default None).
+        progress: progress bar (default None: for more than 2e5 points).
+        coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests) (default None).
+        coarse_order: collocation order N of the coarse eig (default 16).
+    """
+    from .._core.system import refuse_neutral as _refuse_neutral
+    _refuse_neutral(system, "fast_rightmost_grid")
+    if mode not in ("fast", "certified"):
+        raise ValueError(f"mode must be 'fast' or 'certified' here; got {mode!r}")
+    keep = integer(keep, "keep", 1, "roots per point")
+    dde = as_linear_dde(system)
+    pts = check_taus(pts, dde.n_delays)
+    if pts.ndim != 3:
+        raise ValueError(f"pts must be an (n1, n2, m) grid of delay points; got shape {pts.shape}")
+    n1, n2, m = pts.shape
+    if np.isscalar(iterations):
+        it_coarse = it_fine = int(iterations)
+    else:
+        it_coarse, it_fine = (int(v) for v in iterations)
+    s1, s2 = coarse_stride if coarse_stride is not None else (_coarse_stride(n1, coarse), _coarse_stride(n2, coarse))
+    for s in (s1, s2):
+        if s < 1 or s & (s - 1):
+            raise ValueError(f"coarse strides must be powers of two; got {(s1, s2)}")
+    total = n1 * n2
+    bar = progress_bar(progress, total > 200_000, total=total * (2 if mode == "certified" else 1),
+                       desc=f"rightmost roots ({mode})", unit="pt", unit_scale=True, smoothing=0.1)
+    run = _GridRun(system, pts, int(keep), Runner(mesh, chunk), bar, robust_chunk)
+    walk_steps = n_retry = 0
+    try:
+        s1, s2, n_coarse, orders_used = run.coarse(s1, s2, coarse_stride is not None, coarse_order)
+        run.refine(s1, s2, it_coarse, it_fine)
+        if mode == "certified":
+            line, nu, walk_steps, n_retry, bad = run.certify(mesh, chunk)
+            run.recompute(bad, line)
+        else:
+            line, nu = np.full(total, np.nan), _nu_numpy(run.roots.reshape(-1, keep))
+        verified, recomputed, diagnosis = run.verified, run.recomputed, run.diagnosis
+        # the robust path's NU where it ran; unknown (NaN) wherever the point is not certified
+        nu = np.where(recomputed.reshape(-1), run.nu_robust.reshape(-1), nu).astype(np.float64)
+        nu = np.where(verified.reshape(-1), nu, np.nan)
+        not_run = ~verified & ~recomputed
+        diagnosis[not_run] = ("not-verified: fast mode (Newton continuation, no certificate)" if mode == "fast"
+                              else "not-verified: the certificate did not confirm the point")
+    finally:
+        bar.close()
+
+    info = {
+        "mode": mode,
+        "coarse_nodes": [int(n_coarse[0]), int(n_coarse[1])],
+        "coarse_order": int(coarse_order),
+        "coarse_orders_used": orders_used,
+        "tracked_roots": int(keep),
+        "newton_iterations": [int(it_coarse), int(it_fine)],
+        "recomputed_points": int(recomputed.sum()),
+        "lost_in_continuation": int(run.lost_total),
+        "full_refinements": int(run.n_hard),
+        "certificate_max_steps": int(walk_steps),
+        "certificate_second_walks": int(n_retry),
+        "certificate_boxes": int(run.n_boxes),
+        "certificate_resumed_points": int(run.n_resumed),
+        "certificate_box_points": int(run.n_box_points),
+        "certificate_axis_points": int(run.n_axis),
+        "devices": int(run.runner.n_dev),
+        "timings_s": {k: round(float(v), 4) for k, v in run.timings.items()},
+    }
+    info["uncertified_points"] = int((~verified).sum())
+    roots = run.roots
+    return FastGrid(roots=np.where(verified[..., None], roots, np.nan + 0j), candidates=roots,
+                    diagnosis=diagnosis, nu=nu.reshape(n1, n2), verified=verified, recomputed=recomputed,
+                    order=run.order, certificate_line=np.asarray(line).reshape(n1, n2), info=info)

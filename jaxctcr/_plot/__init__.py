@@ -1,0 +1,1 @@
+"""Figures. Plot functions take ``ax=``, return their handles, and never compute."""

@@ -1,0 +1,1 @@
+"""Rightmost roots: spectral collocation, Newton polish, the retarded and neutral drivers."""

@@ -1,0 +1,1 @@
+"""Process-level machinery: BLAS threads, the compile cache, batching, progress, memo, configuration."""

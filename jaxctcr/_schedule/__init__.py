@@ -1,0 +1,1 @@
+"""Delay scheduling: where added delay makes the loop settle fastest, robustly."""
