@@ -124,7 +124,7 @@ def test_ill_posed_at_zero_delay():
 
 @pytest.mark.parametrize("c", [0.3, -0.3, 0.9, 1.5])
 def test_scalar_chain_bound(c):
-    from jaxctcr._roots.neutral import essential_spectrum_bound
+    from jaxctcr._certify.neutral import essential_spectrum_bound
     taus = np.array([[0.5], [1.0], [2.7]])
     ess = essential_spectrum_bound(scalar(-1.0, 0.5, c), taus)
     np.testing.assert_allclose(ess.bound, np.log(abs(c)) / taus[:, 0], rtol=1e-12)
@@ -134,7 +134,7 @@ def test_scalar_chain_bound(c):
 
 
 def test_two_delay_robust_and_nominal_bounds():
-    from jaxctcr._roots.neutral import essential_spectrum_bound
+    from jaxctcr._certify.neutral import essential_spectrum_bound
     sys_ = DelaySystem([[-1.0]], [[[0.2]], [[0.1]]], neutral=[[[0.6]], [[-0.6]]])
     t_irr = [1.0, math.sqrt(2.0)]
     ref = brentq(lambda C: 0.6 * math.exp(-C) + 0.6 * math.exp(-C * math.sqrt(2)) - 1, -5, 5)
@@ -153,7 +153,7 @@ def test_two_delay_robust_and_nominal_bounds():
 
 
 def test_mu_lower_is_a_lower_bound():
-    from jaxctcr._roots.neutral import difference_operator, mu_lower
+    from jaxctcr._certify.neutral import difference_operator, mu_lower
     sys_ = DelaySystem(-np.eye(2), np.zeros((2, 2, 2)),
                        neutral=[[[0.3, 0.2], [-0.1, 0.1]], [[0.0, 0.25], [0.2, -0.2]]])
     a, K = difference_operator(sys_)

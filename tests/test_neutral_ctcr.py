@@ -41,7 +41,7 @@ import pytest
 
 import jaxctcr
 from jaxctcr import DelaySystem, NeutralSystemError
-from jaxctcr._roots.neutral import walk_counts
+from jaxctcr._certify.neutral import walk_counts
 from jaxctcr._core.system import to_quasi_polynomial
 
 

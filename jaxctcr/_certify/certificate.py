@@ -24,7 +24,7 @@ from .._runtime.cache import CachedKernel
 from .._charfun.quasipoly import QPArrays, characteristic, qp_arrays, with_x64
 from .._charfun.realce import _ce_ds
 from .._charfun import matrix as _matrix
-from .._roots import neutral as _neutral
+from . import neutral as _neutral
 from .walk import (AP_PASS_CAP, AP_ROUND, AP_SAFETY, AP_STEPS, AP_TUBE_CAP, _abs_polys,  # noqa: F401
                     _line_factors, _step_length, _walk_ball_batch, _walk_batch, _walk_resume, _walk_step)
 from .._core.system import as_linear_dde
@@ -206,7 +206,7 @@ def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
     """Rigorous number of roots with Re s > sigma at each point (P, m); internal codes -1 where
     the walk failed (CE ~ 0 on the line) and -2 where it did not finish in `max_passes` x `steps`
     adaptive steps. Returns (counts int64, steps used). A neutral quasi-polynomial is counted by
-    :func:`jaxctcr._roots.neutral.walk_counts` (a line right of the essential spectrum, another tail).
+    :func:`jaxctcr._certify.neutral.walk_counts` (a line right of the essential spectrum, another tail).
 
     ``ball`` (P, K) >= 0, K the quasi-polynomial's terms: each count holds for every delay point
     tau' with h' = E tau' >= 0 and |h'_k - h_k| <= ball_k, h = E tau (E the exponents; column 0,

@@ -74,7 +74,7 @@ import math
 
 import numpy as np
 
-from .._roots.neutral import _gamma0, difference_operator, essential_spectrum_bound
+from .._certify.neutral import _gamma0, difference_operator, essential_spectrum_bound
 from .._core.system import NeutralSystemError, is_neutral, to_quasi_polynomial
 
 #: Evaluations allowed for the rigorous torus minimum (grid points, all dimensions together).

@@ -428,7 +428,7 @@ def _not_strongly_stable_map(system, g1, g2, free, fix, ss, n_omega, ndiv, metho
     import math
 
     from .curves import crossing_curves
-    from .._roots.neutral import essential_spectrum_bound
+    from .._certify.neutral import essential_spectrum_bound
     from .._core.system import NeutralSystemError
 
     m = n_delays_of(system)
