@@ -1,82 +1,76 @@
-"""The layout of the package (issue 15): no import cycle between the modules of ``jaxctcr/`` at
-module level, and no module longer than MAX_LINES.
+"""The layout of the package: folders in a one-way layer order, no import cycle between modules,
+no module longer than MAX_LINES, no function longer than MAX_FUNCTION_LINES.
 
-Module-level imports are those outside any function or class body and outside ``if TYPE_CHECKING:``
-blocks (annotation-only imports never run). A function-level import that closes a cycle is reported
-by :func:`import_graph` with ``function_level=True`` but is not asserted here (some are deliberate:
-lazy imports of matplotlib-backed plotting or of the CLI's heavy parts)."""
+Every import counts, wherever it stands (module level, inside a function, under ``if TYPE_CHECKING:``):
+a lazy import still means one module knows the other."""
 
 from __future__ import annotations
 
 import ast
 import pathlib
 
-PACKAGE = pathlib.Path(__file__).resolve().parent.parent / "jaxctcr"
-#: The longest module may have this many lines. After the split of _crossing.py (1672 lines) the longest
-#: is cli.py (1021, the next candidate for a split); the bound leaves room for additions there, not for
-#: another 1600-line module.
-MAX_LINES = 1200
-#: Cycles that exist only through function-level imports (each such import runs after both modules are
-#: loaded, so it works, but the two modules know each other). Known ones, to be removed, not added to.
-KNOWN_FUNCTION_LEVEL_CYCLES: list = []          # none left (the last two went in session 4: _walk, _describe)
+import jaxctcr
+
+PACKAGE = pathlib.Path(jaxctcr.__file__).resolve().parent
+ROOT = PACKAGE.parent
+#: The folders of ``jaxctcr/``, lowest first: a module imports only from its own folder and the folders
+#: before it. ``__init__`` is the public namespace on top of everything.
+LAYERS = ("_runtime", "_core", "_plot", "_examples", "_charfun", "_certify", "_roots", "_ctcr", "_maps",
+          "_sim", "_schedule", "_identify", "hw", "__init__", "cli")
+MAX_LINES = 800
+MAX_FUNCTION_LINES = 120
 
 
-def _is_type_checking(test: ast.expr) -> bool:
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
+def _module_name(path: pathlib.Path) -> tuple[list[str], bool]:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    is_pkg = parts[-1] == "__init__"
+    return (parts[:-1] if is_pkg else parts), is_pkg
 
 
-def _targets(node: ast.ImportFrom | ast.Import, modules: set[str]) -> set[str]:
-    """The package modules an import statement imports."""
+def _imports(path: pathlib.Path) -> set[str]:
+    """The dotted jaxctcr modules (or names in them) that ``path`` imports anywhere in its body."""
+    parts, is_pkg = _module_name(path)
     out = set()
-    if isinstance(node, ast.Import):
-        for a in node.names:
-            parts = a.name.split(".")
-            if parts[0] == "jaxctcr" and len(parts) > 1 and parts[1] in modules:
-                out.add(parts[1])
-        return out
-    if node.level == 1 or (node.level == 0 and (node.module or "").split(".")[0] == "jaxctcr"):
-        mod = (node.module or "") if node.level == 1 else ".".join((node.module or "").split(".")[1:])
-        if mod:
-            head = mod.split(".")[0]
-            if head in modules:
-                out.add(head)
-        else:                                             # from . import a, b
-            out |= {a.name for a in node.names if a.name in modules}
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = parts if is_pkg else parts[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                if node.module:
+                    out.add(".".join(base + node.module.split(".")))
+                else:
+                    out |= {".".join(base + [a.name]) for a in node.names}
+            elif node.module and node.module.split(".")[0] == "jaxctcr":
+                out.add(node.module)
+                out |= {f"{node.module}.{a.name}" for a in node.names}
+        elif isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.split(".")[0] == "jaxctcr"}
     return out
 
 
-def _walk(body, function_level: bool, in_function: bool = False):
-    for node in body:
-        if isinstance(node, (ast.Import, ast.ImportFrom)):
-            if function_level or not in_function:
-                yield node
-        elif isinstance(node, ast.If) and _is_type_checking(node.test):
-            continue
-        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
-            inner = in_function or not isinstance(node, ast.ClassDef)
-            if function_level or not inner:
-                yield from _walk(node.body, function_level, inner)
-        else:
-            for field in ("body", "orelse", "finalbody", "handlers"):
-                sub = getattr(node, field, None)
-                if isinstance(sub, list):
-                    yield from _walk(sub, function_level, in_function)
+def _modules() -> dict[str, pathlib.Path]:
+    return {".".join(_module_name(p)[0]): p for p in PACKAGE.rglob("*.py")}
 
 
-def import_graph(function_level: bool = False) -> dict[str, set[str]]:
-    """{module: the package modules it imports} for every ``jaxctcr/*.py``."""
-    files = {p.stem: p for p in PACKAGE.glob("*.py")}
-    modules = set(files)
+def import_graph() -> dict[str, set[str]]:
+    """{module: the package modules it imports} (``from pkg import name`` counts ``pkg.name`` where
+    that is a module, else ``pkg``)."""
+    mods = _modules()
     graph = {}
-    for name, path in files.items():
-        tree = ast.parse(path.read_text(encoding="utf-8"))
+    for name, path in mods.items():
         deps = set()
-        for node in _walk(tree.body, function_level):
-            deps |= _targets(node, modules)
-        deps.discard(name)
+        for target in _imports(path):
+            while target and target not in mods:
+                target = target.rpartition(".")[0]
+            if target and target != name:
+                deps.add(target)
         graph[name] = deps
     return graph
+
+
+def _layer(module: str) -> str:
+    parts = module.split(".")
+    return "__init__" if len(parts) == 1 else parts[1]
 
 
 def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -112,22 +106,40 @@ def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
-def test_graph_sees_the_crossing_pieces():
+def _package_inits(graph):
+    """A package's ``__init__`` that only re-exports from its own folder does not make a cycle with it."""
+    return {m for m in graph if _modules()[m].name == "__init__.py" and m != "jaxctcr"}
+
+
+def test_every_folder_is_a_layer():
+    folders = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
+    loose = {p.stem for p in PACKAGE.glob("*.py")} - {"__init__"}
+    assert folders <= set(LAYERS), f"folders without a place in LAYERS: {folders - set(LAYERS)}"
+    assert not loose, f"modules outside every folder: {loose}"
+
+
+def test_layers_import_only_downwards():
+    bad = []
+    for mod, deps in import_graph().items():
+        for d in deps:
+            if d == "jaxctcr" and mod != "jaxctcr":
+                bad.append((mod, d))
+            elif LAYERS.index(_layer(d)) > LAYERS.index(_layer(mod)):
+                bad.append((mod, d))
+    assert not bad, f"imports against the layer order {LAYERS}: {sorted(bad)}"
+
+
+def test_layer_check_sees_a_violation():
+    assert LAYERS.index(_layer("jaxctcr._ctcr.curves")) > LAYERS.index(_layer("jaxctcr._core.system"))
     g = import_graph()
-    assert {"_cross_kernels", "_cross_problem", "_cross_offspring"} <= g["_crossing"] | {
-        d for m in g["_crossing"] for d in g[m]}
-    assert "_crossing" in g["_regions"]
-    assert "_cross_problem" not in g["_cross_kernels"]          # kernels sit below the problem
+    assert "jaxctcr._core.system" in g["jaxctcr._ctcr.curves"] | {d for m in g["jaxctcr._ctcr.curves"] for d in g[m]}
 
 
-def test_no_module_level_import_cycle():
-    assert find_cycles(import_graph()) == []
-
-
-def test_no_new_function_level_cycle():
-    new = [c for c in find_cycles(import_graph(function_level=True))
-           if not any(set(c) <= set(k) for k in KNOWN_FUNCTION_LEVEL_CYCLES)]
-    assert new == [], f"import cycles through function-level imports: {new}"
+def test_no_import_cycle():
+    g = import_graph()
+    inits = _package_inits(g)
+    g = {m: {d for d in deps if d not in inits} for m, deps in g.items()}
+    assert find_cycles(g) == []
 
 
 def test_cycle_finder_finds_a_cycle():
@@ -135,30 +147,27 @@ def test_cycle_finder_finds_a_cycle():
 
 
 def test_no_module_is_too_long():
-    lengths = {p.name: len(p.read_text(encoding="utf-8").splitlines()) for p in PACKAGE.glob("*.py")}
-    long = {k: v for k, v in lengths.items() if v > MAX_LINES}
+    files = list(PACKAGE.rglob("*.py")) + list((ROOT / "hw").glob("*.py"))
+    long = {str(p.relative_to(ROOT)): n for p in files
+            if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_LINES}
     assert not long, f"modules over {MAX_LINES} lines: {long}"
 
 
-#: The longest function (or method) of jaxctcr/ and hw/ may have this many lines, docstring included.
-#: Session 5 staged the drivers that had grown past it: _roots.rightmost_roots 207 -> 46 (_RootsRun),
-#: _schedule.schedule 165 -> 98, _simulate.simulate 158 -> 93, hw/_audit.check_log 177 -> 31; the
-#: longest is then _regions.stability_map (112, half of it the docstring).
-MAX_FUNCTION_LINES = 120
-
-
-def _function_lengths():
-    root = PACKAGE.parent
+def test_no_function_is_too_long():
     out = {}
-    for path in list(PACKAGE.glob("*.py")) + list((root / "hw").glob("*.py")):
+    for path in list(PACKAGE.rglob("*.py")) + list((ROOT / "hw").glob("*.py")):
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                out[f"{path.relative_to(root)}:{node.name}:{node.lineno}"] = node.end_lineno - node.lineno + 1
-    return out
-
-
-def test_no_function_is_too_long():
-    lengths = _function_lengths()
-    assert len(lengths) > 500                             # it saw the package and the rig side
-    long = {k: v for k, v in lengths.items() if v > MAX_FUNCTION_LINES}
+                out[f"{path.relative_to(ROOT)}:{node.name}:{node.lineno}"] = node.end_lineno - node.lineno + 1
+    assert len(out) > 500                             # it saw the package and the rig side
+    long = {k: v for k, v in out.items() if v > MAX_FUNCTION_LINES}
     assert not long, f"functions over {MAX_FUNCTION_LINES} lines (stage them): {long}"
+
+
+def test_every_folder_says_what_it_is():
+    """The README's tree is drawn from these docstrings (``python -m jaxctcr._layout``-free: a test
+    compares the two)."""
+    for layer in LAYERS[:-1]:
+        init = PACKAGE / layer / "__init__.py"
+        if init.exists():
+            assert ast.get_docstring(ast.parse(init.read_text(encoding="utf-8"))), f"{layer}/__init__.py has no docstring"
