@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
@@ -19,9 +18,6 @@ import numpy as np
 from .._runtime.batching import bucket, pad_rows, to_device
 from .._runtime.cache import CachedKernel
 from .pencil import PencilArrays, pencil_ce, unit_margin
-
-if TYPE_CHECKING:
-    from .problem import Reduced
 
 
 TWO_PI = 2.0 * math.pi
@@ -278,7 +274,7 @@ def _unit_product(z):
     return jnp.prod(f)
 
 
-def _scatter(red: Reduced):
+def _scatter(red):                    # red: a problem.Reduced (it imports this module)
     """One-hot (K, D_1+1, ..., D_mf+1) tensor placing term k at its free-exponent position."""
     dims = tuple(d + 1 for d in red.degrees)
     S = np.zeros((red.exps.shape[0],) + dims)

@@ -291,19 +291,19 @@ def _zero_root(dde, A, N, h0, c) -> bool:
 
 
 def _omega_bound(system):
-    import jaxctcr
+    from .problem import omega_bound
 
-    return jaxctcr.omega_bound(system)
+    return omega_bound(system)
 
 
 def _stable_at(system, at):
     import warnings
 
-    import jaxctcr
+    from .._roots.rightmost import rightmost_roots
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        rr = jaxctcr.rightmost_roots(system, at[None, :], count=1, progress=False)
+        rr = rightmost_roots(system, at[None, :], count=1, progress=False)
     if not bool(np.asarray(rr.verified).reshape(-1)[0]):
         return None
     return bool(np.asarray(rr.stable).reshape(-1)[0])

@@ -34,6 +34,18 @@ def _name(src, fallback):
     return os.fspath(src) if isinstance(src, (str, os.PathLike)) else fallback
 
 
+def _lqr_weights(lqr_Q, lqr_R):
+    """The LQR weights of the redesign: eq. (17)'s by default, else checked."""
+    Q = PAPER_Q if lqr_Q is None else np.asarray(lqr_Q, dtype=np.float64)
+    R_w = PAPER_R if lqr_R is None else float(lqr_R)
+    if Q.shape != (4, 4) or not np.all(np.isfinite(Q)) or not np.allclose(Q, Q.T) or \
+            np.any(np.linalg.eigvalsh(Q) < 0):
+        raise IdentificationError(f"lqr_Q must be a symmetric positive semi-definite 4 x 4 matrix; got {Q.tolist()}")
+    if not (math.isfinite(R_w) and R_w > 0):
+        raise IdentificationError(f"lqr_R must be a positive number; got {lqr_R!r}")
+    return Q, R_w
+
+
 def identify(geometry, stall, emf, ramp, steps: Sequence, swing, impulse=None, *, lqr_Q=None,
              lqr_R: float | None = None) -> IdentificationResult:
     """Identify the cart-pendulum rig from its recordings (Section I.A of the CTCR paper).
@@ -59,13 +71,7 @@ def identify(geometry, stall, emf, ramp, steps: Sequence, swing, impulse=None, *
             "ramp": read_recording(ramp, "ramp"), "swing": read_recording(swing, "swing")}
     step_recs = [read_recording(s, "steps", name=f"steps recording {i + 1}") for i, s in enumerate(steps)]
     imp = read_recording(impulse, "impulse") if impulse is not None else None
-    Q = PAPER_Q if lqr_Q is None else np.asarray(lqr_Q, dtype=np.float64)
-    R_w = PAPER_R if lqr_R is None else float(lqr_R)
-    if Q.shape != (4, 4) or not np.all(np.isfinite(Q)) or not np.allclose(Q, Q.T) or \
-            np.any(np.linalg.eigvalsh(Q) < 0):
-        raise IdentificationError(f"lqr_Q must be a symmetric positive semi-definite 4 x 4 matrix; got {Q.tolist()}")
-    if not (math.isfinite(R_w) and R_w > 0):
-        raise IdentificationError(f"lqr_R must be a positive number; got {lqr_R!r}")
+    Q, R_w = _lqr_weights(lqr_Q, lqr_R)
 
     M, n, r = geo["M"], geo["n"], geo["r"]
     problems = []

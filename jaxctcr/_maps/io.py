@@ -139,7 +139,7 @@ def write_image(tmp, image: bytes, final=None) -> None:
 
 
 def _version():
-    from .. import __version__
+    from .._core.version import __version__
     return __version__
 
 

@@ -205,7 +205,7 @@ def check_map_file(path: str | os.PathLike) -> dict:
 
 def _rightmost(system, tau):
     """The seam to the rightmost-root engine (one root, exact pair)."""
-    from .. import rightmost_roots
+    from .._roots.rightmost import rightmost_roots
 
     return rightmost_roots(system, np.asarray(tau, dtype=np.float64), count=1)
 

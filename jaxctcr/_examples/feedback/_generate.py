@@ -26,7 +26,7 @@ CART, PENDULUM = np.array([1.0, 0.0, 1.0, 0.0]), np.array([0.0, 1.0, 0.0, 1.0])
 def cart_pendulum_place():
     from scipy.signal import place_poles
 
-    from jaxctcr import linear_model
+    from jaxctcr._examples.rig import linear_model
 
     A, B = linear_model()
     B = B.reshape(4, 1)
@@ -62,7 +62,7 @@ def oscillator_chain():
 
 
 def rig():
-    from jaxctcr import cart_pendulum
+    from jaxctcr._examples.rig import cart_pendulum
 
     cp = cart_pendulum()
     return {"kind": "feedback", "name": "the rig (paper's eq. (19))",
