@@ -184,7 +184,7 @@ def test_sorting_network_is_the_sort():
     import jax.numpy as jnp
 
     from jaxctcr._charfun.quasipoly import x64
-    from jaxctcr._maps.fastgrid import _sort_descending
+    from jaxctcr._maps.grid_kernels import _sort_descending
 
     rng = np.random.default_rng(11)
     with x64():

@@ -113,7 +113,7 @@ def test_root_radii_and_the_grid_trigger():
     np.testing.assert_allclose(rad[1, 0], 1e-4 * abs(roots[1, 0]))
     assert np.isnan(rad[1, 1])
     assert list(_axis.near_axis(roots, rad)) == [True, False]   # 1e-10 < 5e-9; 1e-3 > 2.2e-4
-    from jaxctcr._maps.fastgrid import _grid_near_axis
+    from jaxctcr._maps.grid_kernels import _grid_near_axis
     tracked = np.array([[1e-7 + 5j, -1.0 + 0j], [2e-5 + 1j, 2e-5 + 1.00001j], [1e-3 + 1j, -2 + 0j]])
     assert list(_grid_near_axis(tracked)) == [True, True, False]   # the second: a cluster
 
