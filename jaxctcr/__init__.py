@@ -41,12 +41,14 @@ _EXPORTS = {
     **dict.fromkeys(("JaxctcrError", "JaxctcrWarning", "UncertifiedError"), "_core.errors"),
     **dict.fromkeys(("count_right_roots", "certify_counts"), "_certify.certificate"),
     **dict.fromkeys(("RightmostRoots", "rightmost_roots"), "_roots.rightmost"),
-    **dict.fromkeys(("essential_spectrum_bound", "EssentialSpectrum", "NeutralRightmostRoots"), "_roots.neutral"),
+    **dict.fromkeys(("essential_spectrum_bound", "EssentialSpectrum"), "_certify.neutral"),
+    "NeutralRightmostRoots": "_roots.neutral",
     **dict.fromkeys(("fast_rightmost_grid", "FastGrid"), "_maps.fastgrid"),
     **dict.fromkeys(("cross_check_nu", "NuCrossCheck", "DominantMap", "dominant_map", "delay_grid"), "_maps.results"),
     **dict.fromkeys((
-        "schedule", "ScheduleResult", "ScheduleError", "SnapError", "SampledModelUnavailable",
-        "decay_gradient", "DecayGradient"), "_schedule.schedule"),
+        "schedule", "ScheduleError", "SnapError", "SampledModelUnavailable"), "_schedule.schedule"),
+    "ScheduleResult": "_schedule.result",
+    **dict.fromkeys(("decay_gradient", "DecayGradient"), "_schedule.gradient"),
     **dict.fromkeys((
         "simulate", "SimulationResult", "Disturbance", "parse_disturbance", "load_simulation",
         "DISTURBANCE_SIZES", "VELOCITY_BANDWIDTH", "VOLTAGE_LIMIT", "THETA_RESOLUTION", "X_RESOLUTION",

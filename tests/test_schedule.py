@@ -18,8 +18,9 @@ import pytest
 import jaxctcr
 from jaxctcr import cli
 from jaxctcr._schedule.margin import _spectral_margin
-from jaxctcr._schedule.schedule import (SampledModelUnavailable, ScheduleError, SnapError, _Engine, decay_gradient,
-                               schedule)
+from jaxctcr._schedule.engine import _Engine
+from jaxctcr._schedule.gradient import decay_gradient
+from jaxctcr._schedule.schedule import SampledModelUnavailable, ScheduleError, SnapError, schedule
 
 from conftest import det_characteristic
 

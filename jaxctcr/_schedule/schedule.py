@@ -49,7 +49,6 @@ the margin to the nearest crossing curve :mod:`jaxctcr._schedule.margin`.
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 import warnings
@@ -62,8 +61,9 @@ from .._charfun.quasipoly import with_x64
 from .._certify.certificate import count_right_roots
 from .._core.errors import JaxctcrError
 from .._roots.rightmost import rightmost_roots
-from .._core.results import json_number, jsonable
-from .engine import ROOTS_PER_POINT, _Engine
+
+from .engine import _Engine
+from .result import ScheduleResult
 from .local import (_active_set, _box_grid, _decay_model_fn, _distinct_pieces, _robust_model_fn,
                            _trust_region, _worst_case)
 from .margin import _margin
@@ -100,59 +100,6 @@ class SnapError(ScheduleError):
 
 class SampledModelUnavailable(JaxctcrError, NotImplementedError):
     """``model="sampled"`` needs the sampled-data model (:mod:`jaxctcr._schedule.sampled`) and the rig."""
-
-
-# --------------------------------------------------------------------------------------------
-# The gradient of Re s_dom (public)
-# --------------------------------------------------------------------------------------------
-
-class DecayGradient(NamedTuple):
-    """The rightmost root and its delay gradient at one point.
-
-    rightmost: s_dom (1/s, Im >= 0). gradient: (m,) d Re(s_dom) / d tau_j, 1/s^2 (the real part
-    of eq. (22) with its sign). roots: the k rightmost roots; sensitivities: (k, m) complex
-    ds_i/dtau_j. nonsmooth: another root shares Re(s_dom) (within ``tie``), so Re s_dom has no
-    gradient there and ``gradient`` is that of the first listed root only. multiple: s_dom is a
-    multiple root (the sensitivity is infinite; ``gradient`` is NaN).
-    """
-
-    rightmost: complex
-    gradient: np.ndarray
-    roots: np.ndarray
-    sensitivities: np.ndarray
-    nonsmooth: bool
-    multiple: bool
-
-
-@with_x64
-def decay_gradient(system: DelaySystem | QuasiPolynomial, tau: ArrayLike, count: int = ROOTS_PER_POINT,
-                   tie: float = 1e-8) -> DecayGradient:
-    """Gradient of Re(s_dom) with respect to the delays at one point tau (seconds).
-
-    By implicit differentiation of CE(s; tau) = 0 at s = s_dom: ds/dtau_j = -(dCE/dtau_j)/(dCE/ds),
-    dCE/dtau_j from JAX autodiff of the characteristic function (eq. (20)), dCE/ds in closed form.
-    ``tie`` (relative) decides when two roots share the rightmost real part.
-
-    A neutral system: the certified roots right of its essential spectrum bound C_D; refused
-    (NeutralSystemError, with the reason) where C_D >= 0, where no root attains the spectral
-    abscissa, or where the roots could not be certified: Re s_dom has no gradient there.
-    """
-    m = as_linear_dde(system).n_delays
-    t = check_taus(tau, m, "tau")
-    if t.ndim != 1:
-        raise ValueError(f"tau must be one delay point of shape ({m},); got shape {t.shape}")
-    if as_linear_dde(system).is_neutral:
-        return _neutral_decay_gradient(system, t, count, tie)
-    eng = _Engine(system, count)
-    roots, _ = eng.roots(t[None])
-    S = eng.sensitivities(t[None], roots)[0]
-    r = roots[0]
-    s_dom = complex(r[0])
-    second = r[1].real if r.size > 1 and np.isfinite(r[1]) else -np.inf
-    nonsmooth = bool(second >= s_dom.real - tie * max(1.0, abs(s_dom.real)))
-    grad = S[0].real
-    multiple = not bool(np.all(np.isfinite(grad)))
-    return DecayGradient(s_dom, grad, r, S, nonsmooth, multiple)
 
 
 # --------------------------------------------------------------------------------------------
@@ -299,145 +246,6 @@ def _local_minima_starts(values, candidates, labels, starts, grid_shape):
                 break
         out += [(int(lab), tuple(int(v) for v in c), float(F[tuple(c)])) for c in chosen]
     return out, len(pockets)
-
-
-# --------------------------------------------------------------------------------------------
-# The result
-# --------------------------------------------------------------------------------------------
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class ScheduleResult:
-    """The scheduled delays and the evidence for them.
-
-    Attributes:
-        tau: (m,) the chosen delays, seconds (each >= its inherent value, inside the window).
-        rightmost: s_dom at tau, 1/s (Im >= 0), certified by the argument principle.
-        objective, model: as requested. inherent (m,), window (m, 2): seconds.
-        uncertainty: (m,) the +/- half-widths (seconds) of the robust box, or None.
-        worst_case_re: max of Re s_dom over the box (1/s; None without a box); worst_case_tau where.
-        margin: L-inf distance (seconds) from tau to the nearest crossing curve (a root on the
-            imaginary axis); margin_method: "crossing-curves" (CTCR curves) or "spectral-rays".
-        box_margin: the same distance measured in units of the box half-widths (> 1: the box
-            touches no crossing curve), None without a box.
-        box_check: the dense check of the box (grid, max NU by the argument principle, max Re s_dom).
-        nonsmooth: at tau the objective is a max of several pieces that tie (two roots, or two
-            points of the box, share the worst real part): no gradient exists there.
-        active_roots: the roots of the tied pieces (complex, 1/s); active_offsets their box points.
-        stationarity: steepest L-inf descent rate of the active pieces' max at the continuous
-            optimum, (1/s)/s; 0 at a Clarke-stationary point.
-        active_bounds: per delay -1 (at its inherent value), +1 (at the window's upper end), 0.
-        continuous_tau, continuous_value: the optimum before snapping (value: Re s_dom or W).
-        step: the snapping grid (seconds) or None; sampled_rate: ln(rho)/h of the digital loop at
-            tau (1/s; model="sampled"), sampled_worst_rate: its max over the box's grid points.
-        pockets: stable pockets found in the admissible set by the global grid; candidates: one
-            dict per refined start (pocket, start, tau, value).
-        global_map: the global stage's DominantMap (two delays) for :meth:`plot`.
-        notes: what ran and what to know about the answer.
-    """
-
-    system: Any
-    tau: np.ndarray
-    rightmost: complex
-    objective: str
-    model: str
-    inherent: np.ndarray
-    window: np.ndarray
-    uncertainty: np.ndarray | None
-    worst_case_re: float | None
-    worst_case_tau: np.ndarray | None
-    margin: float
-    margin_method: str
-    margin_point: np.ndarray | None
-    box_margin: float | None
-    box_check: dict | None
-    nonsmooth: bool
-    active_roots: np.ndarray
-    active_offsets: np.ndarray
-    stationarity: float
-    active_bounds: np.ndarray
-    continuous_tau: np.ndarray
-    continuous_value: float
-    step: float | None
-    sampled_rate: float | None
-    sampled_worst_rate: float | None
-    pockets: int
-    candidates: tuple
-    global_map: Any
-    evaluations: int
-    notes: tuple
-
-    @property
-    def gamma(self) -> float:
-        """Dominant time constant gamma = -1/Re(s_dom), seconds (eq. (25))."""
-        re = float(np.real(self.rightmost))
-        return -1.0 / re if re < 0 else math.inf
-
-    @property
-    def stable(self) -> bool:
-        return float(np.real(self.rightmost)) < 0
-
-    # The flat fields grouped by what they answer (views; the fields stay the contract).
-    @property
-    def settings(self) -> dict:
-        """What was asked: objective, model, inherent delays and window (s), the uncertainty box's
-        half-widths (s) and the snapping step (s)."""
-        return {"objective": self.objective, "model": self.model, "inherent": self.inherent,
-                "window": self.window, "uncertainty": self.uncertainty, "step": self.step}
-
-    @property
-    def robustness(self) -> dict:
-        """How far the answer is from instability: margin (+ method and nearest point), the box's
-        worst case, box margin and dense box check, the sampled-data rates."""
-        return {"margin": self.margin, "margin_method": self.margin_method, "margin_point": self.margin_point,
-                "worst_case_re": self.worst_case_re, "worst_case_tau": self.worst_case_tau,
-                "box_margin": self.box_margin, "box_check": self.box_check,
-                "sampled_rate": self.sampled_rate, "sampled_worst_rate": self.sampled_worst_rate}
-
-    @property
-    def optimality(self) -> dict:
-        """Why the point is a local optimum: the continuous optimum before snapping, nonsmoothness,
-        active roots/offsets/bounds, stationarity."""
-        return {"continuous_tau": self.continuous_tau, "continuous_value": self.continuous_value,
-                "nonsmooth": self.nonsmooth, "active_roots": self.active_roots,
-                "active_offsets": self.active_offsets, "active_bounds": self.active_bounds,
-                "stationarity": self.stationarity}
-
-    @property
-    def search(self) -> dict:
-        """What the global stage saw: stable pockets, refined candidates, evaluations."""
-        return {"pockets": self.pockets, "candidates": self.candidates, "evaluations": self.evaluations}
-
-    def to_json(self) -> dict:
-        """The JSON of ``jaxctcr schedule --json`` (seconds, 1/s): tau, rightmost, gamma, margin
-        (and worst_case_re with a box), then the groups settings, robustness, optimality, search
-        and the notes."""
-        out = {"tau": [float(v) for v in self.tau],
-               "rightmost": {"re": float(np.real(self.rightmost)), "im": float(abs(np.imag(self.rightmost)))},
-               "gamma": json_number(self.gamma), "margin": float(self.margin)}
-        if self.uncertainty is not None:
-            out["worst_case_re"] = float(self.worst_case_re)
-        for group in ("settings", "robustness", "optimality", "search"):
-            out[group] = jsonable(getattr(self, group))
-        out["notes"] = list(self.notes)
-        return out
-
-    def describe(self) -> str:
-        ms = lambda v: "(" + ", ".join(f"{x * 1e3:.4g}" for x in v) + ") ms"
-        lines = [f"tau = {ms(self.tau)}   Re(s_dom) = {np.real(self.rightmost):.6f} 1/s   "
-                 f"(Im {abs(np.imag(self.rightmost)):.4f} rad/s)   gamma = {self.gamma:.6f} s",
-                 f"margin = {self.margin * 1e3:.4g} ms to the nearest crossing curve ({self.margin_method})"]
-        if self.uncertainty is not None:
-            lines.append(f"worst case over the +/- {ms(self.uncertainty)} box: Re(s_dom) = {self.worst_case_re:.6f} 1/s"
-                         f" at {ms(self.worst_case_tau)}")
-        if self.sampled_rate is not None:
-            lines.append(f"sampled-data loop: rate ln(rho)/h = {self.sampled_rate:.6f} 1/s")
-        lines += [f"note: {n}" for n in self.notes]
-        return "\n".join(lines)
-
-    def plot(self, ax=None, quantity: str = "gamma", **kwargs):
-        """The global map with the admissible quadrant, the chosen point and its box (two delays)."""
-        from .._plot.schedule import plot_schedule
-        return plot_schedule(self, ax=ax, quantity=quantity, **kwargs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -955,55 +763,3 @@ def _sampled_selection(eng, system, sampled_fn, objective, tau_c, step, lower, u
             f"{np.round(tau_c * 1e3, 4).tolist()} ms ({partial['continuous_value']:.4f}) snaps to "
             f"{np.round(snap_c[kc] * 1e3, 4).tolist()} ms, where the digital loop decays at {cont_rate[kc]:.4f} 1/s")
     return tau, value, worst, float(ratef[k]), s_worst, bc, note
-
-
-def _neutral_decay_gradient(system, tau, count: int, tie: float):
-    """:func:`jaxctcr.decay_gradient` for a neutral system (called by it; here, not in _neutral, so that
-    _neutral never imports the scheduler): the certified rightmost
-    roots right of C_D (:func:`rightmost_roots`) and their delay sensitivities ds/dtau_j =
-    -(dCE/dtau_j)/(dCE/ds) of the neutral characteristic function. Refused (NeutralSystemError,
-    naming the reason) where Re s_dom has no gradient: C_D >= 0 (infinitely many roots with
-    Re s >= 0, no rightmost root), no root attains the spectral abscissa (it may be the supremum
-    C_D), or the point could not be certified."""
-    import warnings
-
-    import jax.numpy as jnp
-
-    from .._charfun.quasipoly import qp_arrays, x64
-    from .._roots.neutral import rightmost_roots
-    from .engine import _sensitivity_batch
-    from .._core.system import NeutralSystemError
-
-    t = np.asarray(tau, dtype=np.float64)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        res = rightmost_roots(system, t[None], count)
-    where = f"decay_gradient at tau = {t.tolist()} s"
-    cd = float(res.essential_spectrum_bound[0])
-    if res.nu_infinite[0]:
-        raise NeutralSystemError(
-            f"{where}: the essential spectrum bound C_D = {cd:.6g} >= 0, so infinitely many roots have Re s >= 0 "
-            "and there is no rightmost root to differentiate; choose delays where the difference operator is "
-            "strongly stable (C_D < 0, see essential_spectrum_bound)")
-    if not res.verified[0]:
-        raise NeutralSystemError(
-            f"{where}: the rightmost roots could not be certified ({res.diagnosis[0]}); a gradient of an "
-            "uncertified root is not reported. Try a higher order via rightmost_roots(order=...) to see why")
-    if not res.rightmost_attained[0]:
-        line = float(res.certificate_line[0])
-        raise NeutralSystemError(
-            f"{where}: no root lies right of the certificate line Re s = {line:.6g} (C_D = {cd:.6g}): the spectral "
-            "abscissa lies in [C_D, line] and may be the supremum C_D, attained by no root, so Re s_dom has no "
-            "gradient here; the essential spectrum bound C_D(tau) is what limits the decay at this point")
-    r = np.asarray(res.roots[0])
-    good = np.isfinite(r)
-    with x64():
-        qpa = qp_arrays(system)
-        S = np.array(_sensitivity_batch(qpa, jnp.asarray(np.where(good, r, 0.0)[None]), jnp.asarray(t[None])))[0]
-    S[~good] = np.nan
-    s_dom = complex(r[0])
-    second = r[1].real if r.size > 1 and np.isfinite(r[1]) else -np.inf
-    nonsmooth = bool(second >= s_dom.real - tie * max(1.0, abs(s_dom.real)))
-    grad = S[0].real
-    multiple = bool(res.multiple[0, 0]) or not bool(np.all(np.isfinite(grad)))
-    return DecayGradient(s_dom, grad, r, S, nonsmooth, multiple)
