@@ -22,14 +22,9 @@ motor voltage saturates at +/- 10 V.
 
 from __future__ import annotations
 
-import collections
-import dataclasses
-import errno
 import hashlib
 import hmac
-import math
 import secrets
-import selectors
 import socket
 import threading
 import time
@@ -43,108 +38,24 @@ from jaxctcr.hw.protocol import (
     TOO_LONG,
     VERSION,
     ProtocolError,
-    SerialLink,
-    SocketLink,
     decode_frame,
     delay_samples,
     encode_frame,
     is_finite_number,
-    is_number,
     key_file_warning,
     load_key,
     system_digest,
 )
 from jaxctcr._core.tolerances import steps_up_to
 
-from ._audit import DEFAULT_KEEP, DEFAULT_MAX_BYTES, AuditLog
+from ._audit import AuditLog
 from ._plant import V_MAX as _V_MAX
 from ._plant import make_plant
+from ._config import RigConfig
+from ._transport import Session, Transports
 
 _HEX = frozenset("0123456789abcdef")
 _TRACE = 1 << 13  # samples of (n1, n2) history kept for inspection
-
-
-@dataclasses.dataclass(frozen=True)
-class RigConfig:
-    """Rig settings (seconds).
-
-    Attributes:
-        max_delay: the longest delay the ring buffers hold.
-        safe: the pair in force at start-up and after a lease expires; ``None`` means motors off on
-            lease expiry (start-up then uses the inherent delay on both channels).
-        window: accepted |host timestamp - rig clock|.
-        overrun_limit: a sample starting later than this, or the loop not ticking for this long,
-            latches a fault (motors off).
-        sensor_timeout: consecutive time without a sensor reading that latches a fault.
-        ack_timeout: how long a request waits for the loop to take a new pair.
-        max_connections: authenticated TCP sessions served at once (a further hello gets ``busy``).
-        idle_timeout: an authenticated session with no authenticated frame for this long is closed
-            (garbage never renews it).
-        handshake_timeout: a TCP connection must complete an authenticated hello within this long
-            after it was accepted (nothing it sends extends it), else it is closed.
-        max_pending: connections waiting for their hello, served by one network thread without
-            holding a session slot; when full, the oldest waiting one is dropped for a new one.
-        pre_auth_lines, pre_auth_bytes: what a connection may send before its hello.
-        unauth_log_lines: unauthenticated lines logged per connection (first bytes, length); the
-            rest are counted in the connection's closing record.
-        unauth_log_rate, unauth_log_burst: records per second (token bucket) that unauthenticated
-            input may add to the log in all; beyond it they are counted in a summary record.
-        log_max_bytes, log_keep: rotate the audit log at this size, keep this many old segments.
-        min_lease, max_lease: bounds on the heartbeat period of a supervised lease.
-        x0: initial plant state (x, theta, x', theta').
-        plant: ``"nonlinear"`` (the simulation's equations) or ``"linear"`` (eq. (15), ZOH).
-        system: the rig the controller runs (its gains K1, K2 and the digest it reports), a
-            :class:`jaxctcr.CartPendulum`; None: Table I with eq. (18)'s gain.
-        plant_params: the emulated plant's parameters (:class:`jaxctcr.RigParams`, e.g. from
-            ``jaxctcr_rig.experiments.load_plant_params``); None: the controller's system's.
-    """
-
-    max_delay: float = 0.5
-    safe: tuple | None = (0.007, 0.007)
-    window: float = 10.0
-    overrun_limit: float = 0.1
-    sensor_timeout: float = 0.005
-    ack_timeout: float = 1.0
-    max_connections: int = 8
-    idle_timeout: float = 300.0
-    handshake_timeout: float = 2.0
-    max_pending: int = 256
-    pre_auth_lines: int = 16
-    pre_auth_bytes: int = 65536
-    unauth_log_lines: int = 2
-    unauth_log_rate: float = 20.0
-    unauth_log_burst: int = 200
-    log_max_bytes: int = DEFAULT_MAX_BYTES
-    log_keep: int = DEFAULT_KEEP
-    min_lease: float = 0.01
-    max_lease: float = 3600.0
-    x0: tuple = (0.0, 0.02, 0.0, 0.0)
-    plant: str = "nonlinear"
-    system: object = None
-    plant_params: object = None
-
-    def __post_init__(self):
-        if self.plant not in ("nonlinear", "linear"):
-            raise ValueError(f"RigConfig.plant must be 'nonlinear' or 'linear'; got {self.plant!r}")
-        from jaxctcr import CartPendulum, RigParams
-        if self.system is not None and not isinstance(self.system, CartPendulum):
-            raise ValueError(f"RigConfig.system must be a jaxctcr.CartPendulum; got {type(self.system).__name__}")
-        if self.plant_params is not None and not isinstance(self.plant_params, RigParams):
-            raise ValueError(f"RigConfig.plant_params must be a jaxctcr.RigParams; got {type(self.plant_params).__name__}")
-        for name in ("max_delay", "window", "overrun_limit", "sensor_timeout", "ack_timeout",
-                     "idle_timeout", "handshake_timeout", "min_lease", "max_lease", "unauth_log_rate"):
-            v = getattr(self, name)
-            if not is_number(v) or not math.isfinite(v) or v <= 0:
-                unit = "records per second" if name == "unauth_log_rate" else "seconds"
-                raise ValueError(f"RigConfig.{name} must be a finite number > 0 ({unit}); got {v!r}")
-        for name, lo in (("max_connections", 1), ("max_pending", 1), ("pre_auth_lines", 1),
-                         ("pre_auth_bytes", MAX_FRAME + 2), ("unauth_log_lines", 0), ("unauth_log_burst", 1),
-                         ("log_max_bytes", 4096), ("log_keep", 0)):
-            v = getattr(self, name)
-            if type(v) is not int or v < lo:
-                raise ValueError(f"RigConfig.{name} must be an int >= {lo}; got {v!r}")
-        if self.safe is not None and (not isinstance(self.safe, (tuple, list)) or len(self.safe) != 2):
-            raise ValueError(f"RigConfig.safe must be a pair of delays in seconds or None; got {self.safe!r}")
 
 
 class InForce(NamedTuple):
@@ -175,26 +86,6 @@ class _Lease:
         self.holder, self.period, self.deadline = holder, period, deadline
 
 
-class Session:
-    """The per-link state: the rig's nonce (set by hello), the last sequence number, the last reply,
-    and the counters of what the link sent (unauthenticated input is logged bounded)."""
-
-    __slots__ = ("id", "peer", "nonce", "seq", "last", "lines", "bad", "bad_bytes", "bad_logged",
-                 "last_auth", "authed_line")
-
-    def __init__(self, sid: int, peer: str):
-        self.id, self.peer = sid, peer
-        self.nonce = None
-        self.seq = 0
-        self.last = None  # (digest of the signed bytes, reply frame)
-        self.lines = 0
-        self.bad = 0  # lines logged bounded: unauthenticated, or authenticated outside a session
-        self.bad_bytes = 0
-        self.bad_logged = 0
-        self.last_auth = time.monotonic()  # the last authenticated frame (the idle timer)
-        self.authed_line = False
-
-
 class _Budget:
     """A token bucket bounding what unauthenticated input may add to the log."""
 
@@ -220,17 +111,6 @@ class _Budget:
         with self.lock:
             n, self.suppressed = self.suppressed, 0
             return n
-
-
-class _Pending:
-    """A TCP connection that has not completed its hello (served by the network thread)."""
-
-    __slots__ = ("sock", "link", "sess", "deadline", "bytes", "first")
-
-    def __init__(self, sock, link, sess, deadline):
-        self.sock, self.link, self.sess, self.deadline = sock, link, sess, deadline
-        self.bytes = 0
-        self.first = b""
 
 
 _FIELDS = {
@@ -288,7 +168,7 @@ def _check_structure(body: dict) -> str:
     return op
 
 
-class Rig:
+class Rig(Transports):
     """The reference controller and emulator. Use as a context manager or call start()/stop().
 
     Arguments:
@@ -849,250 +729,6 @@ class Rig:
             self._lease = None
         self.log.record("event", event="release", conn=sess.id)
         return self._reply(self._base(body, released=True))
-
-    # -------------------------------------------------------------------------------------------
-    # transports
-    # -------------------------------------------------------------------------------------------
-
-    def serve_tcp(self, host: str = "127.0.0.1", port: int = 0) -> int:
-        """Listen on host:port (loopback by default); returns the port. Starts the loop if needed.
-
-        One network thread serves every connection until its authenticated hello (with a deadline of
-        ``handshake_timeout`` from the accept, never extended); only then does the connection take
-        one of the ``max_connections`` session slots and a thread of its own."""
-        self.start()
-        srv = socket.create_server((host, port), backlog=128)
-        srv.setblocking(False)
-        self._servers.append(srv)
-        port = srv.getsockname()[1]
-        self.log.record("event", event="listen", transport=f"tcp://{host}:{port}")
-        t = threading.Thread(target=self._run_net, args=(srv,), name="rig-net", daemon=True)
-        t.start()
-        self._threads.append(t)
-        return port
-
-    # -- the network thread: connections before their hello ------------------------------------
-    def _run_net(self, srv):
-        sel = selectors.DefaultSelector()
-        pending: collections.OrderedDict = collections.OrderedDict()  # accept order == deadline order
-        try:
-            sel.register(srv, selectors.EVENT_READ, None)
-        except (OSError, ValueError):
-            return
-        try:
-            while not self._stopping.is_set():
-                timeout = 0.2
-                if pending:
-                    first = next(iter(pending.values()))
-                    timeout = max(0.0, min(timeout, first.deadline - time.monotonic()))
-                try:
-                    events = sel.select(timeout)
-                except (OSError, ValueError):
-                    return
-                for key, _ in events:
-                    if key.data is None:
-                        if not self._accept_some(srv, sel, pending):
-                            return
-                    elif key.data.sock.fileno() in pending:
-                        self._read_pending(key.data, sel, pending)
-                now = time.monotonic()
-                while pending:
-                    p = next(iter(pending.values()))
-                    if p.deadline > now:
-                        break
-                    self._drop(p, sel, pending, "handshake-timeout", self._error(
-                        "handshake_timeout", f"no authenticated hello within {self.config.handshake_timeout:g} s of "
-                        "connecting; closing. A host sends hello at once after it connects"))
-                self._log_suppressed()
-        finally:
-            for p in list(pending.values()):
-                self._drop(p, sel, pending, "rig-stopped")
-            sel.close()
-
-    def _accept_some(self, srv, sel, pending) -> bool:
-        cfg = self.config
-        for _ in range(64):
-            try:
-                conn, addr = srv.accept()
-            except (BlockingIOError, InterruptedError):
-                return True
-            except OSError as exc:
-                if exc.errno in (errno.EMFILE, errno.ENFILE, errno.ENOBUFS, errno.ENOMEM):
-                    # out of descriptors: make room by dropping the oldest connection without a hello
-                    if pending:
-                        self._drop(next(iter(pending.values())), sel, pending, "evicted (out of descriptors)")
-                    else:
-                        time.sleep(0.01)
-                    return True
-                return not self._stopping.is_set() and exc.errno in (errno.ECONNABORTED, errno.EPROTO)
-            if len(pending) >= cfg.max_pending:
-                self._drop(next(iter(pending.values())), sel, pending, "evicted (too many connections without hello)")
-            try:
-                conn.setblocking(False)
-                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            except OSError:
-                conn.close()
-                continue
-            peer = f"tcp:{addr[0]}:{addr[1]}"
-            p = _Pending(conn, SocketLink(conn, peer), Session(self._next_id(), peer),
-                         time.monotonic() + cfg.handshake_timeout)
-            pending[conn.fileno()] = p
-            sel.register(conn, selectors.EVENT_READ, p)
-        return True
-
-    def _send_nowait(self, sock, data: bytes) -> bool:
-        try:
-            return sock.send(data) == len(data)
-        except (BlockingIOError, InterruptedError):
-            return False
-        except OSError:
-            return False
-
-    def _drop(self, p: _Pending, sel, pending, why: str, notice: bytes | None = None) -> None:
-        pending.pop(p.sock.fileno(), None)
-        try:
-            sel.unregister(p.sock)
-        except (KeyError, ValueError, OSError):
-            pass
-        if notice is not None:
-            self._send_nowait(p.sock, notice)
-        try:
-            p.sock.close()
-        except OSError:
-            pass
-        s = p.sess
-        if self._budget.take():
-            self.log.record_nowait(
-                "event", event="unauth-close", conn=s.id, peer=s.peer, why=why, bytes=p.bytes, lines=s.lines,
-                unauth_logged=s.bad_logged, first=p.first.decode("ascii", "backslashreplace"))
-
-    def _read_pending(self, p: _Pending, sel, pending) -> None:
-        cfg = self.config
-        try:
-            data = p.sock.recv(65536)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError:
-            self._drop(p, sel, pending, "reset")
-            return
-        if not data:
-            self._drop(p, sel, pending, "closed by the peer")
-            return
-        if not p.first:
-            p.first = data[:64]
-        p.bytes += len(data)
-        link = p.link
-        link._pending.extend(link._lines.feed(data))
-        while link._pending:
-            line = link._pending.pop(0)
-            if not self._pre_auth_line(p, line, sel, pending):
-                return  # promoted to a session, or dropped
-        if p.bytes > cfg.pre_auth_bytes:
-            self._drop(p, sel, pending, "too much input before hello", self._error(
-                "malformed", f"more than {cfg.pre_auth_bytes} bytes without an authenticated hello; closing"))
-
-    def _pre_auth_line(self, p: _Pending, line, sel, pending) -> bool:
-        """Handle one line of a connection without a session; False once it is no longer pending."""
-        cfg = self.config
-        body = None
-        if line is not TOO_LONG:
-            try:
-                body, _ = decode_frame(self._key, REQUEST_PREFIX, line)
-            except ProtocolError:
-                body = None
-        if isinstance(body, dict) and body.get("op") == "hello":
-            if not self._slots.acquire(blocking=False):
-                reply = self._error("busy", f"the rig already serves {cfg.max_connections} connections (authenticated "
-                                    "sessions); close one and retry", body)
-                p.sess.lines += 1
-                self._log_bounded(p.sess, line, reply, time.time())
-                self._drop(p, sel, pending, "busy", reply)
-                return False
-            reply = self.handle_line(p.sess, line)
-            if p.sess.nonce is not None:
-                self._promote(p, sel, pending, reply)
-                return False
-            self._slots.release()
-        else:
-            reply = self.handle_line(p.sess, line)
-        if not self._send_nowait(p.sock, reply):
-            self._drop(p, sel, pending, "does not read its replies")
-            return False
-        if p.sess.lines >= cfg.pre_auth_lines:
-            self._drop(p, sel, pending, "too many lines before hello", self._error(
-                "malformed", f"{cfg.pre_auth_lines} lines without an authenticated hello; closing"))
-            return False
-        return True
-
-    def _promote(self, p: _Pending, sel, pending, reply: bytes) -> None:
-        pending.pop(p.sock.fileno(), None)
-        try:
-            sel.unregister(p.sock)
-        except (KeyError, ValueError, OSError):
-            pass
-        self.log.record("event", event="connect", conn=p.sess.id, peer=p.sess.peer)
-        t = threading.Thread(target=self._serve_session, args=(p.link, p.sess, reply), name="rig-conn", daemon=True)
-        t.start()
-        self._threads = [x for x in self._threads if x.is_alive()] + [t]
-
-    def _serve_session(self, link, sess, first_reply):
-        try:
-            link.sock.setblocking(True)
-            try:
-                link.send(first_reply)
-            except (OSError, ValueError):
-                link.close()
-                self.end_session(sess, "reset")
-                return
-            self._serve_link(link, sess, idle=self.config.idle_timeout)
-        finally:
-            self._slots.release()
-
-    def serve_serial(self, port, baud: int = 115200) -> None:
-        """Serve one pyserial port (an open port object, a device path or any pyserial URL)."""
-        self.start()
-        if isinstance(port, str):
-            import serial
-
-            port = (serial.serial_for_url(port, baudrate=baud, timeout=0.2) if "://" in port
-                    else serial.Serial(port, baudrate=baud, timeout=0.2))
-        name = getattr(port, "portstr", None) or getattr(port, "name", None) or "serial"
-        self.log.record("event", event="listen", transport=f"serial:{name}")
-        sess = self.new_session(f"serial:{name}")
-        t = threading.Thread(target=self._serve_link, args=(SerialLink(port, name), sess),
-                             kwargs={"idle": None}, name="rig-serial", daemon=True)
-        t.start()
-        self._threads.append(t)
-
-    def _serve_link(self, link, sess, idle=None):
-        why = "rig-stopped"
-        try:
-            while not self._stopping.is_set():
-                try:
-                    line = link.readline(time.monotonic() + 0.2)
-                except TimeoutError:
-                    if idle is not None and time.monotonic() - sess.last_auth > idle:
-                        why = "idle"
-                        self.log.record("event", event="idle-close", conn=sess.id)
-                        return
-                    self._log_suppressed()
-                    continue
-                except (OSError, ValueError):
-                    why = "closed"
-                    return
-                reply = self.handle_line(sess, line)
-                try:
-                    link.send(reply)
-                except (OSError, ValueError):
-                    why = "reset"
-                    return
-                if idle is not None and time.monotonic() - sess.last_auth > idle:
-                    why = "idle"  # a stream of garbage never renews the idle timer
-                    self.log.record("event", event="idle-close", conn=sess.id)
-                    return
-        finally:
-            link.close()
-            self.end_session(sess, why)
 
 
 __all__ = ["Rig", "RigConfig", "InForce", "Session", "key_file_warning"]
