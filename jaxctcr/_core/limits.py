@@ -26,6 +26,7 @@ import math
 import os
 import re
 
+from .._runtime import config
 from .errors import JaxctcrError
 
 ENV_POINTS = "JAXCTCR_MAX_POINTS"
@@ -149,8 +150,9 @@ def resolve(max_points=None, max_samples=None, max_memory=None, environ=None) ->
     def pick(flag_value, flag, var, default, parse):
         if flag_value is not None:
             return parse(flag_value, flag), flag
-        if env.get(var, "").strip():
-            return parse(env[var], var), var
+        value = config.read(var, env)
+        if value and value.strip():
+            return parse(value, var), var
         return default, "default"
 
     points, _ = pick(max_points, "--max-points", ENV_POINTS, DEFAULT_MAX_POINTS, parse_count)

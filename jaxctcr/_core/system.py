@@ -15,12 +15,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import warnings
 from typing import Any, Sequence
 
 import numpy as np
 
+from .._runtime import config
 from .errors import JaxctcrError, JaxctcrWarning
 from .validate import check_taus, parse_grid, whole_steps  # noqa: F401  (re-exported)
 
@@ -43,7 +43,7 @@ MAX_EXPANSION_STATES = 14
 
 def max_expansion_states() -> int:
     """The expansion limit: JAXCTCR_MAX_EXPANSION_STATES if set, else MAX_EXPANSION_STATES."""
-    v = os.environ.get("JAXCTCR_MAX_EXPANSION_STATES")
+    v = config.read("JAXCTCR_MAX_EXPANSION_STATES")
     if v is None or not v.strip():
         return MAX_EXPANSION_STATES
     try:

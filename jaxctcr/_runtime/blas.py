@@ -28,6 +28,8 @@ import ctypes
 import os
 import sys
 
+from . import config
+
 _DONE = False
 
 
@@ -50,9 +52,10 @@ def limit_blas_threads() -> None:
     if _DONE:
         return
     _DONE = True
-    if os.environ.get("JAXCTCR_BLAS_THREADS", "").lower() != "keep":
+    keep = (config.read("JAXCTCR_BLAS_THREADS") or "").lower() == "keep"
+    if not keep:
         os.environ.setdefault("NPROC", str(max(MIN_XLA_POOL, 4 * (os.cpu_count() or 1))))
-    if os.environ.get("JAXCTCR_BLAS_THREADS", "").lower() == "keep" or "OPENBLAS_NUM_THREADS" in os.environ:
+    if keep or "OPENBLAS_NUM_THREADS" in os.environ:
         return
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
     if not any(m in sys.modules for m in ("numpy", "scipy", "jax")):

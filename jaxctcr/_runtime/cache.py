@@ -18,11 +18,13 @@ import math
 import os
 import sys
 
+from . import config
+
 _DONE = False
 
 
 def cache_dir() -> str | None:
-    v = os.environ.get("JAXCTCR_CACHE_DIR")
+    v = config.read("JAXCTCR_CACHE_DIR")
     if v is not None:
         v = v.strip()
         if v.lower() in _OFF:
@@ -129,7 +131,7 @@ _OFF = ("0", "off", "no", "false", "none")
 
 def switched_off(var: str, *more: str) -> bool:
     """The environment variable ``var`` says off (one of _OFF, or of ``more``)."""
-    return os.environ.get(var, "").strip().lower() in _OFF + more
+    return (config.read(var) or "").strip().lower() in _OFF + more
 _SOURCE_DIGEST = None
 
 
