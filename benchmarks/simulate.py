@@ -1,6 +1,6 @@
 """Benchmark: the time-domain rig, batched over delay pairs (vmap) against a per-pair loop.
 
-What it compares (issue 5): ``jaxctcr.simulate`` on P delay pairs x D seconds at 1 kHz (the
+What it compares: ``jaxctcr.simulate`` on P delay pairs x D seconds at 1 kHz (the
 nonlinear rig with its digital controller, a motor impulse at 1 s, the undisturbed twin run
 alongside), once as ONE batched call (vmap over the pairs) and once as a Python loop of
 one-pair calls. Both paths are compiled before timing (a short run each, same static shapes,

@@ -1,4 +1,4 @@
-"""Issue 15: the one batch-padding scheme (``jaxctcr._runtime.batching.bucket`` / ``pad_rows``)."""
+"""The one batch-padding scheme (``jaxctcr._runtime.batching.bucket`` / ``pad_rows``)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Never a wrong "stable" (issue 11): every point certified or marked unknown.
+"""Never a wrong "stable": every point certified or marked unknown.
 
 References: closed forms (s = 1 - 0.5 e^{-20 s} by fixed-point iteration; NU = 1 everywhere for
 x' = x - 0.3 x(t - tau1) - 0.3 x(t - tau2) because |i w - 1| >= 1 > 0.6 on the axis; roots +-i

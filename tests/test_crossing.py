@@ -1,4 +1,4 @@
-"""CTCR crossing set, kernel and offspring curves (issue 3), each against an independent reference."""
+"""CTCR crossing set, kernel and offspring curves, each against an independent reference."""
 
 import json
 import subprocess

@@ -1,4 +1,4 @@
-"""Issue 15: the defaults the docstrings and ``--help`` state are the code's.
+"""The defaults the docstrings and ``--help`` state are the code's.
 
 The convention: an argument's entry ends with ``(default VALUE)`` or ``(default VALUE: what it
 means)``, VALUE as in the signature (``None`` / ``"auto"`` when the default is computed, the colon

@@ -1,4 +1,4 @@
-"""Issue 15: every public exception derives from ``jaxctcr.JaxctcrError`` and still from the builtin it
+"""Every public exception derives from ``jaxctcr.JaxctcrError`` and still from the builtin it
 subclassed before (``except ValueError`` code keeps working); every public warning from
 ``jaxctcr.JaxctcrWarning``, a ``UserWarning``."""
 

@@ -1,4 +1,4 @@
-"""Hypothesis fuzzing of system files and CLI arguments (issue 13): whatever comes in, the answer
+"""Hypothesis fuzzing of system files and CLI arguments: whatever comes in, the answer
 is a system, or one line naming the problem; never a traceback.
 
 The CLI fuzz stubs the numerical engines (they raise a sentinel with exit status 99 once a request

@@ -1,4 +1,4 @@
-"""Issue 7: pushing the delay pair to the rig controller (hw/ emulator + jaxctcr.hw), over loopback.
+"""Pushing the delay pair to the rig controller (hw/ emulator + jaxctcr.hw), over loopback.
 
 Every server here binds 127.0.0.1 on a free port and stops by itself (context managers, subprocesses
 with --duration and timeouts).

@@ -1,4 +1,4 @@
-"""Issue 13, the rig link: a connection flood, slow-drip and garbage clients cannot jam the rig, the
+"""A connection flood, slow-drip and garbage clients cannot jam the rig, the
 log of unauthenticated input is bounded, and the host refuses what the rig would (maps of another
 system, incomplete maps, 1e308 s, non-rig URL schemes) with one clear line.
 

@@ -1,4 +1,4 @@
-"""Issue 13, the rig's audit log: a cut tail, an edited last record, reordered or removed records or
+"""A cut tail, an edited last record, reordered or removed records or
 segments are detected (hw.verify_log, python -m jaxctcr_rig.rig --verify-log); the log rotates with its chain
 intact; a second rig on the same log refuses to start; a torn last line is recovered and recorded.
 """

@@ -1,4 +1,4 @@
-"""Neutral systems (issue 16): inputs, the essential spectrum, certified roots right of it, the CLI.
+"""Neutral systems: inputs, the essential spectrum, certified roots right of it, the CLI.
 
 References, each independent of the code under test:
 

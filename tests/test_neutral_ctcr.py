@@ -1,4 +1,4 @@
-"""CTCR for neutral systems (issue 16, third part): the crossing-frequency bound, crossing points and
+"""CTCR for neutral systems: the crossing-frequency bound, crossing points and
 curves, NU by D-subdivision where the difference operator is strongly stable, the marks where it is
 not, stability intervals along one delay, and scheduling.
 

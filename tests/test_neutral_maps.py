@@ -1,4 +1,4 @@
-"""Neutral systems on maps, map files and the CLI map (issue 16, second part).
+"""Neutral systems on maps, map files and the CLI map.
 
 The system x'(t) - c x'(t - tau1) = a x(t) + b x(t - tau2): its characteristic function is
 CE(s) = s - a - c s e^{-s tau1} - b e^{-s tau2}, its difference operator D(s) = 1 - c e^{-s tau1}

@@ -1,4 +1,4 @@
-"""Issue 15: the rig's two plant models agree. The simulation's (``jaxctcr._sim.kernel._rhs``, JAX, for
+"""The rig's two plant models agree. The simulation's (``jaxctcr._sim.kernel._rhs``, JAX, for
 whole runs) and the rig emulator's (``jaxctcr_rig._plant``, plain floats, one sample at a time) are
 written twice on purpose (one JAX dispatch per 1 ms sample would be too slow for the emulator);
 this test holds them to the same equations: eqs. (1)-(2) with the motor eq. (5), viscous and Coulomb

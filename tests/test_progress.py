@@ -1,4 +1,4 @@
-"""Issue 15: the one progress-bar helper (``jaxctcr._runtime.progress``) behind every progress= argument."""
+"""The one progress-bar helper (``jaxctcr._runtime.progress``) behind every progress= argument."""
 
 from __future__ import annotations
 

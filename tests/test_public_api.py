@@ -1,4 +1,4 @@
-"""The public API is annotated (issue 15: "type hints on the public API"): every argument of every
+"""The public API is annotated ("type hints on the public API"): every argument of every
 public function (``jaxctcr.__all__``) and its return value carry a type hint, so an IDE or a type
 checker sees what each call takes. Checked on the undecorated functions' signatures (annotation
 strings: the names they use are imported for type checking only)."""

@@ -1,4 +1,4 @@
-"""NU on delay grids by D-subdivision (issue 3) against spectral and argument-principle counts."""
+"""NU on delay grids by D-subdivision against spectral and argument-principle counts."""
 
 import dataclasses
 import json

@@ -1,4 +1,4 @@
-"""Nothing lost, nothing overwritten, nothing unbounded (issue 13): output locks and concurrent
+"""Nothing lost, nothing overwritten, nothing unbounded: output locks and concurrent
 writers, the overwrite/resume/restart policy, kill -9 at random tile boundaries (bit-identical
 resume), tampered and corrupt checkpoints, failures after the sweep, bounds on work, and the CLI's
 one-line errors for every exception class of the package.

@@ -1,4 +1,4 @@
-"""The result conventions of issue 15 (jaxctcr._core.results): every public result is an immutable value
+"""The result conventions (jaxctcr._core.results): every public result is an immutable value
 with ``to_json()``, and that JSON is the one the command line prints. References: Lambert W for the
 scalar roots (Corless et al. 1996; x' = -x(t - tau) has its rightmost root W_0(-tau)/tau), and each
 result's own arrays for the JSON (the JSON must say what the arrays say, NaN as null)."""

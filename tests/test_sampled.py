@@ -2,7 +2,7 @@
 
 * the lifted state matrix of the digital loop, built here from its one-step map (no polynomial);
 * the discrete closed loop Ad - Bd K at zero delay;
-* the numbers quoted in issue 5 (T1, T2, (30, 7) ms) and the continuous map of the rightmost-root
+* the sampled-model numbers quoted for the rig (T1, T2, (30, 7) ms) and the continuous map of the rightmost-root
   engine, with the half-sample explanation of where they differ;
 * a long time-domain simulation of the same digital loop (RK4 plant, ring buffers).
 """
@@ -86,7 +86,7 @@ def test_zero_delay_is_the_discrete_closed_loop():
 def test_issue_numbers_and_where_the_maps_differ():
     pts = np.array([[0.007, 0.007], [0.054, 0.048], [0.030, 0.007]])
     digital = sampled_spectral_radius(pts).rate
-    # issue 5: -2.760, -2.979, -0.81 (1 kHz ZOH model)
+    # -2.760, -2.979, -0.81 (1 kHz ZOH model)
     np.testing.assert_allclose(digital, [-2.760, -2.979, -0.812], atol=1.5e-3)
     cont = rightmost_roots(RIG, pts, count=1).roots[:, 0].real
     np.testing.assert_allclose(cont, [-2.758, -2.978, -3.080], atol=1.5e-3)

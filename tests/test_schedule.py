@@ -1,4 +1,4 @@
-"""Delay scheduling (issue 6): schedule(), decay_gradient(), ScheduleResult, the schedule CLI verb.
+"""Delay scheduling: schedule(), decay_gradient(), ScheduleResult, the schedule CLI verb.
 
 References:
 * the paper, Section IV-B: Re(s_dom) = -2.75 at T1 = (7, 7) ms and -3 at T2 = (54, 48) ms, so adding
@@ -236,7 +236,7 @@ def test_sampled_model_reselects_on_the_digital_loop(rig):
     assert res.sampled_rate == pytest.approx(float(ref.rate[0]), abs=1e-9)
     assert ref.stable[0] and res.stable
     # the continuous optimum (29.73, 7) ms snaps to points where the 1 kHz loop is slow
-    # (issue 6 measured -0.81 at (30, 7) ms); the re-selection does much better
+    # (measured -0.81 at (30, 7) ms); the re-selection does much better
     slow = sampled_spectral_radius(np.array([[0.029, 0.007], [0.030, 0.007]]), rig=rig).rate
     assert res.sampled_rate < np.min(slow) - 1.0
     assert slow[1] == pytest.approx(-0.81, abs=0.01)

@@ -12,7 +12,7 @@ import textwrap
 
 import pytest
 
-#: The public names of the package (issue 15: what users call; the rest of the old surface is ADVANCED).
+#: The public names of the package (what users call; the rest of the old surface is ADVANCED).
 PUBLIC = sorted("""
 CartPendulum CheckpointWarning CrossingCurves CrossingSet Curve DecayGradient DelaySystem
 Disturbance DominantMap EssentialSpectrum ExpansionTooLarge FastGrid FilePolicyError INHERENT_DELAY

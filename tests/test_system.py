@@ -51,7 +51,7 @@ def test_quasi_polynomial_sums_repeated_terms_and_sorts():
 
 
 def test_neutral_quasi_polynomial_accepted_advanced_refused():
-    # issue 16: a delayed term of the delay-free degree is neutral (accepted), above it advanced
+    # a delayed term of the delay-free degree is neutral (accepted), above it advanced
     assert QuasiPolynomial([[0], [1]], [[1.0, 1.0], [0.5, 0.0]]).is_neutral
     with pytest.raises(NeutralSystemError, match="advanced"):
         QuasiPolynomial([[0], [1]], [[1.0, 1.0], [0.5, 0.0, 0.0]])
@@ -134,7 +134,7 @@ def test_parse_grid(text, ok):
 
 
 # ---------------------------------------------------------------------------------------------
-# Strict parsing (issue 13): one line naming the field, never a traceback; unknown fields warn
+# Strict parsing: one line naming the field, never a traceback; unknown fields warn
 # ---------------------------------------------------------------------------------------------
 
 _SS = '"kind": "state-space", "A0": [[-1.0]], "delayed": [[[0.5]]]'
@@ -194,7 +194,7 @@ def test_system_file_that_is_not_a_file(tmp_path):
 def test_the_system_is_prepared_once_and_shared_by_every_layer(monkeypatch, tmp_path):
     """as_linear_dde is the one normalisation: the same LinearDDE for the same system object (a
     LinearDDE passes through), the expansion and the kernel arrays made once; a certified tiled
-    map with its CTCR regions builds one LinearDDE and expands the determinant once (issue 15:
+    map with its CTCR regions builds one LinearDDE and expands the determinant once (
     it was re-derived 16 times)."""
     import jaxctcr
     from jaxctcr._charfun import quasipoly as _charfun

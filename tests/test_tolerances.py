@@ -1,4 +1,4 @@
-"""Issue 15: the one "whole number of steps" rule (``jaxctcr._core.tolerances``)."""
+"""The one "whole number of steps" rule (``jaxctcr._core.tolerances``)."""
 
 from __future__ import annotations
 

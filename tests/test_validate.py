@@ -1,4 +1,4 @@
-"""One validation module (issue 15): the argument checks live in jaxctcr._core.validate, with one rule for
+"""One validation module: the argument checks live in jaxctcr._core.validate, with one rule for
 each kind of value, and the public functions refuse bad values before computing anything.
 
 Before the move the integer checks differed per function: ``schedule(starts=True)``,

@@ -1,4 +1,4 @@
-"""The conventions every result object follows, and the JSON writers they share (issue 15).
+"""The conventions every result object follows, and the JSON writers they share.
 
 Every result (``RightmostRoots``, ``DominantMap``, ``StabilityMap``, ``CrossingCurves``,
 ``StabilityIntervals``, ``ScheduleResult``, ``SimulationResult``, ...) is an immutable value, in the

@@ -2,7 +2,7 @@
 platoon) and system files, behind one entry point, :func:`load_system`.
 
 It sits above :mod:`jaxctcr._core.system`, :mod:`jaxctcr._examples.rig` and :mod:`jaxctcr._examples.platoon` in the import
-graph, so the generic system module never knows the examples (issue 15: no cycle). The examples are
+graph, so the generic system module never knows the examples (no cycle). The examples are
 imported only when asked for by name (the rig's LQR gain needs scipy; a system file does not).
 """
 

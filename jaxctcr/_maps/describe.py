@@ -134,7 +134,7 @@ def describe_file(path: str | os.PathLike) -> dict:
 
 
 # --------------------------------------------------------------------------------------------
-# CTCR regions and curves (issue 3): /nu, /stable and /curves/ in the same map file
+# CTCR regions and curves: /nu, /stable and /curves/ in the same map file
 # --------------------------------------------------------------------------------------------
 #
 #   /nu                 (n1, n2) int32, unstable roots by CTCR (D-subdivision), axis 0 along tau1

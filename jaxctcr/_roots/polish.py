@@ -1,7 +1,7 @@
 """Candidates into roots, shared by the retarded (:mod:`jaxctcr._roots.rightmost`) and the neutral
 (:mod:`jaxctcr._roots.neutral`) rightmost-root drivers: the order ladder, the Newton polish of the
 collocation's candidates, folding conjugates and merging duplicates, root weights, and the one
-reporter of uncertified points. Below both drivers in the import graph (issue 15: the neutral
+reporter of uncertified points. Below both drivers in the import graph (the neutral
 driver no longer imports the retarded one).
 """
 

@@ -98,7 +98,7 @@ def case_long_delay():
     write("long_delay_lambert", scalar(1.0, [-0.5]), {
         "description": "x' = x - 0.5 x(t - tau), tau = 5, 10, 20 s: the delayed term is ~e^{-20} at the "
                        "rightmost root, which is real and near s = 1 (unstable, NU = 1).",
-        "source": ["jaxctcr issue 11 (analytic case: reported -0.036, NU 0 by the unfixed code)",
+        "source": ["jaxctcr regression case (analytic case: reported -0.036, NU 0 by the unfixed code)",
                    "closed form s = 1 + W_k(-0.5 tau e^{-tau}) / tau, k in [-400, 400) "
                    "(Corless et al., Adv. Comput. Math. 5 (1996); Asl & Ulsoy, J. Dyn. Sys. Meas. Control 125 (2003))"],
         "category": ["long delays / exponentially small terms", "unstable at zero delay"],
@@ -126,7 +126,7 @@ def case_two_delay_nu_one():
                        "zero delay; no crossing since |i w - 1| >= 1 > 0.6). The one unstable root is real "
                        "(a complex one would come with its conjugate) and is the unique root of "
                        "s - 1 + 0.3 e^{-s tau1} + 0.3 e^{-s tau2} in (0, 1] (brentq).",
-        "source": ["jaxctcr issue 11 (analytic case; dominant_map called 4 of 9 points of a 3x3 grid stable)",
+        "source": ["jaxctcr regression case (analytic case; dominant_map called 4 of 9 points of a 3x3 grid stable)",
                    "closed form: NU argument above; root by scipy.optimize.brentq to 1e-15"],
         "category": ["long delays / exponentially small terms", "unstable at zero delay", "CTCR cross-check"],
         "points": points,
@@ -654,7 +654,7 @@ def case_dense():
             "description": f"dense random x' = A0 x + sum_j A_j x(t - tau_j), n = {n}, m = {m} "
                            f"(numpy.random.default_rng({seed}); A0 = N(0,1)*1.5/sqrt(n) - I, A_j = N(0,1)*1.2/sqrt(n), "
                            f"rounded to 6 decimals and stored here).",
-            "source": ["jaxctcr issue 11 (dense 8-, 10- and 12-state systems reported wrong rightmost roots, e.g. "
+            "source": ["jaxctcr regression case (dense 8-, 10- and 12-state systems reported wrong rightmost roots, e.g. "
                        "-49.05 + 30.09i at tau = (0.1, 0.1))",
                        "expected roots: tests/reference_cases/_reference.py - numpy Chebyshev collocation at N = 48 "
                        "and 72 (1.5 N), Newton on det(sI - A0 - sum A_j e^{-s tau_j}) through scipy LU; NU and "
