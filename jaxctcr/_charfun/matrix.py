@@ -35,7 +35,7 @@ here every quantity comes from an LU factorisation of the n x n matrix, O(n^3) a
   with t r_2 < 1 and t tau_1 + (t r_2)^2 / (2 (1 - t r_2)) <= AP_PHASE < pi keeps every
   |mu_i| < 1 and |arg det(I + X(t'))| < pi on [0, t] (each term grows with t'): the step is the
   larger of the two. Past
-  Omega = mu / TAIL_NUCLEAR, mu = ||A0||_* + sum_l ||A_l||_* e^{-sigma h_l} (and >= 1; it was 2 mu),
+  Omega = mu / TAIL_NUCLEAR, mu = ||A0||_* + sum_l ||A_l||_* e^{-sigma h_l} (and >= 1),
   det Delta = s^n det(I - M/s) with ||M/s||_* <= mu / |s| <= TAIL_NUCLEAR = 0.9 < 1: the eigenvalues
   nu_i of M/s have sum |nu_i| <= 0.9, so det(I - M/s) = prod (1 - nu_i) never vanishes, its phase
   Im tr Log(I - M/s) (continuous while ||M/s||_2 < 1) is at most sum asin|nu_i| <= asin(0.9) < pi/2

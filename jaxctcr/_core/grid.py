@@ -15,13 +15,8 @@ if TYPE_CHECKING:  # annotations only
 
 
 #: mode="auto" runs the robust per-point path on grids of at most this many points and the fast
-#: grid plus its certificate ("certified") on larger ones. Measured on the rig window (2-core x86_64,
-#: jax 0.10.2 CPU; benchmarks/mode_crossover.py, figures in benchmarks/README.md), seconds of the
-#: map call robust / certified at 16, 64, 100, 256 points: in a fresh process with a warm compilation
-#: cache 2.4/2.4, 3.1/2.7, 2.8/2.7, 3.7/2.8; with a cold cache 5.8/5.9, 6.6/6.9, 8.0/5.7, 8.1/5.6;
-#: within one process after both ran once 0.10/0.18, 0.15/0.20, 0.18/0.21, 0.44/0.21. Up to 64
-#: points the two are level (robust ahead within a process); from ~100 on the certified grid wins,
-#: and ever more so (the shared machine's noise is ~0.5 s on the fresh-process figures).
+#: grid plus its certificate ("certified") on larger ones: where the two cost the same on the rig's
+#: window (benchmarks/mode_crossover.py measures it; current figures in benchmarks/README.md).
 AUTO_ROBUST_MAX_POINTS = 64
 
 

@@ -37,7 +37,7 @@ class ExpansionTooLarge(SystemError_):
     """A state-space system too large for the determinant expansion into a quasi-polynomial."""
 
 
-#: Largest state-space system expanded into a quasi-polynomial by default (n = 14: ~10 s).
+#: Largest state-space system expanded into a quasi-polynomial by default.
 MAX_EXPANSION_STATES = 14
 
 

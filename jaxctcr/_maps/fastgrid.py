@@ -1,6 +1,6 @@
 """Fast and certified rightmost-root grids: eig on a coarse grid, Newton everywhere else.
 
-The per-point robust path (:func:`jaxctcr.rightmost_roots`) spends ~0.7 ms a point in LAPACK's
+The per-point robust path (:func:`jaxctcr.rightmost_roots`) spends most of its time in LAPACK's
 eig. On a grid most of that is wasted: the roots move continuously with the delays, so the
 roots of a point's neighbours are excellent Newton starts. This module computes a grid in three
 stages:
@@ -649,7 +649,7 @@ def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK, sto
     """Load (or export and compile once) the certified grid's batch kernels for ``system`` at the
     chunk sizes a large grid uses, without computing anything. The map command runs this on the
     idle core while the CTCR regions are computed, so that each kernel's first call in the grid
-    finds its executable loaded (~1.5 s of a warm 10^6 map was loading them). Best effort: a
+    finds its executable loaded. Best effort: a
     kernel whose signature differs from the later call's is simply loaded again then. Returns the
     number of (kernel, size) pairs loaded; 0 for a neutral system (other kernels). ``stop`` (a
     ``threading.Event``): set, the kernels left are skipped (the one loading is finished)."""

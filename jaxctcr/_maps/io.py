@@ -60,10 +60,8 @@ class ResultFileError(JaxctcrError, ValueError):
 #: The map's 2-D datasets: deflate (gzip, readable by any HDF5 tool) at level 1 after the byte
 #: shuffle filter: on a 10^6-point map ~2x faster to write than level 4 without it, and smaller.
 H5_COMPRESSION = {"compression": "gzip", "compression_opts": 1, "shuffle": True}
-#: ... except the root values themselves, stored as they are: their float64 mantissas compress only
-#: 1.33-1.49x (rightmost_re/_im, estimate_re/_im on the rig's 10^6 map) and gzip took 0.54 s of the
-#: map's write for that (~0.1 s a dataset), where the flags, counts and NaN-heavy datasets compress
-#: 16-175x in ~0.07 s all together.
+#: ... except the root values themselves, stored as they are: float64 mantissas hardly compress, and
+#: gzip would cost more time there than all the flags, counts and NaN-heavy datasets together.
 H5_UNCOMPRESSED = frozenset({"rightmost_re", "rightmost_im", "estimate_re", "estimate_im"})
 
 
