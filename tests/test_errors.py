@@ -17,13 +17,15 @@ BUILTIN = {
     "ScheduleError": ValueError, "SnapError": ValueError, "SampledModelUnavailable": NotImplementedError,
     "StabilityMapError": RuntimeError, "SystemFileError": ValueError, "ExpansionTooLarge": ValueError,
     "NeutralSystemError": ValueError, "FilePolicyError": ValueError, "OutputLockedError": ValueError,
+    "FeedbackError": ValueError, "MarginError": ValueError, "SimulationInputError": ValueError,
+    "IdentificationError": ValueError,
     # the host side of the rig (jaxctcr.hw), the frame format and the rig side (jaxctcr_rig)
     "RigError": Exception, "RigRefused": Exception, "RigAuthError": Exception, "RigUnreachable": Exception,
     "UnstablePairError": Exception, "SystemMismatchError": Exception, "MapFileError": ValueError,
     "ProtocolError": ValueError, "AuditLogError": ValueError, "LogVerifyError": ValueError,
     "CLIError": Exception,
 }
-WARNINGS = {"SystemFileWarning", "CheckpointWarning", "KeyFileWarning"}
+WARNINGS = {"SystemFileWarning", "CheckpointWarning", "KeyFileWarning", "IdentificationWarning"}
 
 
 def _public_classes():

@@ -27,6 +27,9 @@ fast_rightmost_grid load_simulation load_system omega_bound platoon read_map rea
 read_system rightmost_roots root_tendency run_tiled_map sampled_map sampled_spectral_radius schedule
 simulate stability_intervals stability_map system_from_json system_to_json to_quasi_polynomial
 validate_map write_map write_stability
+Diagnosis feedback FeedbackSystem FeedbackError delay_margin DelayMargin MarginError simulate_linear
+LinearSimulation SimulationInputError write_linear_simulation read_linear_simulation identify
+IdentificationResult IdentificationError IdentificationWarning
 """.split())
 #: Still importable for the code that uses them, but not in __all__ / dir() (jaxctcr._ADVANCED).
 ADVANCED = sorted("""

@@ -8,6 +8,8 @@ it (ValueError for bad input, RuntimeError for a computation that could not be c
 
 from __future__ import annotations
 
+import enum
+
 
 class JaxctcrError(Exception):
     """Base class of every exception jaxctcr raises on purpose."""
@@ -57,9 +59,39 @@ def raise_if_uncertified(result, verified, diagnosis, what: str):
             reasons=reasons)
 
 
+class Diagnosis(str, enum.Enum):
+    """Why a point is unknown: the head of every diagnosis string (``"line: the walk ..."``), and the
+    uint8 code a map file stores in ``unknown_reason`` (:attr:`code`; 0 = certified). Files and JSON
+    keep the strings; code compares members (``Diagnosis.of(text) is Diagnosis.ON_AXIS``)."""
+
+    CERTIFIED = ""
+    LINE = "line"
+    MISSED_ROOT = "missed-root"
+    CLUSTER = "cluster"
+    OVERFLOW = "overflow"
+    RESIDUAL = "residual"
+    NO_CANDIDATE = "no-candidate"
+    NOT_VERIFIED = "not-verified"
+    NU_DISAGREEMENT = "nu-disagreement"
+    ON_AXIS = "on-axis"
+
+    @property
+    def code(self) -> int:
+        return _CODES[self]
+
+    @classmethod
+    def of(cls, text) -> "Diagnosis":
+        """The member a diagnosis string starts with (an unknown head reads as NOT_VERIFIED)."""
+        head = str(text).split(":", 1)[0].strip() if text else ""
+        try:
+            return cls(head)
+        except ValueError:
+            return cls.NOT_VERIFIED
+
+
+_CODES = {d: i for i, d in enumerate(Diagnosis)}
 #: Codes of the per-point reason an HDF5 map stores in ``unknown_reason`` (0 = certified).
-REASON_CODES = {"": 0, "line": 1, "missed-root": 2, "cluster": 3, "overflow": 4, "residual": 5,
-                "no-candidate": 6, "not-verified": 7, "nu-disagreement": 8, "on-axis": 9}
+REASON_CODES = {d.value: d.code for d in Diagnosis}
 
 
 def reason_codes(diagnosis):
@@ -67,7 +99,7 @@ def reason_codes(diagnosis):
     import numpy as np
 
     d = np.asarray(diagnosis, dtype=object)
-    flat = [REASON_CODES.get(str(v).split(":", 1)[0] if v else "", 7) for v in d.reshape(-1)]
+    flat = [Diagnosis.of(v).code for v in d.reshape(-1)]
     return np.asarray(flat, dtype=np.uint8).reshape(d.shape)
 
 

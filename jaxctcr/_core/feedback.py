@@ -21,7 +21,10 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any, Sequence
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
 
 import numpy as np
 
@@ -123,7 +126,8 @@ def _gains(gains, p: int, cols: int, what: str) -> tuple:
     return tuple(out)
 
 
-def feedback(A, B=None, gains=None, C=None) -> FeedbackSystem:
+def feedback(A: Any, B: ArrayLike | None = None, gains: Sequence[ArrayLike] | None = None,
+             C: ArrayLike | None = None) -> FeedbackSystem:
     """The delayed loop of eq. (19): x' = A x + B u, u(t) = sum_j K_j x(t - tau_j) (or, with C,
     u(t) = sum_j K_j y(t - tau_j), y = C x), one delay tau_j (seconds) per gain.
 

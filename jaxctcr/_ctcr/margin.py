@@ -22,7 +22,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+
+    from .._core.system import DelaySystem, QuasiPolynomial
 
 import numpy as np
 
@@ -184,7 +189,7 @@ def _tendency(dde, A, N, h0, c, w, t):
     return float(S[-1] / max(scale, 1e-300)), (0 if abs(re) <= 1e-9 * abs(ds_dt) else int(np.sign(re)))
 
 
-def delay_margin(system, at, direction, *, t_max: float | None = None, check_start: bool = True) -> DelayMargin:
+def delay_margin(system: DelaySystem | QuasiPolynomial, at: ArrayLike, direction: ArrayLike, *, t_max: float | None = None, check_start: bool = True) -> DelayMargin:
     """The first t >= 0 at which tau = at + t * direction puts a root on the imaginary axis.
 
     Arguments:

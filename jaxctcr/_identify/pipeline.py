@@ -11,7 +11,14 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Sequence
+import os as _os
+from typing import TYPE_CHECKING, Mapping, Sequence, Union
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+
+#: a recording: a CSV path or a {column: array} mapping
+Recording = Union[str, _os.PathLike, Mapping]
 
 import numpy as np
 
@@ -46,7 +53,8 @@ def _lqr_weights(lqr_Q, lqr_R):
     return Q, R_w
 
 
-def identify(geometry, stall, emf, ramp, steps: Sequence, swing, impulse=None, *, lqr_Q=None,
+def identify(geometry: Recording, stall: Recording, emf: Recording, ramp: Recording, steps: Sequence[Recording],
+             swing: Recording, impulse: Recording | None = None, *, lqr_Q: ArrayLike | None = None,
              lqr_R: float | None = None) -> IdentificationResult:
     """Identify the cart-pendulum rig from its recordings (Section I.A of the CTCR paper).
 

@@ -30,7 +30,12 @@ import dataclasses
 import json
 import math
 import os
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
+
+if TYPE_CHECKING:  # annotations only
+    from numpy.typing import ArrayLike
+
+    from .._core.system import DelaySystem, QuasiPolynomial
 
 import numpy as np
 
@@ -246,7 +251,8 @@ def _step(dde, h, duration, dt):
     return duration / steps, steps
 
 
-def simulate_linear(system, taus, duration: float, *, history=None, forcing: str | None = None,
+def simulate_linear(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, duration: float, *,
+                    history: ArrayLike | Callable | None = None, forcing: str | None = None,
                     input: int = 1, amplitude: float = 1.0, dt: float | None = None) -> LinearSimulation:
     """Simulate a linear delay system at one or several delay points.
 
