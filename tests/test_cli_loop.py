@@ -137,3 +137,43 @@ def test_margin_from_a_feedback_file(run, tmp_path):
     png = tmp_path / "m.png"
     rc, out, err = run("margin", PLACE, "--at", 0.01, 0.0, "--direction", 0, 1, "--plot", png)
     assert rc == 0 and "delay margin t* =" in out and png.stat().st_size > 1000
+
+
+SYSTEMS = {"rig": (0.05, 0.05), "cart_pendulum_place": (0.02, 0.03), "cross_term": (0.3, 0.45),
+           "oscillator_chain": (0.2, 0.3)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(SYSTEMS))
+def test_every_verb_from_a_feedback_file_equals_its_state_space_file(name, run, monkeypatch, tmp_path):
+    """Every verb runs from the feedback-form file (with the system-file parser hooked, as here) and
+    answers exactly what it answers for the same loop written as a state-space file."""
+    from jaxctcr._core import feedback
+
+    monkeypatch.setattr(cli, "_load_system", feedback.load_system)
+    fb = os.path.join(EXAMPLES, name + ".json")
+    ss = tmp_path / (name + "_ss.json")
+    ss.write_text(json.dumps(feedback.load_system(fb).to_json()))
+    t1, t2 = SYSTEMS[name]
+    verbs = [("roots", "--tau", t1, t2, "--count", 2),
+             ("curves", "--window", f"0:{2 * t1}", f"0:{2 * t2}"),
+             ("map", "--tau1", f"0:{2 * t1}:5", "--tau2", f"0:{2 * t2}:5", "--out", "OUT"),
+             ("simulate", "--tau", t1, t2, "--duration", 2, "--history", 1.0),    # (--step J: the loop's input)
+             ("intervals", "--tau-range", f"0:{3 * t1}", "--fix", f"2={t2}"),
+             ("margin", "--at", t1, t2, "--direction", 1, 1)]
+    if name in ("rig", "cart_pendulum_place"):         # the scheduler's general path is minutes on the others
+        verbs.append(("schedule", "--inherent", t1, t2, "--window", f"{t1}:{2 * t1}", f"{t2}:{2 * t2}"))
+    for verb, *rest in verbs:
+        answers = []
+        for k, path in enumerate((fb, ss)):
+            out = str(tmp_path / f"{verb}{k}.h5")
+            rc, text, err = run(verb, path, *[out if a == "OUT" else a for a in rest], "--json")
+            assert rc == 0, (verb, err)
+            info = json.loads(text)
+            if isinstance(info, dict):
+                info.pop("out", None)
+                info.pop("system", None)
+            answers.append(info)
+        assert answers[0] == answers[1], verb
+    rc, text, err = run("info", str(tmp_path / "map0.h5"), "--json")
+    assert rc == 0 and json.loads(text)["kind"] == "map"

@@ -148,6 +148,13 @@ def test_decay_rate_is_the_rightmost_roots(name, taus, duration):
     sim = simulate_linear(sys, taus, duration, history=np.linspace(1.0, -0.5, sys.n_states))
     fit = float(sim.decay_rate()[0])
     assert abs(fit - rate) < 1e-3 * abs(rate), (fit, rate)       # measured: 1e-8 relative
+    # a step: the state settles at -(A + B sum K)^-1 B e_1, and the deviation decays at the same rate
+    step = simulate_linear(sys, taus, duration, forcing="step", input=1)
+    M = np.asarray(sys.A) + np.asarray(sys.B) @ sum(sys.gains)
+    np.testing.assert_allclose(step.steady_state, -np.linalg.solve(M, np.asarray(sys.B)[:, 0]), rtol=1e-12)
+    left = 100 * math.exp(rate * duration) * np.max(np.abs(step.x[0] - step.steady_state))   # the transient's rest
+    np.testing.assert_allclose(step.x[0, -1], step.steady_state, rtol=0, atol=left)
+    assert abs(float(step.decay_rate()[0]) - rate) < 1e-3 * abs(rate)
 
 
 def test_eight_state_chain_step_matches_method_of_steps():
@@ -172,6 +179,7 @@ def test_result_json_hdf5_and_plot(tmp_path):
     h5 = write_linear_simulation(tmp_path / "s.h5", sim)
     back = read_linear_simulation(h5)
     np.testing.assert_array_equal(back.x, sim.x)
+    np.testing.assert_array_equal(back.steady_state, sim.steady_state)
     np.testing.assert_array_equal(back.taus, sim.taus)
     assert back.settings == json.loads(json.dumps(sim.settings))
     assert jaxctcr.describe_file(h5)["kind"] == "simulation"

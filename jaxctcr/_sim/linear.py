@@ -69,6 +69,8 @@ class LinearSimulation:
         labels: n names of the states.
         settings: what ran: dt, steps, forcing, input (1-based), amplitude, history, method.
         notes: sentences to know (e.g. the first-order accuracy at a neutral system's jumps).
+        steady_state: (n,) the equilibrium a step drives the state to, -(A0 + sum_l A_l)^-1 B w
+            (None without a step, or where that matrix is singular: s = 0 is a root).
     """
 
     system: Any
@@ -78,6 +80,7 @@ class LinearSimulation:
     labels: tuple
     settings: dict
     notes: tuple = ()
+    steady_state: Any = None
 
     @property
     def n_points(self) -> int:
@@ -90,7 +93,8 @@ class LinearSimulation:
         fewest modes M (1, 2, ...) whose weighted residual is below :data:`FIT_RESIDUAL`; the rate is
         max log|mu| / d over the roots mu of the prediction polynomial. An estimate from the
         trajectory, not a certificate: the rightmost root (:func:`jaxctcr.rightmost_roots`) is the
-        exact rate. NaN where the response is 0 or no M fits."""
+        exact rate. After a step the deviation from ``steady_state`` is fitted. NaN where the
+        response is 0 or no M fits."""
         T = float(self.t[-1])
         lo, hi = (0.5 * T, T) if window is None else (float(window[0]), float(window[1]))
         i0, i1 = np.searchsorted(self.t, lo), np.searchsorted(self.t, hi, side="right")
@@ -99,7 +103,8 @@ class LinearSimulation:
         d = float(self.t[idx[1]] - self.t[idx[0]]) if idx.size > 1 else float("nan")
         out = np.full(self.n_points, np.nan)
         for p in range(self.n_points):
-            out[p] = _prony_rate(self.x[p, idx], d, 2 * self.x.shape[2] + 2)
+            dev = self.x[p, idx] if self.steady_state is None else self.x[p, idx] - self.steady_state
+            out[p] = _prony_rate(dev, d, 2 * self.x.shape[2] + 2)
         return out
 
     def summary(self) -> list:
@@ -115,7 +120,8 @@ class LinearSimulation:
         series): NaN and inf become null."""
         out = {"format": FORMAT, "system": self.system.to_json(), "settings": dict(self.settings),
                "labels": list(self.labels), "units": {"t": "s", "tau": "s", "decay_rate_fit": "1/s"},
-               "points": self.summary(), "notes": list(self.notes)}
+               "points": self.summary(), "notes": list(self.notes),
+               "steady_state": None if self.steady_state is None else [json_number(v) for v in self.steady_state]}
         if series:
             out["t"] = [float(v) for v in self.t]
             out["x"] = [[[json_number(v) for v in row] for row in xp] for xp in self.x]
@@ -319,7 +325,14 @@ def simulate_linear(system, taus, duration: float, *, history=None, forcing: str
                 "history": ("zero" if history is None else "function" if callable(history)
                             else [float(v) for v in hist[nh]]),
                 "method": "RK4 on z = x - sum N x(t - h), cubic Lagrange delayed values"}
-    return LinearSimulation(system=system, taus=taus, t=t, x=X, labels=labels, settings=settings, notes=notes)
+    steady = None
+    if forcing == "step":
+        G = dde.A0 + A.sum(axis=0)
+        if np.linalg.cond(G) < 1e12:
+            steady = -np.linalg.solve(G, w)
+            steady.setflags(write=False)
+    return LinearSimulation(system=system, taus=taus, t=t, x=X, labels=labels, settings=settings, notes=notes,
+                            steady_state=steady)
 
 
 # --------------------------------------------------------------------------------------------
@@ -445,6 +458,8 @@ def write_linear_simulation(path: str | os.PathLike, sim: LinearSimulation) -> s
         g["decay_rate_fit"] = sim.decay_rate()
         g["decay_rate_fit"].attrs["units"] = "1/s"
         g["max_abs_state"] = np.max(np.abs(sim.x), axis=(1, 2))
+        if sim.steady_state is not None:
+            f["steady_state"] = np.asarray(sim.steady_state)
     return path
 
 
@@ -459,4 +474,5 @@ def read_linear_simulation(path: str | os.PathLike) -> LinearSimulation:
         system = _S.system_from_json(json.loads(f.attrs["system"]), source=f"{path}:system")
         return LinearSimulation(system=system, taus=f["taus"][()], t=f["t"][()], x=f["x"][()],
                                 labels=tuple(json.loads(f.attrs["labels"])), settings=json.loads(f.attrs["settings"]),
-                                notes=tuple(json.loads(f.attrs["notes"])))
+                                notes=tuple(json.loads(f.attrs["notes"])),
+                                steady_state=f["steady_state"][()] if "steady_state" in f else None)
