@@ -235,3 +235,17 @@ def test_neutral_decay_rate_is_the_rightmost_root():
     sim = simulate_linear(sys, [0.8], 30.0, history=[1.0, -1.0], dt=0.01)
     fit = float(sim.decay_rate(window=(15.0, 30.0))[0])
     assert rate < 0 and abs(fit - rate) < 1e-4 * abs(rate), (fit, rate)        # measured: 5e-7 relative
+
+
+def test_nearby_requests_share_one_compiled_kernel():
+    from jaxctcr._sim import linear
+
+    sys = _example("cross_term")
+    linear._KERNELS.clear()
+    a = simulate_linear(sys, [0.30, 0.45], 2.0, history=[1.0, 0.0], dt=0.01)
+    b = simulate_linear(sys, [0.32, 0.47], 2.1, history=[1.0, 0.0], dt=0.01)
+    assert len(linear._KERNELS) == 1
+    (fn,) = linear._KERNELS.values()
+    assert fn._cache_size() == 1                          # the second call did not recompile
+    assert a.x.shape[1] == 201 and b.x.shape[1] == 211 and b.t[-1] == 2.1
+    assert [linear._bucket(k) for k in (1, 8, 9, 10, 12, 17, 100, 1000)] == [8, 8, 10, 10, 12, 20, 108, 1024]

@@ -304,7 +304,7 @@ def simulate_linear(system, taus, duration: float, *, history=None, forcing: str
         raise SimulationInputError(f"the trajectories ({taus.shape[0]} points x {traj} steps of {dt:.3g} s x {dde.n} "
                                    f"states) need {bytes_needed / 2**30:.3g} GiB, above {MAX_TRAJECTORY_BYTES / 2**30:g}; "
                                    "give a shorter duration, a larger dt or fewer delay points")
-    nh = int(math.ceil(float(h.max(initial=0.0)) / dt)) + 2                 # history grid points before 0
+    nh = _bucket(int(math.ceil(float(h.max(initial=0.0)) / dt)) + 2)        # history grid points before 0
     hist_t = dt * np.arange(-nh, 3)                                       # ... and 2 ghost points past 0
     hist = _history_values(history, dde.n, hist_t)
     w = np.zeros(dde.n)
@@ -339,12 +339,27 @@ def simulate_linear(system, taus, duration: float, *, history=None, forcing: str
 # The kernel
 # --------------------------------------------------------------------------------------------
 
+def _bucket(k: int) -> int:
+    """k rounded up to the next of 8, 10, 12, 14, 16, 20, 23, 27, 32, ... (steps of 2^(1/4)): runs of
+    nearby lengths share one compiled kernel at most 19 % longer."""
+    if k <= 8:
+        return 8
+    e = math.floor(math.log2(k))
+    for q in (1.0, 2 ** 0.25, 2 ** 0.5, 2 ** 0.75, 2.0):
+        b = int(math.ceil(2 ** e * q))
+        if b >= k:
+            return b
+    return 2 ** (e + 1)
+
+
 def _run(A0, A, N, w, jump, hist, h, dt, steps, nh):
+    """(P, steps + 1, n) trajectories; the kernel runs a bucketed number of steps (see :func:`_bucket`)."""
     from .._charfun import x64
 
     with x64():
-        return np.asarray(_compiled(steps, nh, N is not None)(
-            A0, A, np.zeros_like(A) if N is None else N, w, jump, hist, h, dt))
+        X = _compiled(_bucket(steps), nh, N is not None)(
+            A0, A, np.zeros_like(A) if N is None else N, w, jump, hist, h, dt)
+        return np.asarray(X[:, :steps + 1])
 
 
 _KERNELS: dict = {}
