@@ -177,3 +177,17 @@ def test_every_verb_from_a_feedback_file_equals_its_state_space_file(name, run, 
         assert answers[0] == answers[1], verb
     rc, text, err = run("info", str(tmp_path / "map0.h5"), "--json")
     assert rc == 0 and json.loads(text)["kind"] == "map"
+
+
+def test_building_the_parsers_loads_no_numerics():
+    import subprocess
+    import sys
+
+    code = ("import argparse, sys\n"
+            "from jaxctcr._sim import cli_simulate\n"
+            "from jaxctcr._ctcr import cli_intervals, cli_margin\n"
+            "sub = argparse.ArgumentParser().add_subparsers()\n"
+            "cli_simulate.add_parser(sub); cli_intervals.add_parser(sub); cli_margin.add_parser(sub)\n"
+            "print(sorted(m for m in ('numpy', 'jax', 'scipy') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

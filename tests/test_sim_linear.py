@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxctcr
-from jaxctcr._core.feedback import feedback, feedback_from_json
+from jaxctcr._core.feedback import feedback_from_json
 from jaxctcr._sim.linear import (LinearSimulation, SimulationInputError, read_linear_simulation,
                                  simulate_linear, write_linear_simulation)
 
@@ -183,6 +183,9 @@ def test_result_json_hdf5_and_plot(tmp_path):
     np.testing.assert_array_equal(back.taus, sim.taus)
     assert back.settings == json.loads(json.dumps(sim.settings))
     assert jaxctcr.describe_file(h5)["kind"] == "simulation"
+    text = sim.describe()
+    assert text.startswith("step on input 1 (amplitude 1), 1 s in 100 steps of 0.01 s")
+    assert f"{sim.decay_rate()[1]:.6g} 1/s" in text and "steady state after the step" in text
     write_linear_simulation(tmp_path / "s.json", sim)
     assert json.loads((tmp_path / "s.json").read_text())["format"] == "jaxctcr.linear-simulation/1"
     import matplotlib

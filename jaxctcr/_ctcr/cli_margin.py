@@ -12,8 +12,13 @@ from __future__ import annotations
 
 import math
 
-# the package's private layers, in one place (the command line's module on first use: it may import this one)
-from .._core.feedback import load_system as _load_system
+# the package's private layers, in one place, imported on first use: ``--help`` loads no numerics, and the
+# command line's module may import this one
+
+
+def _load_system(spec):
+    from .._core.feedback import load_system
+    return load_system(spec)
 
 
 def _cli():

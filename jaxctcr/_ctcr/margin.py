@@ -28,7 +28,7 @@ import numpy as np
 
 # the package's private layers, in one place
 from .. import _system as _S
-from .._results import FieldsJson, json_number
+from .._results import FieldsJson
 
 #: The largest phase change of any term between neighbouring grid samples (rad).
 PHASE_STEP = 0.25
@@ -81,7 +81,7 @@ class DelayMargin(FieldsJson):
         d = ", ".join(f"{v:g}" for v in self.direction)
         a = ", ".join(f"{v:g}" for v in self.at)
         if self.zero_root:
-            return f"s = 0 is a root at every delay point: no delay point of this system is asymptotically stable"
+            return "s = 0 is a root at every delay point: no delay point of this system is asymptotically stable"
         if self.margin is None:
             return (f"no imaginary-axis root on tau = ({a}) + t ({d}) s for t in [0, {self.t_max:g}] "
                     f"(omega <= {self.omega_max:.6g} rad/s)")

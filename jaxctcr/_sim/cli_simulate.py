@@ -23,8 +23,13 @@ import math
 import os
 import sys
 
-# the package's private layers, in one place (the command line's module on first use: it may import this one)
-from .._core.feedback import load_system as _load_system
+# the package's private layers, in one place, imported on first use: ``--help`` loads no numerics, and the
+# command line's module may import this one
+
+
+def _load_system(spec):
+    from .._core.feedback import load_system
+    return load_system(spec)
 
 
 def _cli():
@@ -159,15 +164,7 @@ def run(args) -> int:
     if args.json:
         _cli()._print_json(info)
         return 0
-    s = res.settings
-    what = "free response" if forcing is None else f"{forcing} on input {channel} (amplitude {args.amplitude:g})"
-    print(f"{what}, {d:g} s in {s['steps']} steps of {s['dt']:.4g} s")
-    for o in info["points"]:
-        rate = o["decay_rate_fit"]
-        print(f"   tau = {o['tau']} s   max |x| {o['max_abs_state']:.6g}   fitted decay rate "
-              + ("n/a" if rate is None else f"{rate:.6g} 1/s") + " (an estimate; `jaxctcr roots` certifies)")
-    for note in res.notes:
-        print(f"   note: {note}")
+    print(res.describe())
     if args.out:
         print(f"wrote {args.out}")
     sys.stdout.flush()

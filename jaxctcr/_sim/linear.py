@@ -107,6 +107,22 @@ class LinearSimulation:
             out[p] = _prony_rate(dev, d, 2 * self.x.shape[2] + 2)
         return out
 
+    def describe(self) -> str:
+        """A few lines for a person: what was simulated, and per point the size and the fitted rate."""
+        s = self.settings
+        forcing = s.get("forcing")
+        what = "free response" if forcing is None else f"{forcing} on input {s['input']} (amplitude {s['amplitude']:g})"
+        lines = [f"{what}, {s['duration']:g} s in {s['steps']} steps of {s['dt']:.4g} s"]
+        for o in self.summary():
+            rate = o["decay_rate_fit"]
+            lines.append(f"   tau = {o['tau']} s   max |x| {o['max_abs_state']:.6g}   fitted decay rate "
+                         + ("n/a" if rate is None else f"{rate:.6g} 1/s")
+                         + " (an estimate from the trajectory; the rightmost root certifies it)")
+        if self.steady_state is not None:
+            lines.append("   steady state after the step: [" + ", ".join(f"{v:.6g}" for v in self.steady_state) + "]")
+        lines.extend(f"   note: {n}" for n in self.notes)
+        return "\n".join(lines)
+
     def summary(self) -> list:
         """One dict per delay point: tau, final state, max |x|, the fitted decay rate."""
         rate = self.decay_rate()
