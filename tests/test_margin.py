@@ -65,15 +65,20 @@ def test_the_spectral_rightmost_root_changes_sign_across_the_margin(name, at, di
     assert rr.roots[1, 0].imag == pytest.approx(res.omega, rel=1e-7)
 
 
-def test_agrees_with_the_one_delay_intervals():
-    sys = _example("cross_term")
-    iv = jaxctcr.stability_intervals(sys, (0.0, 3.0), fix={2: 1.5}, check=False)
-    res = delay_margin(sys, [0.0, 1.5], [1.0, 0.0], t_max=3.0)
-    assert iv.delay_margin is not None
-    assert res.margin == pytest.approx(iv.delay_margin, rel=1e-9)
+@pytest.mark.parametrize("name, fixed, hi", [("cross_term", 1.5, 3.0), ("rig", 0.05, 0.2)])
+def test_agrees_with_the_one_delay_intervals(name, fixed, hi):
+    sys = _example(name)
+    iv = jaxctcr.stability_intervals(sys, (0.0, hi), fix={2: fixed}, check=False)
+    res = delay_margin(sys, [0.0, fixed], [1.0, 0.0], t_max=hi)
     switches = [s["tau"] for s in iv.switches]
+    assert len(switches) >= 1
     assert [c["t"] for c in res.crossings] == pytest.approx(switches, rel=1e-8)
+    assert [c["omega"] for c in res.crossings] == pytest.approx([s["omega"] for s in iv.switches], rel=1e-8)
     assert [c["root_tendency"] for c in res.crossings] == [s["rt"] for s in iv.switches]
+    if iv.delay_margin is not None:
+        assert res.stable_at_start and res.margin == pytest.approx(iv.delay_margin, rel=1e-9)
+    else:
+        assert res.stable_at_start is False
 
 
 def test_none_found_and_bad_requests():
@@ -111,3 +116,10 @@ def test_an_unstable_start_is_not_called_a_margin():
     assert res.stable_at_start is False
     assert res.margin == pytest.approx((math.pi / 2 + 2 * math.pi) / a - 2.0, rel=1e-12)
     assert "not a delay margin" in res.describe()
+
+
+def test_three_delays_along_a_ray():
+    a = 0.9
+    qp = jaxctcr.QuasiPolynomial([[0, 0, 0], [1, 1, 1]], [[1.0, 0.0], [a]])   # s + a e^{-s (tau1 + tau2 + tau3)}
+    res = delay_margin(qp, [0.1, 0.0, 0.2], [0.5, 1.0, 0.5], check_start=False)
+    assert res.margin == pytest.approx((math.pi / (2 * a) - 0.3) / 2.0, rel=1e-12)
