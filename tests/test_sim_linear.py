@@ -104,6 +104,10 @@ def test_neutral_scalar_matches_its_closed_form():
     exact = np.where(t <= tau, np.exp(-a * t), np.exp(-a * t) * (1 - a * c * np.exp(a * tau) * (t - tau)))
     np.testing.assert_allclose(sim.x[0, :, 0], exact, rtol=0, atol=2e-7)
     assert sim.notes and "neutral" in sim.notes[0]
+    # the neutral quasi-polynomial s - c s e^{-s tau} + a of the same equation, in its companion form
+    qp = jaxctcr.QuasiPolynomial([[0], [1]], [[1.0, a], [-c, 0.0]])
+    sim_qp = simulate_linear(qp, [tau], 2 * tau, history=[1.0], dt=tau / 400)
+    np.testing.assert_allclose(sim_qp.x[0, :, 0], exact, rtol=0, atol=2e-7)
 
 
 @pytest.mark.parametrize("forcing", ["step", "impulse"])
@@ -252,3 +256,13 @@ def test_nearby_requests_share_one_compiled_kernel():
     assert fn._cache_size() == 1                          # the second call did not recompile
     assert a.x.shape[1] == 201 and b.x.shape[1] == 211 and b.t[-1] == 2.1
     assert [linear._bucket(k) for k in (1, 8, 9, 10, 12, 17, 100, 1000)] == [8, 8, 10, 10, 12, 20, 108, 1024]
+
+
+def test_quasi_polynomial_input_forces_its_equation():
+    # 2 y' + 2 a y(t - tau) = w (a step of w): y = (w/2) t on [0, tau], (w/2) (t - a (t - tau)^2 / 2) on [tau, 2 tau]
+    a, tau, w = 0.7, 0.5, 3.0
+    qp = jaxctcr.QuasiPolynomial([[0], [1]], [[2.0, 0.0], [2.0 * a]])
+    sim = simulate_linear(qp, [tau], 2 * tau, forcing="step", amplitude=w, dt=tau / 100)
+    t = sim.t
+    exact = np.where(t <= tau, w / 2 * t, w / 2 * (t - a * (t - tau) ** 2 / 2))
+    np.testing.assert_allclose(sim.x[0, :, 0], exact, rtol=0, atol=1e-12)
