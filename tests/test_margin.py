@@ -123,3 +123,19 @@ def test_three_delays_along_a_ray():
     qp = jaxctcr.QuasiPolynomial([[0, 0, 0], [1, 1, 1]], [[1.0, 0.0], [a]])   # s + a e^{-s (tau1 + tau2 + tau3)}
     res = delay_margin(qp, [0.1, 0.0, 0.2], [0.5, 1.0, 0.5], check_start=False)
     assert res.margin == pytest.approx((math.pi / (2 * a) - 0.3) / 2.0, rel=1e-12)
+
+
+def test_plots_name_their_axes_in_seconds():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    a = 1.3
+    one = delay_margin(jaxctcr.DelaySystem([[0.0]], [[[-a]]]), [0.0], [1.0], t_max=6.0, check_start=False)
+    qp = jaxctcr.QuasiPolynomial([[0, 0], [1, 1]], [[1.0, 0.0], [a]])
+    two = delay_margin(qp, [0.1, 0.2], [1.0, 1.0], check_start=False)
+    for res, xlabel in ((one, "t (delays = at + t d, s)"), (two, r"$\tau_1$ (s)")):
+        out = res.plot()
+        assert out["ax"].get_xlabel() == xlabel and f"{res.margin:.6g}" in out["ax"].get_title()
+        assert out["ax"].get_legend() is not None
+        plt.close(out["fig"])
