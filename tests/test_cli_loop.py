@@ -39,7 +39,7 @@ def _merged_simulate(sub):
         if len(args.tau) != 1 or len(args.tau[0]) != 2:
             raise cli.CLIError("--tau: the cart-pendulum takes one pair T1 T2 (seconds)")
         for flag in cli_simulate.GENERAL_FLAGS:
-            if getattr(args, flag) not in (None, 1.0):
+            if getattr(args, flag) not in (None, 1.0, False):
                 raise cli.CLIError(f"--{flag} is not a flag of the cart-pendulum's simulation")
         args.tau = args.tau[0]
         return cli._run_simulate(args)
@@ -75,6 +75,8 @@ def test_simulate_a_feedback_file_json_and_files(run, tmp_path):
     # the decay rate printed against the certified rightmost root (same fit as the library's)
     rr = jaxctcr.rightmost_roots(sim.system, sim.taus, count=1)
     np.testing.assert_allclose([p["decay_rate_fit"] for p in info["points"]], rr.roots[:, 0].real, rtol=1e-3)
+    rc, out, err = run("simulate", PLACE, "--tau", 0.02, 0.03, "--duration", 6, "--step", 1, "--check-roots")
+    assert rc == 0 and "certified rightmost root -3.583998" in out and "fitted decay rate -3.58" in out
     rc, out, err = run("simulate", CHAIN, "--tau", 0.2, 0.3, "--duration", 1, "--history", 1.0, "--out", h5)
     assert rc == 2 and "--overwrite" in err and "Traceback" not in err
     js = tmp_path / "s.json"

@@ -42,7 +42,7 @@ def CLIError(message):
     return _cli().CLIError(message)
 
 #: The flags only a general linear system takes, and those only the cart-pendulum does.
-GENERAL_FLAGS = ("dt", "history", "step", "impulse", "amplitude")
+GENERAL_FLAGS = ("dt", "history", "step", "impulse", "amplitude", "check_roots")
 RIG_FLAGS = ("disturbance", "linear")
 
 
@@ -60,6 +60,9 @@ def add_general_arguments(p) -> None:
     force.add_argument("--impulse", type=int, metavar="J", help="a unit impulse on input J (1-based) at t = 0")
     p.add_argument("--amplitude", type=float, default=1.0, metavar="A",
                    help="size of the step or impulse (default 1)")
+    p.add_argument("--check-roots", action="store_true",
+                   help="also compute the certified rightmost root at each point: the exact rate the fitted one "
+                   "estimates")
     p.add_argument("--dt", type=float, default=None, metavar="S",
                    help="the fixed step, seconds (default: from the system's time scale, at most a quarter "
                    "of the shortest delay)")
@@ -120,6 +123,19 @@ def _check_json_target(path, overwrite: bool):
                        "replace it or choose another name")
 
 
+def _add_rightmost_roots(system, res, info) -> None:
+    """info["points"][p]["rightmost_root"]: the certified rightmost root ({re, im}, null where unknown)."""
+    import warnings
+
+    import jaxctcr
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        rr = jaxctcr.rightmost_roots(system, res.taus, count=1, progress=False)
+    for o, ok, z in zip(info["points"], rr.verified.reshape(-1), rr.roots.reshape(-1, rr.roots.shape[-1])[:, 0]):
+        o["rightmost_root"] = {"re": float(z.real), "im": float(abs(z.imag))} if ok else None
+
+
 def run(args) -> int:
     """Simulate a general linear system (every system but the cart-pendulum)."""
     for flag in RIG_FLAGS:
@@ -161,10 +177,16 @@ def run(args) -> int:
 
         _cli()._save_plot(figure, args.plot, plot_fmt, out=args.out, dpi=120)
     info = res.to_json(series=False)
+    if getattr(args, "check_roots", False):
+        _add_rightmost_roots(system, res, info)
     if args.json:
         _cli()._print_json(info)
         return 0
     print(res.describe())
+    for o in info["points"] if getattr(args, "check_roots", False) else ():
+        r = o["rightmost_root"]
+        print(f"   tau = {o['tau']} s   certified rightmost root " + ("unknown (not certified)" if r is None else
+              f"{r['re']:+.8g} {'+' if r['im'] >= 0 else '-'} {abs(r['im']):.8g}i (the exact decay rate {r['re']:.6g} 1/s)"))
     if args.out:
         print(f"wrote {args.out}")
     sys.stdout.flush()
