@@ -39,7 +39,7 @@ def _merged_simulate(sub):
         if len(args.tau) != 1 or len(args.tau[0]) != 2:
             raise cli.CLIError("--tau: the cart-pendulum takes one pair T1 T2 (seconds)")
         for flag in cli_simulate.GENERAL_FLAGS:
-            if getattr(args, flag) not in (None, 1.0):
+            if getattr(args, flag) not in (None, 1.0, False):
                 raise cli.CLIError(f"--{flag} is not a flag of the cart-pendulum's simulation")
         args.tau = args.tau[0]
         return cli._run_simulate(args)
@@ -75,6 +75,8 @@ def test_simulate_a_feedback_file_json_and_files(run, tmp_path):
     # the decay rate printed against the certified rightmost root (same fit as the library's)
     rr = jaxctcr.rightmost_roots(sim.system, sim.taus, count=1)
     np.testing.assert_allclose([p["decay_rate_fit"] for p in info["points"]], rr.roots[:, 0].real, rtol=1e-3)
+    rc, out, err = run("simulate", PLACE, "--tau", 0.02, 0.03, "--duration", 6, "--step", 1, "--check-roots")
+    assert rc == 0 and "certified rightmost root -3.583998" in out and "fitted decay rate -3.58" in out
     rc, out, err = run("simulate", CHAIN, "--tau", 0.2, 0.3, "--duration", 1, "--history", 1.0, "--out", h5)
     assert rc == 2 and "--overwrite" in err and "Traceback" not in err
     js = tmp_path / "s.json"
@@ -137,3 +139,57 @@ def test_margin_from_a_feedback_file(run, tmp_path):
     png = tmp_path / "m.png"
     rc, out, err = run("margin", PLACE, "--at", 0.01, 0.0, "--direction", 0, 1, "--plot", png)
     assert rc == 0 and "delay margin t* =" in out and png.stat().st_size > 1000
+
+
+SYSTEMS = {"rig": (0.05, 0.05), "cart_pendulum_place": (0.02, 0.03), "cross_term": (0.3, 0.45),
+           "oscillator_chain": (0.2, 0.3)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(SYSTEMS))
+def test_every_verb_from_a_feedback_file_equals_its_state_space_file(name, run, monkeypatch, tmp_path):
+    """Every verb runs from the feedback-form file (with the system-file parser hooked, as here) and
+    answers exactly what it answers for the same loop written as a state-space file."""
+    from jaxctcr._core import feedback
+
+    monkeypatch.setattr(cli, "_load_system", feedback.load_system)
+    fb = os.path.join(EXAMPLES, name + ".json")
+    ss = tmp_path / (name + "_ss.json")
+    ss.write_text(json.dumps(feedback.load_system(fb).to_json()))
+    t1, t2 = SYSTEMS[name]
+    verbs = [("roots", "--tau", t1, t2, "--count", 2),
+             ("curves", "--window", f"0:{2 * t1}", f"0:{2 * t2}"),
+             ("map", "--tau1", f"0:{2 * t1}:5", "--tau2", f"0:{2 * t2}:5", "--out", "OUT"),
+             ("simulate", "--tau", t1, t2, "--duration", 2, "--history", 1.0),    # (--step J: the loop's input)
+             ("intervals", "--tau-range", f"0:{3 * t1}", "--fix", f"2={t2}"),
+             ("margin", "--at", t1, t2, "--direction", 1, 1)]
+    if name in ("rig", "cart_pendulum_place"):         # the scheduler's general path is minutes on the others
+        verbs.append(("schedule", "--inherent", t1, t2, "--window", f"{t1}:{2 * t1}", f"{t2}:{2 * t2}"))
+    for verb, *rest in verbs:
+        answers = []
+        for k, path in enumerate((fb, ss)):
+            out = str(tmp_path / f"{verb}{k}.h5")
+            rc, text, err = run(verb, path, *[out if a == "OUT" else a for a in rest], "--json")
+            assert rc == 0, (verb, err)
+            info = json.loads(text)
+            if isinstance(info, dict):
+                info.pop("out", None)
+                info.pop("system", None)
+            answers.append(info)
+        assert answers[0] == answers[1], verb
+    rc, text, err = run("info", str(tmp_path / "map0.h5"), "--json")
+    assert rc == 0 and json.loads(text)["kind"] == "map"
+
+
+def test_building_the_parsers_loads_no_numerics():
+    import subprocess
+    import sys
+
+    code = ("import argparse, sys\n"
+            "from jaxctcr._sim import cli_simulate\n"
+            "from jaxctcr._ctcr import cli_intervals, cli_margin\n"
+            "sub = argparse.ArgumentParser().add_subparsers()\n"
+            "cli_simulate.add_parser(sub); cli_intervals.add_parser(sub); cli_margin.add_parser(sub)\n"
+            "print(sorted(m for m in ('numpy', 'jax', 'scipy') if m in sys.modules))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxctcr
-from jaxctcr._core.feedback import feedback, feedback_from_json
+from jaxctcr._core.feedback import feedback_from_json
 from jaxctcr._sim.linear import (LinearSimulation, SimulationInputError, read_linear_simulation,
                                  simulate_linear, write_linear_simulation)
 
@@ -104,6 +104,10 @@ def test_neutral_scalar_matches_its_closed_form():
     exact = np.where(t <= tau, np.exp(-a * t), np.exp(-a * t) * (1 - a * c * np.exp(a * tau) * (t - tau)))
     np.testing.assert_allclose(sim.x[0, :, 0], exact, rtol=0, atol=2e-7)
     assert sim.notes and "neutral" in sim.notes[0]
+    # the neutral quasi-polynomial s - c s e^{-s tau} + a of the same equation, in its companion form
+    qp = jaxctcr.QuasiPolynomial([[0], [1]], [[1.0, a], [-c, 0.0]])
+    sim_qp = simulate_linear(qp, [tau], 2 * tau, history=[1.0], dt=tau / 400)
+    np.testing.assert_allclose(sim_qp.x[0, :, 0], exact, rtol=0, atol=2e-7)
 
 
 @pytest.mark.parametrize("forcing", ["step", "impulse"])
@@ -148,6 +152,13 @@ def test_decay_rate_is_the_rightmost_roots(name, taus, duration):
     sim = simulate_linear(sys, taus, duration, history=np.linspace(1.0, -0.5, sys.n_states))
     fit = float(sim.decay_rate()[0])
     assert abs(fit - rate) < 1e-3 * abs(rate), (fit, rate)       # measured: 1e-8 relative
+    # a step: the state settles at -(A + B sum K)^-1 B e_1, and the deviation decays at the same rate
+    step = simulate_linear(sys, taus, duration, forcing="step", input=1)
+    M = np.asarray(sys.A) + np.asarray(sys.B) @ sum(sys.gains)
+    np.testing.assert_allclose(step.steady_state, -np.linalg.solve(M, np.asarray(sys.B)[:, 0]), rtol=1e-12)
+    left = 100 * math.exp(rate * duration) * np.max(np.abs(step.x[0] - step.steady_state))   # the transient's rest
+    np.testing.assert_allclose(step.x[0, -1], step.steady_state, rtol=0, atol=left)
+    assert abs(float(step.decay_rate()[0]) - rate) < 1e-3 * abs(rate)
 
 
 def test_eight_state_chain_step_matches_method_of_steps():
@@ -172,9 +183,13 @@ def test_result_json_hdf5_and_plot(tmp_path):
     h5 = write_linear_simulation(tmp_path / "s.h5", sim)
     back = read_linear_simulation(h5)
     np.testing.assert_array_equal(back.x, sim.x)
+    np.testing.assert_array_equal(back.steady_state, sim.steady_state)
     np.testing.assert_array_equal(back.taus, sim.taus)
     assert back.settings == json.loads(json.dumps(sim.settings))
     assert jaxctcr.describe_file(h5)["kind"] == "simulation"
+    text = sim.describe()
+    assert text.startswith("step on input 1 (amplitude 1), 1 s in 100 steps of 0.01 s")
+    assert f"{sim.decay_rate()[1]:.6g} 1/s" in text and "steady state after the step" in text
     write_linear_simulation(tmp_path / "s.json", sim)
     assert json.loads((tmp_path / "s.json").read_text())["format"] == "jaxctcr.linear-simulation/1"
     import matplotlib
@@ -227,3 +242,29 @@ def test_neutral_decay_rate_is_the_rightmost_root():
     sim = simulate_linear(sys, [0.8], 30.0, history=[1.0, -1.0], dt=0.01)
     fit = float(sim.decay_rate(window=(15.0, 30.0))[0])
     assert rate < 0 and abs(fit - rate) < 1e-4 * abs(rate), (fit, rate)        # measured: 5e-7 relative
+
+
+def test_nearby_requests_share_one_compiled_kernel():
+    from jaxctcr._sim import linear
+
+    sys = _example("cross_term")
+    linear._KERNELS.clear()
+    a = simulate_linear(sys, [0.30, 0.45], 2.0, history=[1.0, 0.0], dt=0.01)
+    b = simulate_linear(sys, [0.32, 0.47], 2.1, history=[1.0, 0.0], dt=0.01)
+    assert len(linear._KERNELS) == 1
+    (fn,) = linear._KERNELS.values()
+    assert fn._cache_size() == 1                          # the second call did not recompile
+    assert a.x.shape[1] == 201 and b.x.shape[1] == 211 and b.t[-1] == 2.1
+    assert [linear._bucket(k) for k in (1, 8, 9, 10, 12, 17, 100, 1000)] == [8, 8, 10, 10, 12, 20, 108, 1024]
+
+
+def test_quasi_polynomial_input_forces_its_equation():
+    # 2 y' + 2 a y(t - tau) = w (a step of w): y = (w/2) t on [0, tau], (w/2) (t - a (t - tau)^2 / 2) on [tau, 2 tau]
+    a, tau, w = 0.7, 0.5, 3.0
+    qp = jaxctcr.QuasiPolynomial([[0], [1]], [[2.0, 0.0], [2.0 * a]])
+    sim = simulate_linear(qp, [tau], 2 * tau, forcing="step", amplitude=w, dt=tau / 100)
+    t = sim.t
+    exact = np.where(t <= tau, w / 2 * t, w / 2 * (t - a * (t - tau) ** 2 / 2))
+    # exact but for the last step, whose delayed values reach the kink of y' at t = tau (2e-9 measured)
+    np.testing.assert_allclose(sim.x[0, :-1, 0], exact[:-1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sim.x[0, -1, 0], exact[-1], rtol=0, atol=1e-8)

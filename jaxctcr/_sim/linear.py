@@ -74,6 +74,8 @@ class LinearSimulation:
         labels: n names of the states.
         settings: what ran: dt, steps, forcing, input (1-based), amplitude, history, method.
         notes: sentences to know (e.g. the first-order accuracy at a neutral system's jumps).
+        steady_state: (n,) the equilibrium a step drives the state to, -(A0 + sum_l A_l)^-1 B w
+            (None without a step, or where that matrix is singular: s = 0 is a root).
     """
 
     system: Any
@@ -83,6 +85,7 @@ class LinearSimulation:
     labels: tuple
     settings: dict
     notes: tuple = ()
+    steady_state: Any = None
 
     @property
     def n_points(self) -> int:
@@ -95,7 +98,8 @@ class LinearSimulation:
         fewest modes M (1, 2, ...) whose weighted residual is below :data:`FIT_RESIDUAL`; the rate is
         max log|mu| / d over the roots mu of the prediction polynomial. An estimate from the
         trajectory, not a certificate: the rightmost root (:func:`jaxctcr.rightmost_roots`) is the
-        exact rate. NaN where the response is 0 or no M fits."""
+        exact rate. After a step the deviation from ``steady_state`` is fitted. NaN where the
+        response is 0 or no M fits."""
         T = float(self.t[-1])
         lo, hi = (0.5 * T, T) if window is None else (float(window[0]), float(window[1]))
         i0, i1 = np.searchsorted(self.t, lo), np.searchsorted(self.t, hi, side="right")
@@ -104,8 +108,25 @@ class LinearSimulation:
         d = float(self.t[idx[1]] - self.t[idx[0]]) if idx.size > 1 else float("nan")
         out = np.full(self.n_points, np.nan)
         for p in range(self.n_points):
-            out[p] = _prony_rate(self.x[p, idx], d, 2 * self.x.shape[2] + 2)
+            dev = self.x[p, idx] if self.steady_state is None else self.x[p, idx] - self.steady_state
+            out[p] = _prony_rate(dev, d, 2 * self.x.shape[2] + 2)
         return out
+
+    def describe(self) -> str:
+        """A few lines for a person: what was simulated, and per point the size and the fitted rate."""
+        s = self.settings
+        forcing = s.get("forcing")
+        what = "free response" if forcing is None else f"{forcing} on input {s['input']} (amplitude {s['amplitude']:g})"
+        lines = [f"{what}, {s['duration']:g} s in {s['steps']} steps of {s['dt']:.4g} s"]
+        for o in self.summary():
+            rate = o["decay_rate_fit"]
+            lines.append(f"   tau = {o['tau']} s   max |x| {o['max_abs_state']:.6g}   fitted decay rate "
+                         + ("n/a" if rate is None else f"{rate:.6g} 1/s")
+                         + " (an estimate from the trajectory; the rightmost root certifies it)")
+        if self.steady_state is not None:
+            lines.append("   steady state after the step: [" + ", ".join(f"{v:.6g}" for v in self.steady_state) + "]")
+        lines.extend(f"   note: {n}" for n in self.notes)
+        return "\n".join(lines)
 
     def summary(self) -> list:
         """One dict per delay point: tau, final state, max |x|, the fitted decay rate."""
@@ -120,7 +141,8 @@ class LinearSimulation:
         series): NaN and inf become null."""
         out = {"format": FORMAT, "system": self.system.to_json(), "settings": dict(self.settings),
                "labels": list(self.labels), "units": {"t": "s", "tau": "s", "decay_rate_fit": "1/s"},
-               "points": self.summary(), "notes": list(self.notes)}
+               "points": self.summary(), "notes": list(self.notes),
+               "steady_state": None if self.steady_state is None else [json_number(v) for v in self.steady_state]}
         if series:
             out["t"] = [float(v) for v in self.t]
             out["x"] = [[[json_number(v) for v in row] for row in xp] for xp in self.x]
@@ -304,7 +326,7 @@ def simulate_linear(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, dura
         raise SimulationInputError(f"the trajectories ({taus.shape[0]} points x {traj} steps of {dt:.3g} s x {dde.n} "
                                    f"states) need {bytes_needed / 2**30:.3g} GiB, above {MAX_TRAJECTORY_BYTES / 2**30:g}; "
                                    "give a shorter duration, a larger dt or fewer delay points")
-    nh = int(math.ceil(float(h.max(initial=0.0)) / dt)) + 2                 # history grid points before 0
+    nh = _bucket(int(math.ceil(float(h.max(initial=0.0)) / dt)) + 2)        # history grid points before 0
     hist_t = dt * np.arange(-nh, 3)                                       # ... and 2 ghost points past 0
     hist = _history_values(history, dde.n, hist_t)
     w = np.zeros(dde.n)
@@ -325,19 +347,41 @@ def simulate_linear(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, dura
                 "history": ("zero" if history is None else "function" if callable(history)
                             else [float(v) for v in hist[nh]]),
                 "method": "RK4 on z = x - sum N x(t - h), cubic Lagrange delayed values"}
-    return LinearSimulation(system=system, taus=taus, t=t, x=X, labels=labels, settings=settings, notes=notes)
+    steady = None
+    if forcing == "step":
+        G = dde.A0 + A.sum(axis=0)
+        if np.linalg.cond(G) < 1e12:
+            steady = -np.linalg.solve(G, w)
+            steady.setflags(write=False)
+    return LinearSimulation(system=system, taus=taus, t=t, x=X, labels=labels, settings=settings, notes=notes,
+                            steady_state=steady)
 
 
 # --------------------------------------------------------------------------------------------
 # The kernel
 # --------------------------------------------------------------------------------------------
 
+def _bucket(k: int) -> int:
+    """k rounded up to the next of 8, 10, 12, 14, 16, 20, 23, 27, 32, ... (steps of 2^(1/4)): runs of
+    nearby lengths share one compiled kernel at most 19 % longer."""
+    if k <= 8:
+        return 8
+    e = math.floor(math.log2(k))
+    for q in (1.0, 2 ** 0.25, 2 ** 0.5, 2 ** 0.75, 2.0):
+        b = int(math.ceil(2 ** e * q))
+        if b >= k:
+            return b
+    return 2 ** (e + 1)
+
+
 def _run(A0, A, N, w, jump, hist, h, dt, steps, nh):
+    """(P, steps + 1, n) trajectories; the kernel runs a bucketed number of steps (see :func:`_bucket`)."""
     from .._charfun.quasipoly import x64
 
     with x64():
-        return np.asarray(_compiled(steps, nh, N is not None)(
-            A0, A, np.zeros_like(A) if N is None else N, w, jump, hist, h, dt))
+        X = _compiled(_bucket(steps), nh, N is not None)(
+            A0, A, np.zeros_like(A) if N is None else N, w, jump, hist, h, dt)
+        return np.asarray(X[:, :steps + 1])
 
 
 _KERNELS: dict = {}
@@ -451,6 +495,8 @@ def write_linear_simulation(path: str | os.PathLike, sim: LinearSimulation) -> s
         g["decay_rate_fit"] = sim.decay_rate()
         g["decay_rate_fit"].attrs["units"] = "1/s"
         g["max_abs_state"] = np.max(np.abs(sim.x), axis=(1, 2))
+        if sim.steady_state is not None:
+            f["steady_state"] = np.asarray(sim.steady_state)
     return path
 
 
@@ -465,4 +511,5 @@ def read_linear_simulation(path: str | os.PathLike) -> LinearSimulation:
         system = _S.system_from_json(json.loads(f.attrs["system"]), source=f"{path}:system")
         return LinearSimulation(system=system, taus=f["taus"][()], t=f["t"][()], x=f["x"][()],
                                 labels=tuple(json.loads(f.attrs["labels"])), settings=json.loads(f.attrs["settings"]),
-                                notes=tuple(json.loads(f.attrs["notes"])))
+                                notes=tuple(json.loads(f.attrs["notes"])),
+                                steady_state=f["steady_state"][()] if "steady_state" in f else None)
