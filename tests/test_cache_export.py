@@ -16,7 +16,7 @@ import pytest
 jax = pytest.importorskip("jax")
 import jax.numpy as jnp  # noqa: E402
 
-from jaxctcr import _cache  # noqa: E402
+from jaxctcr._runtime import cache as _cache  # noqa: E402
 from jaxctcr._certify import certificate as C  # noqa: E402
 from jaxctcr._charfun.quasipoly import x64  # noqa: E402
 
