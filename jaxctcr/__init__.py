@@ -9,7 +9,7 @@ line's ``--help``) imports neither JAX nor the numerics; ``jaxctcr.rightmost_roo
 cache (:mod:`jaxctcr._runtime.cache`) is switched on as soon as JAX is imported, before anything compiles.
 """
 
-__version__ = "0.1.0"
+from ._core.version import __version__
 
 from ._runtime import blas as _blas
 from ._runtime import cache as _cache

@@ -715,7 +715,8 @@ def system_from_json(data: Any, source: str = "system") -> System:
         except SystemError_ as exc:
             raise SystemFileError(f"{source}: {exc}") from None
     raise SystemFileError(
-        f"{source}: field 'kind' must be 'state-space' or 'quasi-polynomial'; got "
+        f"{source}: field 'kind' must be 'state-space' or 'quasi-polynomial' (a system file may also be "
+        "'feedback' or 'identified-rig'); got "
         f"{json.dumps(kind)[:60] if isinstance(kind, (str, int, float, bool)) or kind is None else _describe(kind)}"
     )
 
@@ -743,7 +744,16 @@ def _deep_field(text: str) -> str:
 
 
 def parse_system_text(text: str, source: str = "system") -> System:
-    """A system from the text of a JSON system file (strict: see the section comment)."""
+    """A system from the text of a JSON system file (strict: see the section comment) of the kinds
+    this module knows, ``state-space`` and ``quasi-polynomial``; :func:`jaxctcr.load_system` reads
+    every kind (``feedback`` and ``identified-rig`` too)."""
+    return system_from_json(read_system_json(text, source), source=source)
+
+
+def read_system_json(text: str, source: str = "system") -> Any:
+    """The JSON value of a system file's text, read strictly (duplicate keys, NaN/Infinity, numbers
+    beyond the float range and absurd nesting refused with one line naming the field): what every
+    kind's parser starts from."""
     def constant(name):
         raise SystemFileError(f"{source}: {name} is not a number a system file may hold (every entry must be "
                               "finite; JSON has no NaN or Infinity)")
@@ -761,7 +771,7 @@ def parse_system_text(text: str, source: str = "system") -> System:
                               + " nested far deeper than a system file's matrices (3 levels)") from None
     except ValueError as exc:      # e.g. an integer literal beyond Python's digit limit
         raise SystemFileError(f"{source}: not a valid system file ({str(exc).splitlines()[0]})") from None
-    return system_from_json(data, source=source)
+    return data
 
 
 # Neutral-system guards: here, at the bottom of the import graph, so that every retarded-only

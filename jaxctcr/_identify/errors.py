@@ -1,15 +1,12 @@
-"""The identification's exceptions and warnings."""
+"""The identification's exceptions and warnings (the warning of a rig file that is not confident
+lives where the rig file is read, :mod:`jaxctcr._examples.identified`, and is re-exported here)."""
 
 from __future__ import annotations
 
-from .._core.errors import JaxctcrError, JaxctcrWarning
+from .._core.errors import JaxctcrError
+from .._examples.identified import IdentificationWarning as IdentificationWarning
 
 
 class IdentificationError(JaxctcrError, ValueError):
     """A recording or geometry file that cannot be identified from (the message names the file and
     what is wrong with it)."""
-
-
-class IdentificationWarning(JaxctcrWarning):
-    """An identified parameter that is not confident (its fit did not converge, or its standard
-    error is at least its size), or a rig file built from one."""

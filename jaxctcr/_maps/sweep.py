@@ -21,9 +21,9 @@ digest is unkeyed: it does not stop an edit that recomputes it (the README's thr
 checkpoint is built in memory and written with plain writes (a full disk is a clear error that
 leaves nothing), and a run that fails before its first tile removes it.
 After the last tile all tiles are verified again; the finished map is then written to a temporary
-file next to ``FILE.h5`` (compressed, with the extras such as CTCR regions) and renamed onto it,
-and only then is the checkpoint removed. A failure at any point before the rename leaves the
-checkpoint resumable; ``FILE.h5`` only ever holds a complete map.
+file next to ``FILE.h5`` (compressed, with the map product of :mod:`jaxctcr._maps.product`: the CTCR
+regions and the NU cross-check) and renamed onto it, and only then is the checkpoint removed. A
+failure at any point before the rename leaves the checkpoint resumable; ``FILE.h5`` only ever holds a complete map.
 
 File policy (with the lock of :func:`jaxctcr._core.files.output_lock` held on ``FILE.h5``): a
 checkpoint found without ``resume`` or ``restart`` is refused; ``restart`` discards it; an existing
@@ -45,6 +45,7 @@ import numpy as np
 from .._core.errors import JaxctcrWarning
 from .._core.files import check_result_target, default_file_mode, output_lock, remove_stale_temporaries
 from .h5read import axes_attr, check_links, dataset, fixed_attr, int_attr, json_attr, open_h5, read, text_attr
+from . import product as _product
 from .io import ResultFileError, atomic_h5, h5_image, memory_h5, write_image, map_arrays, map_from_arrays, write_map_datasets
 from .._core.grid import delay_grid, resolve_mode
 from .._runtime.progress import progress_bar
@@ -55,6 +56,7 @@ if TYPE_CHECKING:  # annotations only
     from numpy.typing import ArrayLike
     from typing import Callable
     from typing import Mapping
+    from .product import MapProduct
     from .results import DominantMap
     from .._core.system import DelaySystem
     from .._core.system import QuasiPolynomial
@@ -386,10 +388,11 @@ def _settings_bytes(settings: dict) -> bytes:
 
 def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: ArrayLike, out: str | os.PathLike, *,
                   fix: Mapping[int, float] | None = None, tile_rows: int = 16, resume: bool = False,
-                  restart: bool = False, overwrite: bool = False, extras: Callable | None = None,
+                  restart: bool = False, overwrite: bool = False, regions: bool = True,
                   progress: bool | None = None, on_tile: Callable[[int, int], None] | None = None,
                   **map_kwargs) -> DominantMap | None:
-    """Compute a :class:`DominantMap` tile by tile into ``out + '.partial'``, then rename to ``out``.
+    """Compute a :class:`DominantMap` tile by tile into ``out + '.partial'``, then rename to ``out``:
+    the map file ``jaxctcr map`` writes.
 
     Arguments:
         tile_rows: rows of the tau1 grid per tile (each tile spans the whole tau2 grid) (default 16).
@@ -397,7 +400,11 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
         restart: discard an existing partial file and start afresh (default False).
         overwrite: replace an existing finished ``out`` (never a file that is not a jaxctcr result)
             (default False).
-        extras: ``extras(fh, dmap)`` may add datasets (e.g. NU regions) before the rename (default None).
+        regions: also the map product of :mod:`jaxctcr._maps.product`: the CTCR regions (computed
+            before the sweep; a grid they cannot handle raises MapRegionsError before any tile runs,
+            regions that are not valid for the system are skipped with a MapRegionsWarning) and the
+            cross-check of the spectral NU against them, its investigated points rewritten; the map
+            returned is the checked one (default True).
         on_tile: ``on_tile(done, total)`` after each checkpointed tile (the CLI prints a line) (default None).
         map_kwargs: passed to :func:`dominant_map` for each tile (order, mode, mesh, ...).
 
@@ -411,6 +418,19 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
     written; the result is the same as in one process, bit for bit. Returns the map on process 0,
     None on the others.
     """
+    dmap, _ = tiled_map_product(system, tau1, tau2, out, fix=fix, tile_rows=tile_rows, resume=resume,
+                                restart=restart, overwrite=overwrite, regions=regions, progress=progress,
+                                on_tile=on_tile, **map_kwargs)
+    return dmap
+
+
+def tiled_map_product(system, tau1, tau2, out, *, fix=None, tile_rows: int = 16, resume: bool = False,
+                      restart: bool = False, overwrite: bool = False, regions: bool = True, progress=None,
+                      on_tile=None, say: Callable[[str], None] | None = None, skip: str = "regions=False",
+                      **map_kwargs) -> tuple[DominantMap | None, MapProduct | None]:
+    """:func:`run_tiled_map`, and what its map product holds (a :class:`MapProduct`, None on the
+    processes other than 0): the command line's report. ``say`` and ``skip`` are
+    :func:`jaxctcr._maps.product.map_regions`'s."""
     out = os.fspath(out)
     if resume and restart:
         raise ValueError("resume and restart exclude each other: continue the checkpoint or discard it")
@@ -431,7 +451,7 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
     signature = _signature(system, tau1, tau2, fix, map_kwargs, tile_rows)
     part = partial_path(out)
     if link.follower:
-        return _follow(link, system, tau1, tau2, fix, n_tiles, tile_rows, map_kwargs)
+        return _follow(link, system, tau1, tau2, fix, n_tiles, tile_rows, map_kwargs), None
     try:
         folder = os.path.dirname(os.path.abspath(out))
         if not os.path.isdir(folder):
@@ -439,12 +459,22 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
         with output_lock(out, "map"):
             check_result_target(out, "--out", overwrite)
             remove_stale_temporaries(out)
+            product = {"regions": None, "ss": None}
+            if regions:                 # before the checkpoint: a refusal or an interrupt here leaves nothing
+                preflight_checkpoint(system, tau1, tau2, out, fix=fix, tile_rows=tile_rows, resume=resume,
+                                     restart=restart, **map_kwargs)
+                product["regions"], product["ss"] = _product.map_regions(system, tau1, tau2, fix, say=say,
+                                                                         skip=skip)
+            extras = _product_writer(system, product) if product["regions"] is not None else None
             fh = _checkpoint_for(part, system, tau1, tau2, axes, fix, signature, n_tiles, tile_rows, resume,
                                  restart, out=out)
             created = not resume or not bool(np.any(fh["tile_done"][()]))
             try:
-                return _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, extras,
+                dmap = _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, extras,
                               progress, on_tile, map_kwargs, link)
+                dmap = product.get("dmap", dmap)
+                return dmap, _product.MapProduct(product["regions"], product["ss"], product.get("summary", {}),
+                                                 product.get("overlay"))
             except Exception:
                 # a run refused (or failed) before its first tile leaves no checkpoint: nothing is lost
                 with contextlib.suppress(Exception):
@@ -458,6 +488,15 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
     except BaseException:
         link.stop(n_tiles)                  # the other processes stop too instead of waiting
         raise
+
+
+def _product_writer(system, product: dict):
+    """``extras(final, dmap)`` of :func:`_finish`: the map product's datasets, what it found kept in ``product``."""
+    def extras(final, dmap):
+        writer, product["overlay"], product["summary"], product["dmap"] = _product.map_extras(
+            system, dmap, smap=product["regions"])
+        writer(final)
+    return extras
 
 
 def _multiprocess(mesh) -> bool:

@@ -9,11 +9,11 @@ Several ``--tau`` are simulated together (one batch). ``--history`` is the const
 t <= 0 (one value for every state, or n values); ``--step J`` / ``--impulse J`` force input J
 (1-based: a feedback loop's inputs, a state-space system's states, a quasi-polynomial's one input).
 
-Wiring into the command line, next to the cart-pendulum's ``simulate``: one parser for both, with
-``system`` free text, ``--tau`` as ``nargs="+", action="append"`` and :func:`add_general_arguments`
-adding the flags of this module; its run function calls :func:`run` for every system but
-``cart-pendulum`` (see :func:`is_general`), and for the rig takes the one ``--tau`` pair as before.
-Or :func:`add_parser` registers a complete parser of its own.
+The command line's ``simulate`` is one parser for both (:func:`_add_simulate`): ``system`` free text,
+``--tau`` as ``nargs="+", action="append"`` and :func:`add_general_arguments` adding the flags of a
+general system; it runs :func:`run` for every system but ``cart-pendulum`` (see :func:`is_general`),
+and for the rig takes the one ``--tau`` pair as ever (:func:`_run_rig`). :func:`add_parser` registers
+a complete parser of a general system's simulation of its own.
 """
 
 from __future__ import annotations
@@ -23,13 +23,15 @@ import math
 import os
 import sys
 
-# the package's private layers, in one place (the command line's module on first use: it may import this one)
-from .._core.feedback import load_system as _load_system
+from . import common
 
 
 def _cli():
-    from .. import cli
-    return cli
+    return common
+
+
+def _load_system(spec):
+    return common._load_system(spec)
 
 
 def CLIError(message):
@@ -97,7 +99,7 @@ def _points(args, m: int):
 
 def _check_json_target(path, overwrite: bool):
     from .._core.files import check_folder
-    from .linear import FORMAT
+    from .._sim.linear import FORMAT
 
     check_folder(path, "--out")
     if not os.path.lexists(path):
@@ -139,7 +141,7 @@ def run(args) -> int:
     plot_fmt = _cli()._check_outputs(args, "simulation", result=None if json_out else args.out, plot=args.plot)
     if json_out:
         _check_json_target(args.out, bool(args.overwrite))
-    from .linear import simulate_linear, write_linear_simulation      # JAX: once the request is checked
+    from .._sim.linear import simulate_linear, write_linear_simulation      # JAX: once the request is checked
 
     history = args.history
     if history is not None and len(history) == 1:
@@ -171,4 +173,112 @@ def run(args) -> int:
     if args.out:
         print(f"wrote {args.out}")
     sys.stdout.flush()
+    return 0
+
+
+# --- the cart-pendulum rig (nonlinear, sampled) and the one simulate verb ----------------------
+
+def _add_simulate(sub):
+    p = sub.add_parser(
+        "simulate", help="the rig in the time domain: eq. (24) tracking under delayed digital feedback; "
+        "or any linear delay system",
+        description="Simulate the cart-pendulum rig (nonlinear eqs. (1)-(2), friction, 1 kHz digital "
+        "controller with quantised encoders), or with --linear the linear delayed model eq. (19). "
+        "--tau are the TOTAL delays in seconds (7 ms inherent included), whole milliseconds. "
+        "Any other system (a JSON system file: feedback, state-space, quasi-polynomial; 'platoon[:N]') is "
+        "simulated as a linear delay system from --history, with --step J / --impulse J on an input, "
+        "batched over repeated --tau points.")
+    p.add_argument("system", help="'cart-pendulum' (the rig), 'platoon[:N]' or a JSON system file")
+    p.add_argument("--tau", nargs="+", type=float, action="append", required=True, metavar="T",
+                   help="the rig: total delays tau1 (x, x') and tau2 (theta, theta'), seconds; another system: "
+                   "the delays of one point, seconds (repeat --tau for several points)")
+    p.add_argument("--duration", type=float, default=20.0, metavar="D", help="seconds (default 20)")
+    p.add_argument("--disturbance", action="append", default=[], metavar="KIND@T[:SIZE]",
+                   help="impulse: motor@T[:SIZE] (torque on the motor, SIZE N s at the rack, default 0.1) "
+                   "or pendulum@T[:SIZE] (force at the tip, N s, default 0.008); repeatable")
+    p.add_argument("--linear", action="store_true", help="the linear delayed model eq. (19)")
+    p.add_argument("--out", metavar="FILE.h5", help="write t, x, theta, x_d, V and the summary (HDF5); another "
+                   "system: t, x and the summary (HDF5, or JSON for FILE.json)")
+    p.add_argument("--plot", metavar="FILE.png", help="save the figures (paper's Figs. 4-7)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out result (and --plot figure); a file that is not a "
+                   "jaxctcr result is never replaced")
+    p.add_argument("--json", action="store_true",
+                   help="print {tau, stable, rms_tracking_error_m, max_abs_theta_rad, settling_time_s, decay_rate}")
+    add_general_arguments(p)
+    p.set_defaults(func=_run_simulate)
+
+
+def _run_simulate(args):
+    """The rig's simulation for ``cart-pendulum``, :func:`run` for every other system."""
+    if is_general(args):
+        return run(args)
+    if len(args.tau) != 1 or len(args.tau[0]) != 2:
+        raise common.CLIError("--tau: the cart-pendulum takes one pair T1 T2 (total delays, seconds)")
+    for flag in GENERAL_FLAGS:
+        if getattr(args, flag, None) not in (None, 1.0):
+            raise common.CLIError(f"--{flag} is not a flag of the cart-pendulum's simulation (its nonlinear rig "
+                                  "simulation: --disturbance, --linear)")
+    args.tau = args.tau[0]
+    return _run_rig(args)
+
+
+def _check_simulate_request(args):
+    from .._core.limits import check_memory, simulation_estimate
+    from .._examples.rig import INHERENT_DELAY, SAMPLE_PERIOD
+    from .._sim.simulate import SUBSTEPS
+
+    limits = common._limits(args)
+    for j, t in enumerate(args.tau):
+        if not math.isfinite(t):
+            raise common.CLIError(f"--tau: tau{j + 1} must be a finite number of seconds; got {t}")
+        if t < INHERENT_DELAY - 1e-12:
+            raise common.CLIError(
+                f"--tau: tau{j + 1} = {t:g} s is below the rig's inherent delay of {INHERENT_DELAY * 1e3:g} ms; "
+                f"--tau gives the TOTAL delays, which include it (the rig can only add delay), so each is "
+                f">= {INHERENT_DELAY:g} s")
+    d = args.duration
+    if not (math.isfinite(d) and d > 0):
+        raise common.CLIError(f"--duration must be a positive number of seconds; got {d}")
+    samples = d / SAMPLE_PERIOD
+    if samples > limits.max_samples:
+        from .._core.limits import ENV_SAMPLES
+        raise common.CLIError(f"--duration {d:g} s is {samples:.4g} samples of {SAMPLE_PERIOD * 1e3:g} ms, above the limit "
+                       f"of {limits.max_samples:.4g} (--max-samples N or {ENV_SAMPLES} raises it)")
+    steps = max(args.tau) / (SAMPLE_PERIOD / SUBSTEPS)
+    est = simulation_estimate(int(samples), 1, int(min(steps, 1e18)))
+    check_memory(est["memory"], limits, f"the simulation ({samples:.4g} samples, delays up to {max(args.tau):g} s)",
+                 "give a shorter --duration or shorter delays")
+
+
+def _run_rig(args):
+    from .._sim.simulate import parse_disturbance, simulate
+
+    dists = [parse_disturbance(s) for s in args.disturbance]
+    _check_simulate_request(args)
+    plot_fmt = common._check_outputs(args, "simulation", result=args.out, plot=args.plot)
+    res = simulate(args.tau, args.duration, disturbances=dists, linear=args.linear)
+    if args.out:
+        res.to_hdf5(args.out)
+    if args.plot:
+        def figure():
+            import matplotlib
+            matplotlib.use("Agg")
+            return res.plot()["fig"]
+
+        common._save_plot(figure, args.plot, plot_fmt, out=args.out, dpi=120)
+    info = res.summary()
+    if args.json:
+        common._print_json(info)
+    else:
+        fmt = lambda v, spec: "n/a" if v is None else format(v, spec)
+        print(f"tau = {info['tau']} s ({res.settings['model']} model, {res.settings['controller']} controller, "
+              f"{args.duration:g} s)")
+        print(f"   stable (bounded)      {info['stable']}")
+        print(f"   rms tracking error    {fmt(info['rms_tracking_error_m'], '.6g')} m (t >= 2 s)")
+        print(f"   max |theta|           {fmt(info['max_abs_theta_rad'], '.6g')} rad")
+        print(f"   settling time         {fmt(info['settling_time_s'], '.4g')} s")
+        print(f"   decay rate            {fmt(info['decay_rate'], '.4g')} 1/s")
+        if args.out:
+            print(f"wrote {args.out}")
     return 0

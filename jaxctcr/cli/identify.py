@@ -74,7 +74,7 @@ def run(args) -> int:
 
     from .._core.errors import JaxctcrError
     from .._core.files import atomic_path, check_distinct, check_plot_target, save_figure
-    from .pipeline import identify
+    from .._identify.pipeline import identify
 
     try:
         inputs = {"--geometry": args.geometry, "--stall": args.stall, "--emf": args.emf, "--ramp": args.ramp,

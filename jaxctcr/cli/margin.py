@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import math
 
-# the package's private layers, in one place (the command line's module on first use: it may import this one)
-from .._core.feedback import load_system as _load_system
+from . import common
 
 
 def _cli():
-    from .. import cli
-    return cli
+    return common
+
+
+def _load_system(spec):
+    return common._load_system(spec)
 
 
 def CLIError(message):
@@ -61,7 +63,7 @@ def run(args) -> int:
     if args.t_max is not None and not (math.isfinite(args.t_max) and args.t_max > 0):
         raise CLIError(f"--t-max must be a positive number; got {args.t_max}")
     plot_fmt = cli._check_outputs(args, "figure", plot=args.plot) if args.plot else None
-    from .margin import delay_margin                      # the numerics: once the request is checked
+    from .._ctcr.margin import delay_margin                      # the numerics: once the request is checked
 
     res = delay_margin(system, args.at, args.direction, t_max=args.t_max, check_start=not args.no_start_check)
     if args.plot:

@@ -12,13 +12,15 @@ from __future__ import annotations
 
 import math
 
-# the package's private layers, in one place (the command line's module on first use: it may import this one)
-from .._core.feedback import load_system as _load_system
+from . import common
 
 
 def _cli():
-    from .. import cli
-    return cli
+    return common
+
+
+def _load_system(spec):
+    return common._load_system(spec)
 
 
 def CLIError(message):
@@ -75,9 +77,9 @@ def run(args) -> int:
                                                                     if len(fix) == m - 2 else ""))
     cli._check_curves_request(system, [(0.0, hi)])
     plot_fmt = cli._check_outputs(args, "figure", plot=args.plot) if args.plot else None
-    import jaxctcr                                       # JAX: once the request is checked
+    from .._ctcr.intervals import stability_intervals   # JAX: once the request is checked
 
-    res = jaxctcr.stability_intervals(system, (lo, hi), fix=fix, check=not args.no_check)
+    res = stability_intervals(system, (lo, hi), fix=fix, check=not args.no_check)
     if args.plot:
         def figure():
             import matplotlib
