@@ -85,7 +85,7 @@ def test_default_tile_rows_from_a_point_budget():
     while the map's memory estimate exceeds --max-memory; the robust path keeps 16 rows."""
     import argparse
 
-    from jaxctcr import cli
+    from jaxctcr.cli import map as cli
     from jaxctcr._core.limits import map_estimate, resolve
 
     rig = jaxctcr.cart_pendulum()

@@ -1,5 +1,5 @@
 """The verbs of the loop modules through the command line's main(): `simulate` of a general system,
-`intervals` and `margin`, from feedback-form files (registered here as the command line will)."""
+`intervals` and `margin`, from feedback-form files, and the cart-pendulum's own `simulate` beside them."""
 
 import json
 import os
@@ -9,8 +9,6 @@ import pytest
 
 import jaxctcr
 from jaxctcr import cli
-from jaxctcr._ctcr import cli_intervals, cli_margin
-from jaxctcr._sim import cli_simulate
 
 EXAMPLES = os.path.join(os.path.dirname(jaxctcr.__file__), "_examples", "feedback")
 RIG = os.path.join(EXAMPLES, "rig.json")
@@ -19,46 +17,12 @@ CHAIN = os.path.join(EXAMPLES, "oscillator_chain.json")
 PLACE = os.path.join(EXAMPLES, "cart_pendulum_place.json")
 
 
-def _merged_simulate(sub):
-    """The dispatch the command line needs: one `simulate` parser, the rig's run for cart-pendulum."""
-    p = sub.add_parser("simulate")
-    p.add_argument("system")
-    p.add_argument("--tau", nargs="+", type=float, action="append", required=True)
-    p.add_argument("--duration", type=float, default=20.0)
-    p.add_argument("--disturbance", action="append", default=[])
-    p.add_argument("--linear", action="store_true")
-    p.add_argument("--out")
-    p.add_argument("--plot")
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--json", action="store_true")
-    cli_simulate.add_general_arguments(p)
-
-    def dispatch(args):
-        if cli_simulate.is_general(args):
-            return cli_simulate.run(args)
-        if len(args.tau) != 1 or len(args.tau[0]) != 2:
-            raise cli.CLIError("--tau: the cart-pendulum takes one pair T1 T2 (seconds)")
-        for flag in cli_simulate.GENERAL_FLAGS:
-            if getattr(args, flag) not in (None, 1.0):
-                raise cli.CLIError(f"--{flag} is not a flag of the cart-pendulum's simulation")
-        args.tau = args.tau[0]
-        return cli._run_simulate(args)
-
-    p.set_defaults(func=dispatch)
-
-
 @pytest.fixture
-def run(monkeypatch, capsys):
-    monkeypatch.setattr(cli, "_add_intervals", cli_intervals.add_parser, raising=False)
-    monkeypatch.setattr(cli, "_add_margin", cli_margin.add_parser, raising=False)
-
-    def go(*argv, merged=True):
-        with monkeypatch.context() as mp:
-            if merged:
-                mp.setattr(cli, "_add_simulate", _merged_simulate)
-            capsys.readouterr()
-            rc = cli.main([str(a) for a in argv])
-            out = capsys.readouterr()
+def run(capsys):
+    def go(*argv):
+        capsys.readouterr()
+        rc = cli.main([str(a) for a in argv])
+        out = capsys.readouterr()
         return rc, out.out, out.err
     return go
 
@@ -104,10 +68,22 @@ def test_bad_requests_exit_2_in_one_line(run, argv, match):
 
 
 def test_cart_pendulum_simulation_unchanged(run):
-    argv = ("simulate", "cart-pendulum", "--tau", 0.05, 0.05, "--duration", 0.5, "--json")
-    rc0, out0, _ = run(*argv, merged=False)
-    rc1, out1, _ = run(*argv)
-    assert rc0 == rc1 == 0 and json.loads(out0) == json.loads(out1)
+    """The rig's nonlinear sampled simulation, beside the general one in the same verb: the summary
+    of jaxctcr.simulate (the library) for the one --tau pair; the general flags refused for it."""
+    from jaxctcr._sim.simulate import simulate
+
+    rc, out, err = run("simulate", "cart-pendulum", "--tau", 0.05, 0.05, "--duration", 0.5, "--json")
+    assert rc == 0, err
+    ref = json.loads(json.dumps(simulate([0.05, 0.05], 0.5).summary()))
+    assert json.loads(out) == ref and ref["tau"] == [0.05, 0.05]
+    rc, out, err = run("simulate", "cart-pendulum", "--tau", 0.05, 0.05, "--linear", "--duration", 0.5, "--json")
+    lin = json.loads(json.dumps(simulate([0.05, 0.05], 0.5, linear=True).summary()))
+    assert rc == 0 and json.loads(out) == lin != ref
+    for argv, match in ((("--tau", 0.05, 0.05, "--tau", 0.06, 0.06), "one pair"), (("--tau", 0.05), "one pair"),
+                        (("--tau", 0.05, 0.05, "--step", 1), "--step is not a flag"),
+                        (("--tau", 0.05, 0.05, "--history", 1.0), "--history is not a flag")):
+        rc, out, err = run("simulate", "cart-pendulum", *argv, "--duration", 0.5)
+        assert rc == 2 and match in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_intervals_from_a_feedback_file(run, tmp_path):

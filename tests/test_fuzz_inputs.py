@@ -130,7 +130,9 @@ def stubbed(monkeypatch):
                       (jaxctcr._schedule.schedule, "schedule"), (jaxctcr._sim.simulate, "simulate"),
                       (jaxctcr._ctcr.curves, "crossing_curves")):
         monkeypatch.setattr(mod, name, _reached)
-    monkeypatch.setattr(cli, "_map_regions", lambda *a, **k: (None, None))
+    import jaxctcr._maps.product
+
+    monkeypatch.setattr(jaxctcr._maps.product, "map_regions", lambda *a, **k: (None, None))
     return monkeypatch
 
 

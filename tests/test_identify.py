@@ -7,7 +7,6 @@ not Table I; the estimator (``jaxctcr._identify``) is checked against the values
 were made with.
 """
 
-import argparse
 import dataclasses
 import json
 import math
@@ -18,7 +17,7 @@ import pytest
 import jaxctcr
 from jaxctcr._identify import (IdentificationError, IdentificationWarning, identify, read_recording,
                                rig_system_from_json)
-from jaxctcr._identify import cli as identify_cli
+from jaxctcr import cli
 from jaxctcr._identify.estimate import Estimate
 from jaxctcr._identify.swing import simulate_swing
 from jaxctcr_rig import experiments
@@ -215,10 +214,7 @@ def test_lqr_design_on_the_identified_model(identified):
 # --------------------------------------------------------------------------------------------
 
 def _cli(argv):
-    parser = argparse.ArgumentParser(prog="jaxctcr")
-    identify_cli.add_parser(parser.add_subparsers(dest="verb"))
-    args = parser.parse_args(["identify", *argv])
-    return args.func(args)
+    return cli.main(["identify", *argv])
 
 
 def _argv(paths, out, **replace):

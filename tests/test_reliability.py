@@ -245,7 +245,9 @@ def test_failure_after_the_sweep_keeps_it_resumable(sysfile, reference, tmp_path
     def broken(*a, **k):
         raise RuntimeError("extras exploded")
 
-    monkeypatch.setattr(cli, "_map_extras", broken)
+    import jaxctcr._maps.product as product
+
+    monkeypatch.setattr(product, "map_extras", broken)
     rc, _, err = run_cli(capsys, "map", sysfile, *GRID, "--out", str(out))
     msg = one_line(err)
     assert rc == 1 and "internal error" in msg and "--resume" in msg and "m.h5.partial" in msg
@@ -445,7 +447,9 @@ def test_every_package_exception_is_one_line(cls, capsys, monkeypatch, tmp_path)
     def raiser(spec):
         raise exc
 
-    monkeypatch.setattr(cli, "_load_system", raiser)
+    import jaxctcr._examples.catalog as catalog
+
+    monkeypatch.setattr(catalog, "load_system", raiser)
     rc, _, err = run_cli(capsys, "roots", "cart-pendulum", "--tau", "0.1", "0.1")
     line = one_line(err)
     assert "boom: something specific" in line and "second line" in line
@@ -464,7 +468,9 @@ def test_internal_error_writes_the_details(capsys, monkeypatch, tmp_path):
     def raiser(spec):
         return 1 / 0
 
-    monkeypatch.setattr(cli, "_load_system", raiser)
+    import jaxctcr._examples.catalog as catalog
+
+    monkeypatch.setattr(catalog, "load_system", raiser)
     rc, _, err = run_cli(capsys, "roots", "cart-pendulum", "--tau", "0.1", "0.1")
     line = one_line(err)
     assert rc == 1 and "internal error (ZeroDivisionError" in line
@@ -484,23 +490,24 @@ def test_usage_errors_are_one_line(capsys):
 
 def test_command_contexts_live_for_one_command(tmp_path, capsys):
     """The output locks a command holds ride on a context variable main() sets and resets (not on
-    the argparse namespace): a lock entered through cli._hold is released when the command ends,
+    the argparse namespace): a lock entered through cli.common._hold is released when the command ends,
     also when it ends in an error."""
     import contextlib
 
     from jaxctcr import cli
+    from jaxctcr.cli import common
     from jaxctcr._core.files import output_lock
 
     target = tmp_path / "r.h5"
     with contextlib.ExitStack() as stack:
-        token = cli._COMMAND_CONTEXTS.set(stack)
+        token = common._COMMAND_CONTEXTS.set(stack)
         try:
-            cli._hold(output_lock(target, "map"))
+            common._hold(output_lock(target, "map"))
             assert (tmp_path / "r.h5.lock").exists()
         finally:
-            cli._COMMAND_CONTEXTS.reset(token)
+            common._COMMAND_CONTEXTS.reset(token)
     assert not (tmp_path / "r.h5.lock").exists()
     rc = cli.main(["map", str(tmp_path / "missing.json"), "--tau1", "0:0.1:3", "--tau2", "0:0.1:3",
                    "--out", str(target)])
     assert rc == 2 and "missing.json" in capsys.readouterr().err
-    assert cli._COMMAND_CONTEXTS.get() is None and not (tmp_path / "r.h5.lock").exists()
+    assert common._COMMAND_CONTEXTS.get() is None and not (tmp_path / "r.h5.lock").exists()

@@ -216,7 +216,8 @@ def _run_simulate(args):
     if len(args.tau) != 1 or len(args.tau[0]) != 2:
         raise common.CLIError("--tau: the cart-pendulum takes one pair T1 T2 (total delays, seconds)")
     for flag in GENERAL_FLAGS:
-        if getattr(args, flag, None) not in (None, 1.0):
+        value = getattr(args, flag, None)
+        if (value != 1.0) if flag == "amplitude" else (value is not None):        # given (or not the default)
             raise common.CLIError(f"--{flag} is not a flag of the cart-pendulum's simulation (its nonlinear rig "
                                   "simulation: --disturbance, --linear)")
     args.tau = args.tau[0]
