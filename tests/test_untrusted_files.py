@@ -44,7 +44,7 @@ def _resume(out, **kw):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "ref.h5"
-    return jaxctcr.run_tiled_map(jaxctcr.cart_pendulum(), G1, G2, out, tile_rows=1, mode="robust"), out
+    return jaxctcr.run_tiled_map(jaxctcr.cart_pendulum(), G1, G2, out, tile_rows=1, mode="robust", regions=False), out
 
 
 @pytest.fixture(scope="module")
