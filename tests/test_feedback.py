@@ -145,7 +145,7 @@ def test_python_control_state_space():
 
 
 def test_feedback_files_load_strictly(tmp_path):
-    from jaxctcr._core.feedback import load_system
+    from jaxctcr import load_system
 
     sys = load_system(os.path.join(EXAMPLES, "rig.json"))
     assert isinstance(sys, FeedbackSystem) and sys.n_delays == 2

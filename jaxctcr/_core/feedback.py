@@ -272,23 +272,3 @@ def parse_feedback_text(text: str, source: str = "system") -> FeedbackSystem:
     except (RecursionError, ValueError) as exc:
         raise SystemFileError(f"{source}: not a valid system file ({' '.join(str(exc).split())[:120]})") from None
     return feedback_from_json(data, source=source)
-
-
-def load_system(spec):
-    """:func:`jaxctcr.load_system`, and a ``"feedback"`` system file as well (for callers that run
-    before the system-file parser knows the kind)."""
-    import os
-
-    import jaxctcr
-
-    path = os.fspath(spec)
-    if os.path.isfile(path) and os.path.getsize(path) <= _S.MAX_SYSTEM_FILE_BYTES:
-        try:
-            with open(path, "rb") as fh:
-                text = fh.read().decode("utf-8-sig")
-            head = json.loads(text)
-        except (OSError, UnicodeDecodeError, ValueError, RecursionError):
-            head = None
-        if isinstance(head, dict) and head.get("kind") == "feedback":
-            return parse_feedback_text(text, source=path)
-    return jaxctcr.load_system(spec)
