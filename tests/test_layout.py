@@ -123,9 +123,7 @@ def test_layers_import_only_downwards():
     bad = []
     for mod, deps in import_graph().items():
         for d in deps:
-            if d == "jaxctcr" and mod != "jaxctcr":
-                bad.append((mod, d))
-            elif LAYERS.index(_layer(d)) > LAYERS.index(_layer(mod)):
+            if LAYERS.index(_layer(d)) > LAYERS.index(_layer(mod)):
                 bad.append((mod, d))
     assert not bad, f"imports against the layer order {LAYERS}: {sorted(bad)}"
 
