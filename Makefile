@@ -7,7 +7,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 export MPLBACKEND ?= Agg
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench docs clean
 
 setup: $(STAMP)
 
@@ -29,8 +29,23 @@ TEST_WORKERS ?= auto
 test: setup
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
+# The site, into docs/_build/html: warnings are errors (broken cross-references, malformed pages,
+# a failing notebook cell), then every internal link is checked. The notebooks run on the reduced
+# grids (JAXCTCR_NOTEBOOK_SMALL=1; `make docs JAXCTCR_NOTEBOOK_SMALL=0` for the full ones) through a
+# cache in docs/_build: a notebook whose code did not change is not executed again.
+DOCS_STAMP := $(VENV)/.docs-installed
+SPHINXFLAGS ?= -W --keep-going -n
+
+$(DOCS_STAMP): $(STAMP) pyproject.toml constraints.txt
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[dev,docs]'
+	touch $(DOCS_STAMP)
+
+docs: $(DOCS_STAMP)
+	$(BIN)/python -m sphinx $(SPHINXFLAGS) -b html docs docs/_build/html
+	$(BIN)/python docs/check_links.py docs/_build/html
+
 bench: setup
 	$(BIN)/python benchmarks/rightmost_map.py
 
 clean:
-	rm -rf $(VENV) out *.egg-info
+	rm -rf $(VENV) out *.egg-info docs/_build docs/api docs/notebooks

@@ -54,7 +54,9 @@ nitpicky = True
 myst_enable_extensions = ["colon_fence", "dollarmath", "deflist"]
 myst_heading_anchors = 3
 nb_execution_mode = "cache"
-nb_execution_cache_path = str(DOCS / "_build" / ".jupyter_cache")
+# one cache per grid size: the cache is keyed on the code, which is the same for both
+nb_execution_cache_path = str(DOCS / "_build" / (".jupyter_cache-small" if os.environ.get("JAXCTCR_NOTEBOOK_SMALL")
+                                                  else ".jupyter_cache-full"))
 nb_execution_timeout = 900
 nb_execution_raise_on_error = True        # a failing cell fails the build
 nb_execution_show_tb = True

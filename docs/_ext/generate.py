@@ -125,12 +125,15 @@ def _value(obj) -> str:
 
 
 def doc_comment(name: str, root: pathlib.Path) -> list[str]:
-    """The ``#:`` comment above ``NAME = ...`` in the package's sources (as autodoc reads them)."""
+    """The ``#:`` comment above ``NAME = ...`` (or above the run of constants it opens) in the
+    package's sources."""
     for path in sorted((root / "jaxctcr").rglob("*.py")):
         lines = path.read_text().splitlines()
         for i, line in enumerate(lines):
             if re.match(rf"{re.escape(name)}\s*(:[^=]*)?=", line):
                 found, j = [], i - 1
+                while j >= 0 and re.match(r"[A-Z][A-Z0-9_]*\s*(:[^=]*)?=", lines[j]):
+                    j -= 1                    # one comment above a run of constants covers them all
                 while j >= 0 and lines[j].lstrip().startswith("#:"):
                     found.insert(0, lines[j].lstrip()[2:].strip())
                     j -= 1
