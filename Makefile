@@ -32,7 +32,9 @@ test: setup
 # The site, into docs/_build/html: warnings are errors (broken cross-references, malformed pages,
 # a failing notebook cell), then every internal link is checked. The notebooks run on the reduced
 # grids (JAXCTCR_NOTEBOOK_SMALL=1; `make docs JAXCTCR_NOTEBOOK_SMALL=0` for the full ones) through a
-# cache in docs/_build: a notebook whose code did not change is not executed again.
+# cache in docs/_build: a notebook whose code did not change is not executed again. A docstring that
+# is not valid reStructuredText is shown as plain text; SPHINXFLAGS="-W -n -D jaxctcr_plain_docstrings=0"
+# renders every docstring as reStructuredText, to see what those need.
 DOCS_STAMP := $(VENV)/.docs-installed
 SPHINXFLAGS ?= -W --keep-going -n
 

@@ -65,7 +65,7 @@ nb_merge_streams = True
 # API reference
 autodoc_member_order = "bysource"
 autodoc_typehints = "signature"
-autodoc_default_options = {"members": True, "undoc-members": True, "show-inheritance": True}
+autodoc_default_options = {"members": True, "undoc-members": True}
 autodoc_inherit_docstrings = False
 # docstrings: "Arguments:" / "Returns:" sections through napoleon's Google style, and plain text where
 # a docstring is not reStructuredText (docs/_ext/plain_docstrings.py)

@@ -66,7 +66,7 @@ def test_every_cli_verb_and_flag_is_in_the_reference():
             for flag in action.option_strings:
                 if flag not in ("-h", "--help"):
                     assert flag in text, (verb, flag)
-    assert "{jaxctcr-cli}" in page("cli.md")
+    assert ".. jaxctcr-cli::" in page("cli.md")
 
 
 def test_every_environment_variable_is_in_the_configuration_table():

@@ -91,7 +91,8 @@ def api_pages(docs: pathlib.Path) -> list[str]:
             body = [f".. py:data:: {name}", f"   :value: {_value(obj)}", ""]
             body += ["   " + ln for ln in doc_comment(name, docs.parent)] + [""]
         else:
-            body = [f".. {directive}:: {name}", ""]
+            body = [f".. {directive}:: {name}"]
+            body += ["   :show-inheritance:", ""] if kind == "exceptions" else [""]
         _write(out / f"{name}.rst", "\n".join([
             title, "=" * len(title), "",
             ".. currentmodule:: jaxctcr", "",

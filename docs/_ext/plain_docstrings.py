@@ -7,8 +7,8 @@ verbatim, as ``help()`` shows it, instead of mangled; every one that falls back 
 info line, not a warning), and ``-D jaxctcr_plain_docstrings=0`` renders them all as
 reStructuredText so that their warnings can be seen and fixed.
 
-Bases of a public class that are private mixins (``jaxctcr._x.Y`` not in ``jaxctcr.__all__``) are
-left out of "Bases:", as they have no page.
+A base of a public class that is private (``jaxctcr._x.Y`` not in ``jaxctcr.__all__``, no page) is
+replaced in "Bases:" by its own bases.
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ import io
 import re
 
 from docutils.core import publish_doctree
-from docutils.utils import SystemMessage
 from sphinx.util import logging
 
 logger = logging.getLogger(__name__)
@@ -30,7 +29,7 @@ def _napoleon_config():
     from sphinx.ext.napoleon import Config
 
     return Config(napoleon_google_docstring=True, napoleon_numpy_docstring=False,
-                  napoleon_custom_sections=[("Arguments", "params_style")])
+                  napoleon_use_ivar=True)
 
 
 NAPOLEON = _napoleon_config()
@@ -44,7 +43,7 @@ def is_clean_rst(text: str) -> bool:
         publish_doctree(probe, settings_overrides={
             "report_level": 2, "halt_level": 5, "warning_stream": stream, "file_insertion_enabled": False,
             "raw_enabled": False})
-    except SystemMessage:
+    except Exception:          # SystemMessage, or a Sphinx directive that needs a build: not plain RST
         return False
     return not stream.getvalue().strip()
 
@@ -56,24 +55,37 @@ def _process(app, what, name, obj, options, lines):
 
     raw = inspect.getdoc(obj) if what not in ("attribute", "data", "property") else None
     text = raw if raw else "\n".join(lines)
-    if is_clean_rst(text):
-        if what in ("function", "method", "class", "exception"):
-            # "Arguments:" / "Returns:" sections (napoleon's Google style); attribute and property
-            # docstrings are left alone: napoleon would take "Re(s) (1/s): ..." for a type
-            from sphinx.ext.napoleon.docstring import GoogleDocstring
+    if what in ("function", "method", "class", "exception"):
+        # "Arguments:" / "Returns:" sections (napoleon's Google style); attribute and property
+        # docstrings are left alone: napoleon would take "Re(s) (1/s): ..." for a type
+        from sphinx.ext.napoleon.docstring import GoogleDocstring
 
-            lines[:] = GoogleDocstring(lines, NAPOLEON, app, what, name, obj, options).lines()
+        converted = GoogleDocstring(list(lines), NAPOLEON, app, what, name, obj, options).lines()
+    else:
+        converted = list(lines)
+    if is_clean_rst("\n".join(converted)):
+        lines[:] = converted
         return
     FALLBACKS.append(name)
     logger.info(f"plain-text docstring (not valid reStructuredText): {name}")
     lines[:] = ["::", ""] + ["    " + ln if ln.strip() else "" for ln in text.splitlines()] + [""]
 
 
-def _bases(app, name, obj, options, bases):
+def public_bases(bases) -> list:
+    """``bases`` with each private jaxctcr class (no page) replaced by its own bases, recursively."""
     import jaxctcr
 
-    bases[:] = [b for b in bases
-                if not (getattr(b, "__module__", "").startswith("jaxctcr._") and b.__name__ not in jaxctcr.__all__)]
+    out = []
+    for b in bases:
+        private = getattr(b, "__module__", "").startswith("jaxctcr._") and b.__name__ not in jaxctcr.__all__
+        for c in (public_bases(b.__bases__) if private else [b]):
+            if c not in out:
+                out.append(c)
+    return out
+
+
+def _bases(app, name, obj, options, bases):
+    bases[:] = public_bases(bases) or [object]
 
 
 def setup(app):

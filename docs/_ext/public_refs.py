@@ -4,8 +4,9 @@ Type hints and docstrings name a class by its defining module (``jaxctcr._roots.
 the site documents it once, as ``jaxctcr.RightmostRoots``. A reference whose last component is a
 name in ``jaxctcr.__all__`` is sent there. Names of the standard library, numpy, JAX and matplotlib
 are not documented here (the build reaches no other site), so references to them are not checked;
-nor are references to private names of jaxctcr that exist (they have no page by design). A
-reference to a name that does not exist warns.
+nor are references to names of jaxctcr that exist but have no page by design (private modules,
+the advanced names outside ``__all__``, a constant of the defining module), nor "targets" that are
+not Python names at all. A reference to a name that does not exist warns.
 """
 
 from __future__ import annotations
@@ -62,9 +63,32 @@ def _ignored(app, env, node, contnode):
     target = node.get("reftarget", "")
     if EXTERNAL.match(target) or target in dir(builtins) or target in ("ArrayLike", "NDArray", "Self"):
         return contnode
-    if target.startswith("jaxctcr._") and exists(target):
+    if not re.fullmatch(r"[A-Za-z_][\w.]*", target):
+        return contnode               # not a Python name (napoleon's reading of a prose line as a type)
+    if target.startswith("jaxctcr.") and target.split(".", 1)[1] not in jaxctcr_all() and exists(target):
+        return contnode
+    # a name of the module that defines the documented object (``:data:`ORDER_LADDER```)
+    owner = _documented_object(node.get("refdoc", ""))
+    module = getattr(owner, "__module__", None) or ""
+    if module.startswith("jaxctcr") and "." not in target and exists(f"{module}.{target}"):
         return contnode
     return None
+
+
+def jaxctcr_all():
+    import jaxctcr
+
+    return set(jaxctcr.__all__)
+
+
+def _documented_object(docname: str):
+    """The public object an API page (``api/NAME``) documents, or None."""
+    import jaxctcr
+
+    if not docname.startswith("api/"):
+        return None
+    name = docname.split("/", 1)[1]
+    return getattr(jaxctcr, name, None) if name in jaxctcr.__all__ else None
 
 
 def setup(app):
