@@ -59,8 +59,6 @@ def kind_of(obj) -> str:
 
 
 def first_line(obj) -> str:
-    if kind_of(obj) == "data":
-        return ""
     doc = inspect.getdoc(obj) or ""
     line = doc.strip().split("\n\n")[0].replace("\n", " ").strip()
     return line
@@ -110,7 +108,8 @@ def api_pages(docs: pathlib.Path) -> list[str]:
             continue
         lines += [heading, "-" * len(heading), "", ".. list-table::", "   :widths: 30 70", ""]
         for name in groups[kind]:
-            summary = first_line(getattr(jaxctcr, name))
+            summary = (" ".join(doc_comment(name, docs.parent)) if kind == "data"
+                       else first_line(getattr(jaxctcr, name)))
             lines += [f"   * - :doc:`{name} <{name}>`", f"     - {_escape(summary)}"]
         lines += ["", ".. toctree::", "   :hidden:", ""] + [f"   {n}" for n in groups[kind]] + [""]
     _write(out / "index.rst", "\n".join(lines))
