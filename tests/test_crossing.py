@@ -104,12 +104,14 @@ def test_rig_curves_against_spectral_map(rig, rig_curves):
             assert d <= 0.5 + 1e-9, (T[i, j], T[i + di, j + dj])
             edges += 1
     assert edges > 50
-    # curve points: i omega is a characteristic root by the spectral engine
+    # curve points: i omega is a characteristic root by the spectral engine, so the point lies on a
+    # stability boundary: NU is not proven either way (on-axis), the roots stay in the candidates
     rng = np.random.default_rng(1)
     pick = rng.choice(om.size, 12, replace=False)
     rr = jaxctcr.rightmost_roots(rig, tau[pick], count=6, progress=False)
-    for p, roots in zip(pick, rr.roots):
+    for k, (p, roots) in enumerate(zip(pick, rr.candidates)):
         assert np.min(np.abs(roots - 1j * om[p])) < 1e-6 * om[p]
+        assert rr.verified[k] or str(rr.diagnosis[k]).startswith("on-axis")
 
 
 def test_general_path_reproduces_the_closed_form_on_the_rig(rig, rig_curves):

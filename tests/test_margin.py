@@ -58,11 +58,14 @@ def test_the_spectral_rightmost_root_changes_sign_across_the_margin(name, at, di
     eps = 1e-4 * res.margin
     pts = np.array([np.asarray(at) + (res.margin + k * eps) * d for k in (-1, 0, 1)])
     rr = jaxctcr.rightmost_roots(sys, pts, count=1)
-    assert rr.verified.all()
+    assert rr.verified[0] and rr.verified[2]
     re = rr.roots[:, 0].real
     assert re[0] < 0 < re[2], re
-    assert abs(re[1]) < 1e-7 * res.omega
-    assert rr.roots[1, 0].imag == pytest.approx(res.omega, rel=1e-7)
+    # at the margin itself the root is on the axis within its error bound: on-axis, never a proven NU
+    assert rr.verified[1] or str(rr.diagnosis[1]).startswith("on-axis"), rr.diagnosis[1]
+    mid = rr.roots[1, 0] if rr.verified[1] else rr.candidates[1, 0]
+    assert abs(mid.real) < 1e-7 * res.omega
+    assert mid.imag == pytest.approx(res.omega, rel=1e-7)
 
 
 @pytest.mark.parametrize("name, fixed, hi", [("cross_term", 1.5, 3.0), ("rig", 0.05, 0.2)])

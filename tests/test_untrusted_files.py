@@ -460,7 +460,9 @@ def test_map_of_a_system_with_a_delay_free_root_on_the_imaginary_axis(tmp_path, 
     err = capsys.readouterr().err
     assert rc == 0 and "imaginary axis" in err and "internal error" not in err
     dmap = jaxctcr.read_map(out)
-    # at zero delay the system is x' = [[0, 1], [-2, 0]] x: roots +-i sqrt(2), on the axis
-    assert abs(dmap.rightmost[0, 0] - 1j * np.sqrt(2)) < 1e-8
+    # at zero delay the system is x' = [[0, 1], [-2, 0]] x: roots +-i sqrt(2), on the axis, so NU is
+    # not proven either way there: the point is unknown (on-axis) and keeps the root as its estimate
+    assert not dmap.verified[0, 0] and str(dmap.diagnosis[0, 0]).startswith("on-axis")
+    assert abs(dmap.estimate[0, 0] - 1j * np.sqrt(2)) < 1e-8
     ref = jaxctcr.rightmost_roots(jaxctcr.load_system(str(sysfile)), np.array([[0.5, 0.5]]))
     np.testing.assert_allclose(dmap.rightmost[-1, -1], ref.rightmost[0], rtol=1e-10)

@@ -51,6 +51,8 @@ The pieces (each imports only those above it):
 
 from __future__ import annotations
 
+import dataclasses
+
 from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
@@ -156,6 +158,21 @@ def _curves_with_absent(system, win, free, fix, gone, full, exact, wmax, n_omega
                                     "absent_delays": [free[i] + 1 for i in gone]})
 
 
+def _on_the_window(curves, lo, hi, free):
+    """Edge points (Phi / omega) land within rounding of the window's faces, sometimes just outside
+    (-3e-34 on a face at 0): put those on the face, so that every point lies in the window."""
+    tol = 1e-9 * (np.asarray(hi) - np.asarray(lo))
+    out = []
+    for c in curves:
+        tau = np.array(c.tau, dtype=np.float64)
+        for k, j in enumerate(free):
+            col = tau[:, j]
+            col[(col < lo[k]) & (col >= lo[k] - tol[k])] = lo[k]
+            col[(col > hi[k]) & (col <= hi[k] + tol[k])] = hi[k]
+        out.append(dataclasses.replace(c, tau=tau) if not np.array_equal(tau, c.tau) else c)
+    return out
+
+
 @with_x64
 def crossing_curves(system: DelaySystem | QuasiPolynomial, window: ArrayLike, *, fix: Mapping[int, float] | None = None, n_omega: int = N_OMEGA,
                     ndiv: int = 1000, method: str = "auto") -> CrossingCurves:
@@ -216,7 +233,7 @@ def crossing_curves(system: DelaySystem | QuasiPolynomial, window: ArrayLike, *,
             slice_set = _loop_intervals(red, loops, wscale)
             used = "matrix" if matrix else "general"
         pieces = _pieces_2d(red, loops, lo, hi, wscale, ndiv)
-    curves = _finalize(red, pieces, wscale)
+    curves = _on_the_window(_finalize(red, pieces, wscale), lo, hi, free)
     if not fix:
         full = slice_set if (m == red.mf and used == "closed-form") or m == 1 else full
     return CrossingCurves(system=system, window=win, fix=fix, free=free, omega_max=wmax,
