@@ -231,7 +231,7 @@ def _run_simulate(args):
         raise common.CLIError("--tau: the cart-pendulum takes one pair T1 T2 (total delays, seconds)")
     for flag in GENERAL_FLAGS:
         value = getattr(args, flag, None)
-        if (value != 1.0) if flag == "amplitude" else (value is not None):        # given (or not the default)
+        if (value != 1.0) if flag == "amplitude" else (value not in (None, False)):   # given (not the default)
             raise common.CLIError(f"--{flag} is not a flag of the cart-pendulum's simulation (its nonlinear rig "
                                   "simulation: --disturbance, --linear)")
     args.tau = args.tau[0]
