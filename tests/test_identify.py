@@ -335,3 +335,63 @@ def test_emulator_runs_a_plant_and_a_controller_of_ones_choosing(identified):
         d.stop()
     with pytest.raises(ValueError, match="plant_params"):
         hw.RigConfig(plant_params={"M": 1.0})
+
+
+def _decay_rate(t, y, start, guess):
+    """The decay rate of a damped oscillation: y = a e^(sigma t) cos(omega t + phi) fitted to the
+    signal after ``start`` (the faster modes gone), sigma free; ``guess`` = (sigma, omega) to start."""
+    from scipy.optimize import curve_fit
+
+    keep = t > start
+    tt, yy = t[keep] - start, y[keep]
+
+    def model(t, a, sigma, omega, phi):
+        return a * np.exp(sigma * t) * np.cos(omega * t + phi)
+
+    a0 = np.max(np.abs(yy[: max(1, yy.size // 10)]))
+    best = None
+    for phi in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        try:
+            p, _ = curve_fit(model, tt, yy, p0=(a0, guess[0], guess[1], phi), maxfev=4000)
+        except RuntimeError:
+            continue
+        r = np.sum((model(tt, *p) - yy) ** 2)
+        if best is None or r < best[0]:
+            best = (r, p)
+    return best[1][1], best[1][2], np.sqrt(best[0] / yy.size) / np.max(np.abs(yy))
+
+
+def test_chain_on_the_emulator_decays_at_the_predicted_rate(identified):
+    """Record on the emulator -> identify -> push the pair -> the disturbance test on the emulator:
+    the measured decay of the (true, not Table I) plant under the identified rig's controller is the
+    rightmost root the identified model predicts. The emulator's linear plant (eq. (15), zero-order
+    hold at 1 kHz, the delays in whole samples) is its own code, not the estimator's."""
+    import secrets
+
+    import jaxctcr.hw
+    import jaxctcr_rig
+
+    rig = identified.system()
+    tau = (0.054, 0.048)
+    key = secrets.token_bytes(32)
+    live = jaxctcr_rig.Rig(key, jaxctcr_rig.RigConfig(system=rig, plant_params=TRUE, overrun_limit=5.0))
+    try:
+        url = f"tcp://127.0.0.1:{live.serve_tcp('127.0.0.1', 0)}"
+        assert jaxctcr.hw.push_delays(url, tau, key)["applied"] == list(tau)
+    finally:
+        live.stop()
+    # the disturbance test, off the clock: the pendulum released 0.02 rad off upright at the pushed pair
+    emu = jaxctcr_rig.Rig(key, jaxctcr_rig.RigConfig(system=rig, plant_params=TRUE, plant="linear",
+                                                     safe=tau, x0=(0.0, 0.02, 0.0, 0.0)))
+    n = 8000
+    theta = np.empty(n)
+    for k in range(n):
+        emu.advance(1)
+        theta[k] = emu.state[1]
+    t = np.arange(1, n + 1) * 1e-3
+    s_dom = complex(jaxctcr.rightmost_roots(rig, np.array(tau)).roots[..., 0])
+    # the fit starts from a guess 30 % off the prediction, so it cannot just return it
+    sigma, omega, rel_rms = _decay_rate(t, theta, 1.5, (0.7 * s_dom.real, 1.3 * abs(s_dom.imag)))
+    assert rel_rms < 0.02                                    # one damped pair is what remains
+    assert s_dom.real < 0 and abs(sigma - s_dom.real) < 0.03 * abs(s_dom.real), (sigma, s_dom)
+    assert abs(abs(omega) - s_dom.imag) < 0.03 * s_dom.imag, (omega, s_dom)
