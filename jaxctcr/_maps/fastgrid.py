@@ -757,10 +757,14 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
     run = _GridRun(system, pts, int(keep), Runner(mesh, chunk), bar, robust_chunk)
     walk_steps = n_retry = 0
     try:
+        bar.stage("coarse grid")
         s1, s2, n_coarse, orders_used = run.coarse(s1, s2, coarse_stride is not None, coarse_order)
+        bar.stage("continuation")
         run.refine(s1, s2, it_coarse, it_fine)
         if mode == "certified":
+            bar.stage("certificate")
             line, nu, walk_steps, n_retry, bad = run.certify(mesh, chunk)
+            bar.stage("recompute")
             run.recompute(bad, line)
         else:
             line, nu = np.full(total, np.nan), _nu_numpy(run.roots.reshape(-1, keep))

@@ -48,7 +48,7 @@ from .h5read import axes_attr, check_links, dataset, fixed_attr, int_attr, json_
 from . import product as _product
 from .io import ResultFileError, atomic_h5, h5_image, memory_h5, write_image, map_arrays, map_from_arrays, write_map_datasets
 from .._core.grid import delay_grid, resolve_mode
-from .._runtime.progress import progress_bar
+from .._runtime.progress import progress_bar, tile_clock
 from .._core.system import as_linear_dde
 from .._core.validate import integer
 
@@ -700,10 +700,12 @@ def _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, ext
     tile_kwargs = _tile_kwargs(system, tau1, tau2, map_kwargs)
     link = link if link is not None else _Link(False)
     link.plan(~done)
-    bar = None
+    bar = clock = None
     try:
         bar = progress_bar(progress, sys.stderr.isatty() and todo.size > 1, total=n_tiles,
                            initial=int(done.sum()), desc="map tiles", unit="tile")
+        clock = tile_clock(n_tiles, int(done.sum()))    # what tile_text reads: elapsed time, ETA
+        clock.__enter__()
         for t in todo:
             rows = tile_rows_slice(t, tile_rows, n1)
             link.go()
@@ -734,6 +736,8 @@ def _sweep(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, ext
             _hint(exc, f"the finished tiles are kept in {part}: rerun with --resume to continue")
         raise
     finally:
+        if clock is not None:
+            clock.__exit__()
         if bar is not None:
             bar.close()
     try:

@@ -17,6 +17,8 @@ from __future__ import annotations
 import math
 import os
 import sys
+import threading
+import time
 
 from . import config
 
@@ -423,6 +425,7 @@ class CachedKernel:
         self.static = tuple(static)
         self._partial = functools.partial(fn, **dict(self.static))
         self._calls = {}
+        self._fresh = set()                       # signatures exported now, not yet compiled
         self._plain = None
         import threading
 
@@ -464,6 +467,12 @@ class CachedKernel:
         call = self._calls[sig]
         if call is None:
             return self.plain()(*args)
+        if sig in self._fresh:                  # its first call compiles it: counted for the estimate
+            self._fresh.discard(sig)
+            t0 = time.monotonic()
+            out = call(*leaves)
+            _count_compile(time.monotonic() - t0)
+            return out
         return call(*leaves)
 
     def preload(self, *specs) -> None:
@@ -479,7 +488,11 @@ class CachedKernel:
             if sig in self._calls:
                 return
             call = self._build(list(specs), sig, None)
+            t0 = time.monotonic()
             (self.plain() if call is None else call).lower(*specs).compile()
+            if sig in self._fresh:
+                self._fresh.discard(sig)
+                _count_compile(time.monotonic() - t0)
             self._calls[sig] = call
 
     def _build(self, leaves, sig, tree=None):
@@ -496,7 +509,10 @@ class CachedKernel:
         stamp = f"{name}-{_source_digest()[:12]}-"
         path = os.path.join(folder, f"{stamp}{key}.bin")
         exp = _read_exported(path, key)
-        if exp is None:
+        fresh = exp is None
+        if fresh:
+            compile_notice()
+            t0 = time.monotonic()
             try:
                 from jax import export as jex
 
@@ -513,9 +529,129 @@ class CachedKernel:
                 return None
             _write_exported(path, key, payload)
             _prune_stale(folder, name, stamp)
+            _count_build(time.monotonic() - t0)
 
         def call(*a):
             return exp.call(*a)
 
         call.__name__ = call.__qualname__ = getattr(self.fn, "__name__", "kernel")
+        if fresh:
+            self._fresh.add(sig)
         return jax.jit(call)
+
+
+# --------------------------------------------------------------------------------------------
+# The compile notice's estimate: the seconds this machine's recent first runs spent building kernels
+# --------------------------------------------------------------------------------------------
+#
+# A process that builds kernels (exports them and compiles them for the first time) notes the
+# span from its first build's start to its last build's end (wall seconds: kernels that build in
+# two threads at once count once) and, at exit, appends it to ``<compilation cache>/jaxctcr-compile-seconds.json``
+# (the folder survives an upgrade, whose new source digest makes every kernel a miss). Only runs
+# that built at least FIRST_RUN_KERNELS kernels count (a new grid shape on a warm cache is not a
+# first run); the last RECORDS are kept. The notice quotes them ("about 40 s", or "about 20 to
+# 120 s" when they differ, two significant digits); with no record (a new cache folder) it gives
+# the bounds of :data:`NO_RECORD_ESTIMATE`.
+
+COMPILE_RECORD = "jaxctcr-compile-seconds.json"
+FIRST_RUN_KERNELS = 3
+RECORDS = 5
+#: What the notice says without a record of this machine: a first ``roots`` of a 1-state system
+#: builds its kernels in ~5 s on 2 cores, a first map of an 8-state system in ~2 min.
+NO_RECORD_ESTIMATE = "from a few seconds (small systems, few kernels) to a few minutes (8 states and more)"
+_BUILT = {"kernels": 0, "hooked": False}          # and "first", "last": the span of building (monotonic s)
+_BUILT_LOCK = threading.Lock()
+
+
+def _record_path() -> str | None:
+    import jax
+
+    base = jax.config.jax_compilation_cache_dir
+    if not base or "://" in str(base):
+        return None
+    return os.path.join(str(base), COMPILE_RECORD)
+
+
+def _round2(x: float) -> int:
+    """Seconds to two significant digits (124 -> 120, 7.4 -> 7): an estimate, not a measurement."""
+    if x < 10:
+        return max(1, round(x))
+    mag = 10 ** (len(str(int(x))) - 2)
+    return int(round(x / mag) * mag)
+
+
+def _records() -> list[float]:
+    """The seconds of the recorded first runs (oldest first); [] when none or unreadable."""
+    import json
+
+    path = _record_path()
+    if path is None:
+        return []
+    try:
+        with open(path) as fh:
+            runs = json.load(fh)["runs"]
+        out = [float(r["seconds"]) for r in runs]
+    except Exception:
+        return []
+    return [v for v in out if math.isfinite(v) and v > 0]
+
+
+def compile_estimate() -> str:
+    """"about N s" (or "about A to B s") from this machine's recent first runs, else
+    :data:`NO_RECORD_ESTIMATE`."""
+    runs = _records()
+    if not runs:
+        return NO_RECORD_ESTIMATE
+    lo, hi = _round2(min(runs)), _round2(max(runs))
+    return f"about {lo} s" if lo == hi else f"about {lo} to {hi} s"
+
+
+def compile_notice() -> None:
+    """The first miss of this process: :func:`jaxctcr._runtime.progress.compile_notice`."""
+    from .progress import compile_notice as say
+
+    try:
+        say(compile_estimate())
+    except Exception:                     # never fail a kernel over a message
+        pass
+
+
+def _count_build(seconds: float) -> None:
+    """One kernel exported (its export took ``seconds``): counted, and the span of building extended."""
+    import atexit
+
+    now = time.monotonic()
+    with _BUILT_LOCK:
+        _BUILT["kernels"] += 1
+        _BUILT["first"] = min(_BUILT.get("first", math.inf), now - seconds)
+        _BUILT["last"] = max(_BUILT.get("last", -math.inf), now)
+        if not _BUILT["hooked"]:
+            _BUILT["hooked"] = True
+            atexit.register(_write_record)
+
+
+def _count_compile(seconds: float) -> None:
+    """A freshly exported kernel's first compilation ended now (it took ``seconds``)."""
+    with _BUILT_LOCK:
+        _BUILT["last"] = max(_BUILT.get("last", -math.inf), time.monotonic())
+
+
+def _write_record() -> None:
+    """At exit: this run appended to the record, when it built FIRST_RUN_KERNELS kernels or more."""
+    import json
+    import tempfile
+
+    if _BUILT["kernels"] < FIRST_RUN_KERNELS:
+        return
+    try:
+        path = _record_path()
+        if path is None:
+            return
+        runs = [{"seconds": v} for v in _records()]
+        runs.append({"seconds": round(_BUILT["last"] - _BUILT["first"], 1), "kernels": _BUILT["kernels"]})
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=os.path.dirname(path))
+        with os.fdopen(fd, "w") as fh:
+            json.dump({"runs": runs[-RECORDS:]}, fh)
+        os.replace(tmp, path)
+    except Exception:
+        pass
