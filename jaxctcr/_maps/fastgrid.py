@@ -56,7 +56,7 @@ from .._core.results import jsonable
 from .._certify.certificate import (DEFAULT_CHUNK, _line_batch, _no_states, _p0_roots, _walk_counts, _walk_start_batch,
                            _walk_transfer_batch)
 from .._charfun.quasipoly import qp_arrays, require_f64, with_x64
-from .._runtime.progress import progress_bar
+from .._runtime.progress import progress_bar, stage_start
 from .grid_kernels import (_select_roots, _nu_numpy, _grid_near_axis, _rows, _refine_batch, _refine_pair_batch, _box_features_batch, _box_check_batch)
 from .._roots.rightmost import ORDER_LADDER, rightmost_roots
 from .._core.system import as_linear_dde
@@ -305,7 +305,7 @@ class _GridRun:
         root, then the order raised where the collocation must resolve it. Returns the final
         strides, the coarse node counts and the orders used."""
         n1, n2, _ = self.pts.shape
-        t0 = time.perf_counter()
+        t0 = stage_start(self.bar, "coarse grid")
         done = np.zeros((n1, n2), dtype=bool)
         while True:
             k1, k2 = _known(n1, s1), _known(n2, s2)
@@ -354,7 +354,7 @@ class _GridRun:
         Newton from both neighbours' roots (the cheap pair kernel first, the full one where it
         does not settle)."""
         n1, n2, _ = self.pts.shape
-        t0 = time.perf_counter()
+        t0 = stage_start(self.bar, "continuation")
         while s1 > 1 or s2 > 1:
             for axis in (0, 1):
                 s = s1 if axis == 0 else s2
@@ -557,7 +557,7 @@ class _GridRun:
         all right of 0 skips walk 1 (it seldom succeeds there). Returns (certificate lines, NU,
         the walks' most steps, the points walked twice) over the flattened grid, and the
         unconfirmed points' flat indices."""
-        t0 = time.perf_counter()
+        t0 = stage_start(self.bar, "certificate")
         total = self.roots.shape[0] * self.roots.shape[1]
         flat_roots = self.roots.reshape(-1, self.keep)
         flat_pts = self.pts.reshape(-1, self.pts.shape[-1])
@@ -637,7 +637,7 @@ class _GridRun:
 
     def recompute(self, bad, line):
         """4. recompute what the certificate did not confirm (the robust path), in place in line."""
-        t0 = time.perf_counter()
+        t0 = stage_start(self.bar, "recompute")
         if bad.size:
             bi, bj = np.unravel_index(bad, self.roots.shape[:2])
             line[bad] = self.robust_fill(bi, bj).reshape(-1)
@@ -711,10 +711,8 @@ def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK, sto
 @with_x64
 def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *, mode: str = "fast", keep: int = DEFAULT_KEEP,
                         coarse: int = DEFAULT_COARSE, iterations: tuple[int, int] = DEFAULT_ITERATIONS,
-                        chunk: int = DEFAULT_CHUNK, mesh: jax.sharding.Mesh | None = None,
-                        progress: bool | None = None,
-                        coarse_stride: tuple | None = None, coarse_order: int = COARSE_ORDER,
-                        robust_chunk: int = 1024) -> FastGrid:
+                        chunk: int = DEFAULT_CHUNK, mesh: jax.sharding.Mesh | None = None, progress: bool | None = None,
+                        coarse_stride: tuple | None = None, coarse_order: int = COARSE_ORDER, robust_chunk: int = 1024) -> FastGrid:
     """Rightmost roots on a 2-D grid of delay points by coarse eig + hierarchical Newton.
 
     Arguments:
@@ -757,14 +755,10 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
     run = _GridRun(system, pts, int(keep), Runner(mesh, chunk), bar, robust_chunk)
     walk_steps = n_retry = 0
     try:
-        bar.stage("coarse grid")
         s1, s2, n_coarse, orders_used = run.coarse(s1, s2, coarse_stride is not None, coarse_order)
-        bar.stage("continuation")
         run.refine(s1, s2, it_coarse, it_fine)
         if mode == "certified":
-            bar.stage("certificate")
             line, nu, walk_steps, n_retry, bad = run.certify(mesh, chunk)
-            bar.stage("recompute")
             run.recompute(bad, line)
         else:
             line, nu = np.full(total, np.nan), _nu_numpy(run.roots.reshape(-1, keep))

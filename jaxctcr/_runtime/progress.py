@@ -1,4 +1,4 @@
-"""The one progress helper: ``progress=None`` shows a bar for large jobs only (each caller says
+"""The one progress-bar helper: ``progress=None`` shows a bar for large jobs only (each caller says
 what large is), True / False force it. tqdm is imported only when a bar is shown; otherwise the
 caller gets a stand-in with the same ``update`` / ``close`` / ``write`` / ``stage`` /
 context-manager surface.
@@ -148,6 +148,13 @@ def _staged(bar):
 
     bar.stage = stage
     return bar
+
+
+def stage_start(bar, name: str) -> float:
+    """Tell ``bar`` the stage ``name`` starts now (its description shows it); returns
+    ``time.perf_counter()``, the stage's start for its timing."""
+    bar.stage(name)
+    return time.perf_counter()
 
 
 def progress_bar(progress: bool | None, large: bool, **tqdm_kwargs):
