@@ -228,7 +228,11 @@ def test_api_notice_only_through_a_shown_bar_and_once(fresh_notice, capsys):
     assert capsys.readouterr().err == ""
 
 
-def test_announce_compiles_prints_on_stderr(fresh_notice, capsys):
+def test_announce_compiles_prints_on_stderr_or_never(fresh_notice, capsys):
+    P.announce_compiles(False)
+    with P.progress_bar(True, False, total=3, file=io.StringIO()) as bar:
+        assert not P.compile_notice("about 7 s")
+    assert bar.fp.getvalue().count("compiling") == 0
     P.announce_compiles(True)
     assert P.compile_notice("about 7 s") and not P.compile_notice("about 7 s")
     assert capsys.readouterr().err == NOTICE + "about 7 s; cached afterwards\n"

@@ -215,21 +215,22 @@ def _as_program() -> bool:
 
 def compile_notice(estimate: str) -> bool:
     """Say "compiling the kernels for this system: first run, <estimate>; cached afterwards" once
-    per process: on stderr when the program runs (see :func:`announce_compiles`), else through the
-    newest progress bar shown (nothing when none is). True when it was said now."""
+    per process: when the program runs (see :func:`announce_compiles`) or a progress bar is shown;
+    through the newest bar shown (above a tqdm bar, not inside it), else on stderr. True when it
+    was said now."""
     global _NOTICED
     with _LOCK:
-        if _NOTICED:
+        if _NOTICED or _ANNOUNCE is False:
             return False
-        stderr = _as_program() if _ANNOUNCE is None else _ANNOUNCE
+        stderr = _as_program() if _ANNOUNCE is None else True
         bar = _BARS[-1] if _BARS else None
         if not stderr and bar is None:
             return False
         _NOTICED = True
     text = f"compiling the kernels for this system: first run, {estimate}; cached afterwards"
-    if stderr:
+    if bar is None:
         print(text, file=sys.stderr, flush=True)
-    elif hasattr(bar, "fp"):                 # a tqdm bar: above it, on its own stream
+    elif hasattr(bar, "fp"):                 # a tqdm bar: above it (not through it), on its stream
         bar.write(text, file=bar.fp)
     else:
         bar.write(text)
