@@ -6,6 +6,7 @@ No timings here (benchmarks/startup.py)."""
 
 import json
 import os
+import pathlib
 import subprocess
 import sys
 import textwrap
@@ -255,3 +256,24 @@ def test_preload_builds_and_compiles_without_running(folder, monkeypatch):
         assert _same(k(arg), ref) and k._cache_size() == 1
         k.preload(jax.ShapeDtypeStruct(arg.shape, arg.dtype))          # nothing to do
         assert k._cache_size() == 1
+
+
+def test_source_digest_covers_every_subpackage(tmp_path, monkeypatch):
+    """An exported kernel is keyed by the source of the whole package: editing a module in any
+    subpackage (not only the cache's own folder) gives another digest, so a stale kernel never loads."""
+    import shutil
+
+    src = pathlib.Path(_cache.__file__).resolve().parent.parent
+    copy = tmp_path / "jaxctcr"
+    shutil.copytree(src, copy, ignore=shutil.ignore_patterns("__pycache__"))
+
+    def digest():
+        monkeypatch.setattr(_cache, "__file__", str(copy / "_runtime" / "cache.py"))
+        monkeypatch.setattr(_cache, "_SOURCE_DIGEST", None)
+        return _cache._source_digest()
+
+    before = digest()
+    assert digest() == before                                   # deterministic
+    kernels = copy / "_ctcr" / "kernels.py"
+    kernels.write_text(kernels.read_text() + "\n# an edit\n")
+    assert digest() != before

@@ -151,17 +151,22 @@ def export_dir() -> str | None:
 
 
 def _source_digest() -> str:
-    """sha256 over the package's .py files (name and content), once per process."""
+    """sha256 over every .py file of the package, its subpackages included (path and content), once
+    per process: a kernel exported by other code is never loaded."""
     global _SOURCE_DIGEST
     if _SOURCE_DIGEST is None:
         import hashlib
 
-        pkg = os.path.dirname(os.path.abspath(__file__))
+        pkg = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))     # the whole jaxctcr package
         h = hashlib.sha256()
-        for name in sorted(os.listdir(pkg)):
-            if name.endswith(".py"):
-                with open(os.path.join(pkg, name), "rb") as fh:
-                    h.update(name.encode() + b"\0" + hashlib.sha256(fh.read()).digest())
+        files = []
+        for root, dirs, names in os.walk(pkg):
+            dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+            files += [os.path.join(root, n) for n in names if n.endswith(".py")]
+        for path in sorted(files):
+            with open(path, "rb") as fh:
+                rel = os.path.relpath(path, pkg).replace(os.sep, "/")
+                h.update(rel.encode() + b"\0" + hashlib.sha256(fh.read()).digest())
         _SOURCE_DIGEST = h.hexdigest()
     return _SOURCE_DIGEST
 
