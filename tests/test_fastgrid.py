@@ -211,7 +211,7 @@ def test_dominant_map_modes(rig):
     with pytest.raises(ValueError, match="mode"):
         jaxctcr.dominant_map(rig, g1, g2, mode="quick")
     with pytest.raises(ValueError, match="mesh"):
-        jaxctcr.dominant_map(rig, g1, g2, mesh=object())
+        jaxctcr.dominant_map(rig, g1, g2, mode="robust", mesh=object())
 
 
 def test_cli_map_mode_in_summary_and_attributes(tmp_path, capsys):

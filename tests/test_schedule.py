@@ -78,8 +78,10 @@ def test_paper_ordering_T2_beats_T1_and_schedule_beats_both(rig, decay):
 def test_decay_is_at_least_as_good_as_every_point_of_a_fine_grid(rig, decay):
     # independent dense grids: 2 ms over the admissible part of the window where the stable band
     # lies (beyond it Re(s_dom) > -2.6), and 0.1 ms around the optimum (its tau2 = 7 ms edge included)
-    fine = jaxctcr.dominant_map(rig, np.arange(7, 101, 2) * 1e-3, np.arange(7, 96, 2) * 1e-3, progress=False)
-    zoom = jaxctcr.dominant_map(rig, np.linspace(0.027, 0.032, 51), np.linspace(0.007, 0.008, 11), progress=False)
+    fine = jaxctcr.dominant_map(rig, np.arange(7, 101, 2) * 1e-3, np.arange(7, 96, 2) * 1e-3,
+                                mode="robust", progress=False)
+    zoom = jaxctcr.dominant_map(rig, np.linspace(0.027, 0.032, 51), np.linspace(0.007, 0.008, 11),
+                                mode="robust", progress=False)
     best = min(np.nanmin(fine.rightmost.real), np.nanmin(zoom.rightmost.real))
     assert decay.rightmost.real <= best + 1e-9
     # and the grid cannot be far better than the optimiser found: the optimum is resolved

@@ -223,3 +223,9 @@ class RightmostRoots(CertifiedPoints):
     @property
     def rightmost(self) -> np.ndarray:
         return self.roots[..., 0]
+
+    def plot(self, index: int = 0, ax=None):
+        """The roots of one point (``index``, C order over the points) in the complex plane: see
+        :func:`jaxctcr._plot.spectrum.plot_spectrum`."""
+        from .._plot.spectrum import plot_spectrum
+        return plot_spectrum(self, index=index, ax=ax)

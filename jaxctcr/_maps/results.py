@@ -148,11 +148,24 @@ class DominantMap(CertifiedPoints):
         with np.errstate(invalid="ignore"):
             return self.verified & ~self.nu_infinite & (self._abscissa_bound() < 0)
 
-    def best(self):
-        """(tau point (m,), rightmost root) of the certified grid point with the smallest Re(s_dom)."""
-        re = self.rightmost.real
+    def reachable(self, inherent=None) -> np.ndarray:
+        """(n1, n2) True where the grid point can be reached by adding delay to the loop's inherent
+        delays ``inherent = (T1, T2)`` (seconds, of the two map axes): tau1 >= T1 and tau2 >= T2.
+        All True for ``inherent=None``."""
+        shape = np.shape(self.rightmost)
+        if inherent is None:
+            return np.ones(shape, dtype=bool)
+        t1, t2 = (float(v) for v in inherent)
+        return (np.asarray(self.tau1)[:, None] >= t1) & (np.asarray(self.tau2)[None, :] >= t2)
+
+    def best(self, inherent=None):
+        """(tau point (m,), rightmost root) of the certified grid point with the smallest Re(s_dom),
+        among the points reachable with the inherent delays ``inherent = (T1, T2)`` (seconds, of the
+        two map axes; :meth:`reachable`) when given."""
+        re = np.where(self.reachable(inherent), self.rightmost.real, np.nan)
         if not np.any(np.isfinite(re)):
-            raise ValueError("no certified point in the map: best() has nothing to choose from "
+            where = "" if inherent is None else " reachable with the inherent delays"
+            raise ValueError(f"no certified point{where} in the map: best() has nothing to choose from "
                              f"({self.n_unknown} unknown points; see DominantMap.diagnosis)")
         i = np.unravel_index(np.nanargmin(re), self.rightmost.shape)
         return self.point(*i), self.rightmost[i]
@@ -207,16 +220,16 @@ class DominantMap(CertifiedPoints):
 
 def dominant_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: ArrayLike, *,
                  fix: Mapping[int, float] | None = None, order: int | None = None, chunk: int = 1024,
-                 progress: bool | None = None, mode: str = "robust", mesh: jax.sharding.Mesh | None = None,
+                 progress: bool | None = None, mode: str = "auto", mesh: jax.sharding.Mesh | None = None,
                  strict: bool = False) -> DominantMap:
     """Rightmost-root / dominant time-constant map on the grid tau1 x tau2 (seconds).
 
     mode:
-        "auto": certified, on the cheaper path: "robust" on grids of at most
-            ``AUTO_ROBUST_MAX_POINTS`` (64) points, "certified" on larger ones (and with ``mesh=``);
-            ``settings["mode"]`` names the path that ran, ``settings["requested_mode"]`` is "auto".
-            The command line's default.
-        "robust" (default): every point by :func:`rightmost_roots` (Newton-polished collocation
+        "auto" (the default, here and on the command line): certified, on the cheaper path:
+            "robust" on grids of at most ``AUTO_ROBUST_MAX_POINTS`` (64) points, "certified" on
+            larger ones (and with ``mesh=``); ``settings["mode"]`` names the path that ran,
+            ``settings["requested_mode"]`` is "auto".
+        "robust": every point by :func:`rightmost_roots` (Newton-polished collocation
             eigenvalues, argument-principle count), ~1 ms a point.
         "fast": collocation eig on a coarse sub-grid only, Newton continuation from the
             neighbours' roots everywhere else (:func:`jaxctcr._maps.fastgrid.fast_rightmost_grid`),

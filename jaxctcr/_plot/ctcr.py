@@ -30,15 +30,23 @@ def _runs(mask):
 
 
 def plot_crossing_curves(curves, ax=None, *, axes=None, arrows: bool = True, arrows_per_curve: int = 3,
-                         arrow_length: float = 0.035, legend: bool = True):
+                         arrow_length: float = 0.035, legend: bool = True, title: str | None = None,
+                         scale: float | None = None):
     """Draw the crossing curves: kernel (Proposition 1, every tau_j < 2 pi/omega) solid, offspring
     (eq. (21)) dashed, and root-tendency arrows normal to the curves pointing to the side where NU is
     larger by 2 (the direction of grad Re s = (Re ds/dtau_1, Re ds/dtau_2), eqs. (22)-(23)).
 
     ``axes``: the two delays (0-based) on x and y, default the free delays of the result.
-    One free delay: the crossing points on the tau axis (x) against omega (y).
+    One free delay: the crossing points on the tau axis (x) against omega (y). Delays in ms for
+    windows under 1 s, else in s (``scale``: 1e3 or 1 forces one). ``title``: default the
+    system and what is shown, when ``legend`` (a figure of its own); "" for none.
     """
+    from .maps import delay_unit, system_title
+
     ax = _axes(ax)
+    MS, unit = delay_unit(np.asarray(curves.window, dtype=np.float64)[np.isfinite(curves.window)])
+    if scale is not None:
+        MS, unit = float(scale), ("ms" if float(scale) == 1e3 else "s")
     free = tuple(axes) if axes is not None else tuple(curves.free)
     out = {"ax": ax, "kernel": [], "offspring": [], "arrows": None, "points": []}
     if len(free) == 1:
@@ -46,7 +54,7 @@ def plot_crossing_curves(curves, ax=None, *, axes=None, arrows: bool = True, arr
         for c in curves.curves:
             h = ax.plot(c.tau[:, j] * MS, c.omega, "o", color=KERNEL_STYLE["color"], ms=4)
             out["points"] += h
-        ax.set_xlabel(f"$\\tau_{j + 1}$ (ms)")
+        ax.set_xlabel(f"$\\tau_{j + 1}$ ({unit})")
         ax.set_ylabel("$\\omega_c$ (rad/s)")
         return out
     a, b = free[:2]
@@ -74,11 +82,16 @@ def plot_crossing_curves(curves, ax=None, *, axes=None, arrows: bool = True, arr
     wa, wb = curves.window[a], curves.window[b]
     ax.set_xlim(wa[0] * MS, wa[1] * MS)
     ax.set_ylim(wb[0] * MS, wb[1] * MS)
-    ax.set_xlabel(f"$\\tau_{a + 1}$ (ms)")
-    ax.set_ylabel(f"$\\tau_{b + 1}$ (ms)")
+    ax.set_xlabel(f"$\\tau_{a + 1}$ ({unit})")
+    ax.set_ylabel(f"$\\tau_{b + 1}$ ({unit})")
+    if title is None and legend:
+        title = f"{system_title(curves.system)}: CTCR crossing curves ({len(curves.curves)})"
+    if title:
+        ax.set_title(title, fontsize=10)
     if legend:
         from matplotlib.lines import Line2D
-        hs = [Line2D([], [], **KERNEL_STYLE, label="kernel"), Line2D([], [], **OFFSPRING_STYLE, label="offspring")]
+        hs = [Line2D([], [], **KERNEL_STYLE, label="kernel (solid)"),
+              Line2D([], [], **OFFSPRING_STYLE, label="offspring (dashed)")]
         if out["arrows"] is not None:
             hs.append(Line2D([], [], color="k", marker=r"$\rightarrow$", ls="", ms=10, label="RT: toward NU + 2"))
         out["legend"] = ax.legend(handles=hs, loc="upper right", fontsize=8, framealpha=0.9)
@@ -93,7 +106,10 @@ def plot_stability_map(smap, ax=None, *, points=None, labels=None, arrows: bool 
     ``points``: delay points (seconds; pairs of the free delays, or full m-vectors) to mark, with
     ``labels``. ``show_nu``: also colour every region by its NU.
     """
+    from .maps import delay_unit
+
     ax = _axes(ax)
+    MS, unit = delay_unit(smap.tau1, smap.tau2)
     t1, t2 = smap.tau1 * MS, smap.tau2 * MS
     out = {"ax": ax}
     if show_nu:
@@ -116,7 +132,7 @@ def plot_stability_map(smap, ax=None, *, points=None, labels=None, arrows: bool 
             if np.any(inf):
                 out["nu_infinite"] = ax.contourf(t1, t2, inf.T, levels=[0.5, 1.5], colors=[UNSTABLE_INF_COLOR],
                                                  alpha=0.3, zorder=2)
-    cur = plot_crossing_curves(smap.curves, ax=ax, arrows=arrows, legend=False)
+    cur = plot_crossing_curves(smap.curves, ax=ax, arrows=arrows, legend=False, scale=MS)
     out.update({k: cur[k] for k in ("kernel", "offspring", "arrows")})
     out["marks"] = []
     if points is not None:
@@ -125,7 +141,8 @@ def plot_stability_map(smap, ax=None, *, points=None, labels=None, arrows: bool 
         for p, lab in zip(points, labels):
             p = np.asarray(p, dtype=np.float64).reshape(-1)
             x, y = (p[a], p[b]) if p.size > 2 else (p[0], p[1])
-            h = ax.plot(x * MS, y * MS, marker="*", ms=12, color="gold", mec="k", ls="", zorder=6)
+            h = ax.plot(x * MS, y * MS, marker="*", ms=12, color="gold", mec="k", ls="", zorder=6,
+                        label=f"chosen point {lab}" if lab else "chosen point")
             out["marks"] += h
             if lab:
                 out["marks"].append(ax.annotate(lab, (x * MS, y * MS), xytext=(6, 6), textcoords="offset points",
@@ -133,20 +150,22 @@ def plot_stability_map(smap, ax=None, *, points=None, labels=None, arrows: bool 
     ax.set_xlim(t1.min(), t1.max() if t1.max() > t1.min() else t1.min() + 1)
     ax.set_ylim(t2.min(), t2.max() if t2.max() > t2.min() else t2.min() + 1)
     a, b = smap.axes
-    ax.set_xlabel(f"$\\tau_{a}$ (ms)")
-    ax.set_ylabel(f"$\\tau_{b}$ (ms)")
+    ax.set_xlabel(f"$\\tau_{a}$ ({unit})")
+    ax.set_ylabel(f"$\\tau_{b}$ ({unit})")
     if title is None:
         title = "CTCR stability map: shaded = stable (NU = 0)"
         if getattr(smap, "strongly_stable", None) is False:
             title = "neutral system, not strongly stable: NU not counted (hatched)"
         if smap.fix:
-            title += "  (" + ", ".join(f"$\\tau_{j}$ = {v * MS:g} ms" for j, v in sorted(smap.fix.items())) + ")"
+            title += "  (" + ", ".join(f"$\\tau_{j}$ = {v * MS:g} {unit}" for j, v in sorted(smap.fix.items())) + ")"
     ax.set_title(title, fontsize=10)
     if legend:
         from matplotlib.lines import Line2D
         from matplotlib.patches import Patch
         hs = [Patch(color=POCKET_COLOR, label="stable pocket (NU = 0)"),
-              Line2D([], [], **KERNEL_STYLE, label="kernel"), Line2D([], [], **OFFSPRING_STYLE, label="offspring")]
+              Line2D([], [], **KERNEL_STYLE, label="kernel (solid)"),
+              Line2D([], [], **OFFSPRING_STYLE, label="offspring (dashed)")]
+        hs += [h for h in out["marks"] if hasattr(h, "get_marker") and not str(h.get_label()).startswith("_")]
         if out["not_strongly_stable"] is not None:
             hs.append(Patch(facecolor="none", hatch="//", label="not strongly stable: NU not counted"))
             if out.get("nu_infinite") is not None:

@@ -5,6 +5,25 @@ from __future__ import annotations
 import numpy as np
 
 MS = 1e3  # delays are seconds everywhere; plots label milliseconds
+UNREACHABLE_STYLE = dict(facecolor="0.55", alpha=0.45, hatch="\\\\", edgecolor="0.3", lw=0, zorder=3)
+
+
+def delay_unit(*spans) -> tuple[float, str]:
+    """(scale, unit) of a figure's delay axes: ms for windows under 1 s, s otherwise."""
+    top = max((float(np.nanmax(np.abs(v))) for v in spans if np.size(v)), default=0.0)
+    return (MS, "ms") if top < 1.0 else (1.0, "s")
+
+
+def system_title(system) -> str:
+    """What a figure calls its system: the rig's name, else its kind and sizes."""
+    name = type(system).__name__
+    if name == "CartPendulum":
+        return "cart-pendulum rig"
+    kind = "quasi-polynomial" if hasattr(system, "exponents") else (
+        "neutral system" if getattr(system, "is_neutral", False) else "state-space system")
+    n = getattr(system, "n_states", None)
+    size = f"{n} states, " if n is not None else ""
+    return f"{kind} ({size}{getattr(system, 'n_delays', '?')} delays)"
 
 
 def _axes(ax):
@@ -14,39 +33,93 @@ def _axes(ax):
     return ax
 
 
-def _axis_labels(ax, dmap):
+def _axis_labels(ax, dmap, unit="ms", scale=MS):
     a0, a1 = dmap.axes
-    ax.set_xlabel(rf"$\tau_{a0}$ (ms)")
-    ax.set_ylabel(rf"$\tau_{a1}$ (ms)")
+    ax.set_xlabel(rf"$\tau_{a0}$ ({unit})")
+    ax.set_ylabel(rf"$\tau_{a1}$ ({unit})")
     if dmap.fixed:
-        fixed = ", ".join(rf"$\tau_{k}$ = {v * MS:g} ms" for k, v in sorted(dmap.fixed.items()))
-        ax.set_title(fixed, fontsize=9)
+        return ", ".join(rf"$\tau_{k}$ = {v * scale:g} {unit}" for k, v in sorted(dmap.fixed.items()))
+    return ""
 
 
-def mark_points(ax, points, labels=None, **kwargs):
+def mark_points(ax, points, labels=None, scale=MS, **kwargs):
     """Mark delay points (seconds, (x, y) pairs) with labels, e.g. the paper's T1 and T2."""
     handles = []
     style = dict(marker="o", color="k", ms=5, ls="none")
     style.update(kwargs)
     for i, p in enumerate(points or []):
-        (h,) = ax.plot(p[0] * MS, p[1] * MS, **style)
+        (h,) = ax.plot(p[0] * scale, p[1] * scale, **style)
         handles.append(h)
         if labels is not None:
-            ax.annotate(labels[i], (p[0] * MS, p[1] * MS), xytext=(4, 4), textcoords="offset points")
+            ax.annotate(labels[i], (p[0] * scale, p[1] * scale), xytext=(4, 4), textcoords="offset points")
     return handles
 
 
+def shade_unreachable(ax, inherent, xlim, ylim, scale=MS, unit="ms"):
+    """Shade the delays below the inherent ones, ``tau1 < T1 or tau2 < T2`` (seconds): delays can
+    only be added to a loop, so those points are unreachable. Returns the patches."""
+    from matplotlib.patches import Rectangle
+
+    t1, t2 = (float(v) * scale for v in inherent)
+    (x0, x1), (y0, y1) = xlim, ylim
+    out = []
+    label = f"unreachable: below the inherent delays ({t1:g}, {t2:g}) {unit}"
+    if t1 > x0:
+        out.append(ax.add_patch(Rectangle((x0, y0), min(t1, x1) - x0, y1 - y0, label=label, **UNREACHABLE_STYLE)))
+        label = "_nolegend_"
+    if t2 > y0:
+        lo = max(min(t1, x1), x0)
+        if x1 > lo:
+            out.append(ax.add_patch(Rectangle((lo, y0), x1 - lo, min(t2, y1) - y0, label=label, **UNREACHABLE_STYLE)))
+    return out
+
+
+def map_legend(ax, handles, curves: bool = False, arrows: bool = False):
+    """The legend of a map figure: stable (the colour scale), unstable (grey), unknown, the marked
+    points, unreachable delays, and (``curves``) the CTCR kernel (solid) / offspring (dashed) curves
+    with (``arrows``) their root-tendency arrows. Returns the legend."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    cmap = handles["mesh"].get_cmap() if handles.get("mesh") is not None else None
+    hs = [Patch(color=cmap(0.6) if cmap is not None else "C0", label="stable (colour scale)"),
+          Patch(color="0.85", label="unstable or no value (grey)")]
+    if handles.get("contour") is not None:
+        hs.append(Line2D([], [], color="k", lw=1.0, label=r"Re$(s_\mathrm{dom})$ = 0"))
+    if handles.get("unknown") is not None:
+        hs.append(handles["unknown"])
+    for h in handles.get("unreachable") or []:
+        if not str(h.get_label()).startswith("_"):
+            hs.append(h)
+    for h in handles.get("points") or []:
+        if not str(h.get_label()).startswith("_"):
+            hs.append(h)
+    if curves:
+        from .ctcr import KERNEL_STYLE, OFFSPRING_STYLE
+        hs += [Line2D([], [], **KERNEL_STYLE, label="kernel curve (solid)"),
+               Line2D([], [], **OFFSPRING_STYLE, label="offspring curve (dashed)")]
+        if arrows:
+            hs.append(Line2D([], [], color="k", marker=r"$\rightarrow$", ls="", ms=10, label="RT: toward NU + 2"))
+    legend = ax.legend(handles=hs, loc="upper right", fontsize=7, framealpha=0.85)
+    handles["legend"] = legend
+    return legend
+
+
 def plot_dominant_map(dmap, ax=None, quantity: str = "gamma", points=None, labels=None,
-                      cmap: str = "viridis"):
-    """Heatmap of gamma = -1/Re(s_dom) (s) or of Re(s_dom), unstable points grey, the stability
+                      cmap: str = "viridis", inherent=None, title: str | None = None):
+    """Heatmap of gamma = -1/Re(s_dom) (s) or of Re(s_dom) (1/s), unstable points grey, the stability
     boundary Re(s_dom) = 0 drawn over it, and points that could not be certified hatched red
-    ("unknown": never shown as a value). Axis 0 of the map runs along x."""
+    ("unknown": never shown as a value). Axis 0 of the map runs along x, in ms for windows under
+    1 s and in s otherwise. ``points`` (seconds, with ``labels``) are marked; ``inherent = (T1, T2)``
+    (seconds) shades the unreachable delays below them. A title (the system, what is shown) and
+    a legend make the figure stand alone; ``title`` replaces the first line of the title."""
     import matplotlib.colors as mcolors
 
     if quantity not in ("gamma", "re"):
         raise ValueError(f"quantity must be 'gamma' or 're'; got {quantity!r}")
     ax = _axes(ax)
-    x, y = dmap.tau1 * MS, dmap.tau2 * MS
+    scale, unit = delay_unit(dmap.tau1, dmap.tau2)
+    x, y = dmap.tau1 * scale, dmap.tau2 * scale
     verified = np.asarray(dmap.verified, dtype=bool)
     # a fast-mode map certifies nothing but the robust path's points: its estimates are drawn,
     # and labelled as such everywhere (colour bar, legend); elsewhere an unknown point is never a value
@@ -85,15 +158,39 @@ def plot_dominant_map(dmap, ax=None, quantity: str = "gamma", points=None, label
     cbar = ax.figure.colorbar(mesh, ax=ax, label=label, extend="max" if quantity == "gamma" else "neither")
     unknown = None
     bad = ~verified
+    notes = []
     if est_mode:
         n_est = int(np.count_nonzero(bad & np.isfinite(re)))
-        ax.set_title(f"fast mode: {n_est} of {bad.size} points are uncertified estimates", fontsize=9)
+        notes.append(f"fast mode: {n_est} of {bad.size} points are uncertified estimates")
         bad = bad & ~np.isfinite(re)            # only the points with no estimate at all
     if bad.any():
         bi, bj = np.nonzero(bad)
         unknown = ax.scatter(x[bi], y[bj], marker="x", s=12 if bad.sum() < 2000 else 2, color="tab:red",
                              linewidths=0.8, label=f"unknown (not certified): {int(bad.sum())}")
-        ax.legend(loc="upper right", fontsize=8)
-    marks = mark_points(ax, points, labels)
-    _axis_labels(ax, dmap)
-    return {"ax": ax, "mesh": mesh, "contour": cont, "colorbar": cbar, "points": marks, "unknown": unknown}
+    unreachable = []
+    if inherent is not None and any(float(v) > 0 for v in inherent):
+        pad = lambda v: (v.min() - 0.5 * (v[1] - v[0]), v.max() + 0.5 * (v[1] - v[0])) if v.size > 1 \
+            else (v.min() - 0.5, v.max() + 0.5)            # noqa: E731
+        xlim, ylim = ax.get_xlim(), ax.get_ylim()
+        unreachable = shade_unreachable(ax, inherent, (min(xlim[0], pad(x)[0]), max(xlim[1], pad(x)[1])),
+                                        (min(ylim[0], pad(y)[0]), max(ylim[1], pad(y)[1])), scale, unit)
+        ax.set_xlim(xlim)
+        ax.set_ylim(ylim)
+    if points is not None:
+        labels = list(labels) if labels is not None else [None] * len(points)
+        marks = []
+        for p, lab in zip(points, labels):
+            marks += mark_points(ax, [p], None if lab is None else [lab], scale=scale, marker="*", ms=11,
+                                 color="gold", markeredgecolor="k", zorder=6,
+                                 label=f"chosen point {lab}" if lab else "chosen point")
+    else:
+        marks = []
+    fixed = _axis_labels(ax, dmap, unit, scale)
+    what = (r"dominant time constant $\gamma$" if quantity == "gamma" else r"rightmost root Re$(s_\mathrm{dom})$")
+    head = title if title is not None else f"{system_title(dmap.system)}: {what}"
+    sub = "; ".join(v for v in [fixed, *notes] if v)
+    ax.set_title(head + ("\n" + sub if sub else ""), fontsize=9)
+    handles = {"ax": ax, "mesh": mesh, "contour": cont, "colorbar": cbar, "points": marks, "unknown": unknown,
+               "unreachable": unreachable, "scale": scale, "unit": unit}
+    map_legend(ax, handles)
+    return handles

@@ -54,6 +54,37 @@ def _print_json(obj):
     print(json.dumps(obj, indent=None, allow_nan=True))
 
 
+def _seconds(v, digits: int = 6) -> str:
+    """A delay (seconds) to ``digits`` significant digits, without float noise: 0.026, not
+    0.026000000000000002; 0, not -0."""
+    v = float(v)
+    if v == 0:
+        return "0"
+    return f"{v:.{digits}g}"
+
+
+#: A crossing frequency within this fraction of the set's proven bound omega_max of 0 is 0: the
+#: sweep's rounding (-6.25e-10 rad/s) printed as a number would claim digits nobody computed.
+CROSSING_SET_RTOL = 1e-9
+
+
+def _number(v, tol: float = 0.0, digits: int = 6) -> str:
+    """A number to ``digits`` significant digits, 0 where ``|v| <= tol`` (rounding noise)."""
+    v = float(v)
+    return "0" if abs(v) <= tol else f"{v:.{digits}g}"
+
+
+def _delays(tau, digits: int = 6) -> str:
+    """A delay point as the CLI prints it: ``(0.026, 0) s``."""
+    return "(" + ", ".join(_seconds(v, digits) for v in tau) + ") s"
+
+
+def _unknown_line(n_unknown: int, reasons: dict | None = None) -> str:
+    """The line every text report ends with: how many points are unknown (also 0), and why."""
+    why = ", ".join(f"{k}: {v}" for k, v in sorted((reasons or {}).items()))
+    return f"unknown points: {int(n_unknown)}" + (f" ({why})" if n_unknown and why else "")
+
+
 # --- bounds on work and the file policy (shared by the verbs) -----------------------------------
 
 def _limits(args):

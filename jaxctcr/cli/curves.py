@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from .common import _check_curves_request, _limits, _load_system, _parse_fix, _parse_window, _print_json
+from .common import (CROSSING_SET_RTOL, _check_curves_request, _check_outputs, _number, _limits, _load_system, _parse_fix, _parse_window,
+                     _print_json, _save_plot)
 
 
 def _add_curves(sub):
@@ -18,6 +19,9 @@ def _add_curves(sub):
                    help="fix delay J (1-based) at VALUE seconds (2-D slices of systems with 3+ delays)")
     p.add_argument("--method", choices=("auto", "closed-form", "general"), default="auto",
                    help="kernel solver (default auto: closed form where CE is affine in each exponential)")
+    p.add_argument("--plot", metavar="FILE.png",
+                   help="also save a figure of the curves (kernel solid, offspring dashed, RT arrows)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --plot figure")
     p.add_argument("--json", action="store_true", help="print the crossing set and the curves as JSON")
     p.set_defaults(func=_run_curves)
 
@@ -33,12 +37,21 @@ def _run_curves(args):
         check_regions(system, [j for j in range(system.n_delays) if (j + 1) not in fix], _limits(args),
                       "the crossing curves", "the characteristic quasi-polynomial's exponents are too high for "
                       "the crossing-set sweep")
+    plot_fmt = _check_outputs(args, "curves", plot=args.plot) if args.plot else None
     from .._ctcr.curves import crossing_curves          # JAX: imported once the request is checked
     res = crossing_curves(system, window, fix=fix, method=args.method)
+    if args.plot:
+        def figure():
+            import matplotlib
+            matplotlib.use("Agg")
+            return res.plot()["ax"].figure
+
+        _save_plot(figure, args.plot, plot_fmt, dpi=150)
     if args.json:
         _print_json(res.to_json())
         return 0
-    bands = ", ".join(f"[{a:.6g}, {b:.6g}]" for a, b in res.crossing_frequencies) or "empty"
+    tol = CROSSING_SET_RTOL * res.omega_max
+    bands = ", ".join(f"[{_number(a, tol)}, {_number(b, tol)}]" for a, b in res.crossing_frequencies) or "empty"
     print(f"crossing set (rad/s): {bands}   (omega_max bound {res.omega_max:.6g}; {res.method})")
     om, tau, rt, ker, deg = res.points()
     print(f"{len(res.curves)} curves, {om.size} points in the window ({int(ker.sum())} kernel, "

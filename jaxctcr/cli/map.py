@@ -10,8 +10,8 @@ import contextlib
 import os
 import sys
 
-from .common import (_AS_PROGRAM, CLIError, _check_order, _check_outputs, _grid, _hold, _limits, _load_system,
-                     _omega_estimate, _parse_fix, _print_json, _save_plot, np)
+from .common import (_AS_PROGRAM, CLIError, _check_delay_values, _check_order, _check_outputs, _delays, _grid, _hold,
+                     _limits, _load_system, _omega_estimate, _parse_fix, _print_json, _save_plot, _unknown_line, np)
 
 
 def _add_map(sub):
@@ -25,6 +25,11 @@ def _add_map(sub):
                    help="fix delay J (1-based) at VALUE seconds (systems with 3+ delays)")
     p.add_argument("--out", required=True, metavar="FILE.h5", help="HDF5 result file")
     p.add_argument("--plot", metavar="FILE.png", help="also save a figure")
+    p.add_argument("--inherent", nargs=2, type=float, default=None, metavar=("T1", "T2"),
+                   help="the loop's inherent delays of the two map axes, seconds (the built-in cart-pendulum: "
+                   "the rig's 0.007 0.007 by default; --inherent 0 0 switches it off; other systems: none): "
+                   "the points below them are shaded unreachable in the figure, the best point is taken over "
+                   "the reachable ones, and the file's attribute inherent holds them")
     p.add_argument("--order", type=int, default=None, help="first collocation order N")
     p.add_argument("--mode", choices=("auto", "robust", "fast", "certified"), default="auto",
                    help="auto (default): certified, on the cheaper path: robust for grids of at most 64 "
@@ -126,6 +131,7 @@ def _run_map(args):
     tau1 = _grid(args.tau1, "--tau1", limits)
     tau2 = _grid(args.tau2, "--tau2", limits)
     fix = _parse_fix(args.fix)
+    inherent = _inherent(args)
     if args.resume and args.restart:
         raise CLIError("--resume continues the checkpoint and --restart discards it: give one of them")
     map_kwargs = {"order": args.order, "mode": args.mode}
@@ -156,28 +162,61 @@ def _run_map(args):
                                       regions=not args.no_regions, say=say, skip="--no-regions",
                                       on_tile=on_tile, **map_kwargs)
     overlay, summary, ss = product.overlay, product.summary, product.strong_stability
+    if inherent is not None:
+        _write_inherent(args.out, inherent)
     if args.plot:
         def figure():
             import matplotlib
             matplotlib.use("Agg")
             pts, labels = getattr(system, "marked_points", (None, None))
-            handles = dmap.plot(points=pts, labels=labels)
+            handles = dmap.plot(points=pts, labels=labels, inherent=inherent)
             if overlay is not None:
                 overlay(handles["ax"])
+                from .._plot.maps import map_legend
+                map_legend(handles["ax"], handles, curves=True)
             return handles["ax"].figure
 
         _save_plot(figure, args.plot, plot_fmt, out=args.out, dpi=150)
-    return _report(args, dmap, path, summary, ss)
+    return _report(args, dmap, path, summary, ss, inherent)
 
 
-def _report(args, dmap, path, summary, ss):
+def _inherent(args):
+    """--inherent T1 T2 (seconds), the rig's inherent delays for the built-in cart-pendulum, else None."""
+    if args.inherent is None:
+        if args.system != "cart-pendulum":
+            return None
+        from .._examples.rig import INHERENT_DELAY
+        return (INHERENT_DELAY, INHERENT_DELAY)
+    _check_delay_values(args.inherent, "--inherent")
+    return tuple(float(v) for v in args.inherent)
+
+
+def _write_inherent(out, inherent):
+    """The map file's attribute ``inherent``: the inherent delays of the two axes (JSON list, s)."""
+    import json
+
+    import h5py
+    with h5py.File(out, "r+") as fh:
+        fh.attrs["inherent"] = json.dumps([float(v) for v in inherent])
+
+
+def _report(args, dmap, path, summary, ss, inherent=None):
     """The map's summary (JSON or a line) and its exit status."""
+    from .._core.results import root_json
+
     unknown = dmap.n_unknown
     info = {"out": args.out, **dmap.to_json()}
     info["mode"] = info["mode"] or path
     if args.mode != info["mode"]:
         info["requested_mode"] = args.mode
     info.update(summary)
+    if inherent is not None:
+        info["inherent"] = [float(v) for v in inherent]
+        try:
+            tau, root = dmap.best(inherent=inherent)
+            info["best"] = {"tau": [float(v) for v in tau], "rightmost": root_json(root)}
+        except ValueError:
+            info["best"] = None
     best = info["best"]
     if getattr(dmap, "is_neutral", False):
         info["neutral"]["ctcr_regions"] = (
@@ -187,14 +226,17 @@ def _report(args, dmap, path, summary, ss):
     if args.json:
         _print_json(info)
     else:
-        best_txt = (f"best certified Re(s_dom) = {best['rightmost']['re']:.6f} at tau = {best['tau']} s"
-                    if best is not None else "no certified point")
+        reach = (f" reachable with the inherent delays {_delays(inherent)}"
+                 if inherent is not None and any(inherent) else "")
+        best_txt = (f"best certified Re(s_dom) = {best['rightmost']['re']:.6f} at tau = {_delays(best['tau'])}{reach}"
+                    if best is not None else f"no certified point{reach}")
         est = info.get("estimate")
         est_txt = (f"; estimated stable fraction {est['stable_fraction']:.3f} ({est['points']} points are "
                    "uncertified fast-mode estimates: --mode certified proves them)" if est else "")
         print(f"wrote {args.out}: {info['points']} points, stable fraction {info['stable_fraction']:.3f} "
               f"(certified stable), {best_txt}; mode {info['mode']}, "
               f"{info['recomputed_points']} points recomputed on the robust path{est_txt}")
+        print(_unknown_line(unknown, info["unknown_reasons"]))
     n_dis = int(summary.get("nu_cross_check", {}).get("disagreements", 0))
     if n_dis:
         print(f"jaxctcr: {n_dis} points where the CTCR NU and the certified spectral NU disagree after "

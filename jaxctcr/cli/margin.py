@@ -78,7 +78,7 @@ def run(args) -> int:
         return 0
     print(res.describe())
     for c in res.crossings[1:6]:
-        print(f"   next crossing at t = {c['t']:.8g}: tau = {c['tau']} s, omega = {c['omega']:.8g} rad/s, "
+        print(f"   next crossing at t = {c['t']:.8g}: tau = {common._delays(c['tau'])}, omega = {c['omega']:.8g} rad/s, "
               f"RT = {c['root_tendency']:+d}")
     if len(res.crossings) > 6:
         print(f"   ... {len(res.crossings) - 6} more crossings up to t = {res.t_max:g} (--json lists them)")

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import sys
 
-from .common import CLIError, _check_delay_values, _check_order, _limits, _load_system, _omega_estimate, _print_json, np
+from .common import (CLIError, _check_delay_values, _check_order, _check_outputs, _delays, _limits, _load_system, _omega_estimate,
+                     _print_json, _save_plot, _unknown_line, np)
 
 
 def _add_roots(sub):
@@ -17,6 +18,9 @@ def _add_roots(sub):
     p.add_argument("--order", type=int, default=None, help="first collocation order N")
     p.add_argument("--strict", action="store_true",
                    help="exit with status 3 if any point could not be certified (the output is still printed)")
+    p.add_argument("--plot", metavar="FILE.png",
+                   help="also save a figure of the spectrum at the first point (its roots, the certificate line)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --plot figure")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=_run_roots)
 
@@ -30,6 +34,7 @@ def _run_roots(args):
     if args.count < 1:
         raise CLIError("--count must be >= 1")
     _check_roots_request(system, args)
+    plot_fmt = _check_outputs(args, "roots", plot=args.plot) if args.plot else None
     import warnings
 
     from .._roots.rightmost import rightmost_roots             # JAX: imported once the request is checked
@@ -37,26 +42,39 @@ def _run_roots(args):
         warnings.simplefilter("ignore", RuntimeWarning)          # counted and printed below
         res = rightmost_roots(system, np.array(args.tau, dtype=np.float64), count=args.count, order=args.order)
     out = res.to_json()
+    if args.plot:
+        def figure():
+            import matplotlib
+            matplotlib.use("Agg")
+            return res.plot(index=0)["ax"].figure
+
+        _save_plot(figure, args.plot, plot_fmt, dpi=150)
     unknown = sum(not o["verified"] for o in out)
     if args.json:
         _print_json(out)
     else:
         for o in out:
             if o.get("nu_infinite"):
-                print(f"tau = {o['tau']} s   NU = infinite: {o['nu_infinite']}")
+                print(f"tau = {_delays(o['tau'])}   NU = infinite: {o['nu_infinite']}")
             elif o["verified"]:
                 ess = (f"   essential spectrum bound C_D = {o['essential_spectrum_bound']:.6g}"
                        if o["essential_spectrum_bound"] is not None else "")
-                print(f"tau = {o['tau']} s   NU = {o['nu']}{ess}")
+                print(f"tau = {_delays(o['tau'])}   NU = {o['nu']}{ess}")
                 if o.get("rightmost_attained") is False:
                     print(f"   no root right of Re s = {o['certificate_line']:.6g}: the spectral abscissa lies in "
                           f"[C_D, {o['certificate_line']:.6g}] (it may be the supremum C_D, attained by no root)")
                 for r in o["roots"]:
                     print(f"   s = {r['re']:+.10f} {'+' if r['im'] >= 0 else '-'} {abs(r['im']):.10f}i")
             else:
-                print(f"tau = {o['tau']} s   UNKNOWN (not certified): {o['diagnosis']}")
+                print(f"tau = {_delays(o['tau'])}   UNKNOWN (not certified): {o['diagnosis']}")
                 for r in o["candidates"]:
                     print(f"   uncertified candidate s = {r['re']:+.10f} + {abs(r['im']):.10f}i")
+        reasons = {}
+        for o in out:
+            if not o["verified"]:
+                code = o["diagnosis"].split(":")[0]
+                reasons[code] = reasons.get(code, 0) + 1
+        print(_unknown_line(unknown, reasons))
     if unknown:
         print(f"jaxctcr: {unknown} of {len(out)} points could not be certified (marked unknown)"
               + ("; --strict: exit status 3" if args.strict else "; --strict makes this an error"),
