@@ -152,3 +152,12 @@ def test_schedule_figure_marks_the_optimum(rig):
     (star,) = h["chosen"]
     assert (star.get_xdata()[0], star.get_ydata()[0]) == pytest.approx(tuple(np.asarray(res.tau) * 1e3))
     json.dumps(res.to_json())
+
+
+def test_spectrum_plot_of_a_neutral_point_draws_the_essential_spectrum_bound():
+    # x'(t) - 0.5 x'(t - tau1) = -x(t) + 0.3 x(t - tau2): C_D = ln(0.5) / tau1 (closed form)
+    neutral = jaxctcr.DelaySystem([[-1.0]], [[[0.0]], [[0.3]]], neutral=[[[0.5]], [[0.0]]])
+    res = jaxctcr.rightmost_roots(neutral, [[0.5, 1.0]], count=2)
+    h = res.plot()
+    assert h["essential_spectrum_bound"].get_xdata()[0] == pytest.approx(np.log(0.5) / 0.5, rel=1e-9)
+    assert any(t.startswith("essential spectrum bound C_D") for t in _legend_texts(h["ax"]))

@@ -16,7 +16,7 @@ PACKAGE = pathlib.Path(jaxctcr.__file__).resolve().parent
 ROOT = PACKAGE.parent
 #: The folders of ``jaxctcr/``, lowest first: a module imports only from its own folder and the folders
 #: before it. ``__init__`` is the public namespace on top of everything.
-LAYERS = ("_runtime", "_core", "_plot", "_examples", "_charfun", "_certify", "_roots", "_ctcr", "_maps",
+LAYERS = ("_runtime", "_plot", "_core", "_examples", "_charfun", "_certify", "_roots", "_ctcr", "_maps",
           "_sim", "_schedule", "_identify", "hw", "__init__", "cli")
 MAX_LINES = 800
 MAX_FUNCTION_LINES = 120

@@ -41,7 +41,7 @@ def plot_crossing_curves(curves, ax=None, *, axes=None, arrows: bool = True, arr
     windows under 1 s, else in s (``scale``: 1e3 or 1 forces one). ``title``: default the
     system and what is shown, when ``legend`` (a figure of its own); "" for none.
     """
-    from .maps import delay_unit, system_title
+    from .units import delay_unit, system_title
 
     ax = _axes(ax)
     MS, unit = delay_unit(np.asarray(curves.window, dtype=np.float64)[np.isfinite(curves.window)])
@@ -106,7 +106,7 @@ def plot_stability_map(smap, ax=None, *, points=None, labels=None, arrows: bool 
     ``points``: delay points (seconds; pairs of the free delays, or full m-vectors) to mark, with
     ``labels``. ``show_nu``: also colour every region by its NU.
     """
-    from .maps import delay_unit
+    from .units import delay_unit
 
     ax = _axes(ax)
     MS, unit = delay_unit(smap.tau1, smap.tau2)

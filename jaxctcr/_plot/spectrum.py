@@ -24,7 +24,7 @@ def plot_spectrum(res, index: int = 0, ax=None):
     A certified point: its roots (filled circles), the certificate's line Re s = sigma (dashed; no
     root lies right of it that is not drawn) and NU in the title. An unknown point: its candidates
     (open red diamonds, labelled "not certified"), no line and "NU unknown" in the title. Re s = 0 is
-    drawn solid grey. Axes in 1/s."""
+    drawn solid grey; a neutral system's essential spectrum bound C_D dotted. Axes in 1/s."""
     if ax is None:
         import matplotlib.pyplot as plt
         _, ax = plt.subplots(figsize=(6.0, 4.8), constrained_layout=True)
@@ -58,6 +58,12 @@ def plot_spectrum(res, index: int = 0, ax=None):
                                            label=f"candidates, not certified ({z.size})")
         diag = str(flat(res.diagnosis)[i]).split(":")[0] if res.diagnosis is not None else "unknown"
         nu_txt = f"NU unknown (not certified: {diag})"
+    cd = getattr(res, "essential_spectrum_bound", None)            # a neutral system's C_D
+    handles["essential_spectrum_bound"] = None
+    if cd is not None and np.isfinite(flat(cd)[i]):
+        handles["essential_spectrum_bound"] = ax.axvline(
+            float(flat(cd)[i]), color="tab:purple", ls=":", lw=1.2,
+            label=f"essential spectrum bound C_D = {float(flat(cd)[i]):.4g}")
     ax.axhline(0.0, color="0.85", lw=0.8, zorder=0)
     ax.set_xlabel("Re s (1/s)")
     ax.set_ylabel("Im s (1/s)")
