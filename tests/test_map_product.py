@@ -53,6 +53,8 @@ def test_run_tiled_map_and_the_cli_write_the_same_file(tmp_path, capsys):
     # the command line's request: mode auto (certified on 72 points), its default tile of the whole grid
     dmap = jaxctcr.run_tiled_map(rig, tau1, tau2, b, tile_rows=9, order=None, mode="auto")
     fa, fb = _content(a), _content(b)
+    # the command line adds what it was told beyond the map: the rig's inherent delays (7 ms each)
+    assert json.loads(fa[""][1].pop("inherent")) == [0.007, 0.007] and "inherent" not in fb[""][1]
     assert sorted(fa) == sorted(fb)
     assert {"nu", "stable", "curves", "nu_disagreement"} <= set(fb)        # the product is the library's
     for name in fa:
