@@ -108,6 +108,13 @@ def test_curves_prints_rounding_noise_of_the_crossing_set_as_zero(capsys, monkey
     monkeypatch.setattr(curves, "crossing_curves", noisy)
     rc, out, _ = _run(capsys, "curves", "cart-pendulum", "--window", "0:0.1", "0:0.1")
     assert rc == 0 and "crossing set (rad/s): [0, 181.621]" in out
+    # the curves' ends in seconds, as the window was given
+    monkeypatch.undo()
+    rc, js, _ = _run(capsys, "curves", "cart-pendulum", "--window", "0:0.1", "0:0.1", "--json")
+    c0 = json.loads(js)["curves"][0]
+    rc, out, _ = _run(capsys, "curves", "cart-pendulum", "--window", "0:0.1", "0:0.1")
+    first = f"{_delays([c0['tau1'][0], c0['tau2'][0]])} -> {_delays([c0['tau1'][-1], c0['tau2'][-1]])}"
+    assert f"  curve 0: {len(c0['omega'])} points" in out and first in out
 
 
 def test_api_default_mode_is_the_cli_default():

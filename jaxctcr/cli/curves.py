@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .common import (CROSSING_SET_RTOL, _check_curves_request, _check_outputs, _number, _limits, _load_system, _parse_fix, _parse_window,
+from .common import (CROSSING_SET_RTOL, _check_curves_request, _check_outputs, _delays, _number, _limits, _load_system, _parse_fix, _parse_window,
                      _print_json, _save_plot)
 
 
@@ -40,16 +40,21 @@ def _run_curves(args):
     plot_fmt = _check_outputs(args, "curves", plot=args.plot) if args.plot else None
     from .._ctcr.curves import crossing_curves          # JAX: imported once the request is checked
     res = crossing_curves(system, window, fix=fix, method=args.method)
-    if args.plot:
+    if args.json:
+        _print_json(res.to_json())
+    else:
+        _print_curves(res)
+    if args.plot:                      # after the output: a failed figure loses none of it
         def figure():
             import matplotlib
             matplotlib.use("Agg")
             return res.plot()["ax"].figure
 
         _save_plot(figure, args.plot, plot_fmt, dpi=150)
-    if args.json:
-        _print_json(res.to_json())
-        return 0
+    return 0
+
+
+def _print_curves(res):
     tol = CROSSING_SET_RTOL * res.omega_max
     bands = ", ".join(f"[{_number(a, tol)}, {_number(b, tol)}]" for a, b in res.crossing_frequencies) or "empty"
     print(f"crossing set (rad/s): {bands}   (omega_max bound {res.omega_max:.6g}; {res.method})")
@@ -58,6 +63,5 @@ def _run_curves(args):
           f"{int(deg.sum())} degenerate)")
     for i, c in enumerate(res.curves):
         j = [k + 1 for k in res.free]
-        ends = " -> ".join("(" + ", ".join(f"{1e3 * c.tau[p, k - 1]:.3f}" for k in j) + ") ms" for p in (0, -1))
+        ends = " -> ".join(_delays([c.tau[p, k - 1] for k in j]) for p in (0, -1))
         print(f"  curve {i}: {len(c)} points, omega {c.omega.min():.4f}..{c.omega.max():.4f} rad/s, {ends}")
-    return 0

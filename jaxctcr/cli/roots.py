@@ -42,13 +42,6 @@ def _run_roots(args):
         warnings.simplefilter("ignore", RuntimeWarning)          # counted and printed below
         res = rightmost_roots(system, np.array(args.tau, dtype=np.float64), count=args.count, order=args.order)
     out = res.to_json()
-    if args.plot:
-        def figure():
-            import matplotlib
-            matplotlib.use("Agg")
-            return res.plot(index=0)["ax"].figure
-
-        _save_plot(figure, args.plot, plot_fmt, dpi=150)
     unknown = sum(not o["verified"] for o in out)
     if args.json:
         _print_json(out)
@@ -75,6 +68,13 @@ def _run_roots(args):
                 code = o["diagnosis"].split(":")[0]
                 reasons[code] = reasons.get(code, 0) + 1
         print(_unknown_line(unknown, reasons))
+    if args.plot:                      # after the output: a failed figure loses none of it
+        def figure():
+            import matplotlib
+            matplotlib.use("Agg")
+            return res.plot(index=0)["ax"].figure
+
+        _save_plot(figure, args.plot, plot_fmt, dpi=150)
     if unknown:
         print(f"jaxctcr: {unknown} of {len(out)} points could not be certified (marked unknown)"
               + ("; --strict: exit status 3" if args.strict else "; --strict makes this an error"),
