@@ -156,3 +156,16 @@ def map_extras(system, dmap, smap=None):
 
     overlay = lambda ax: plot_crossing_curves(smap.curves, ax=ax, arrows=False, legend=False)  # noqa: E731
     return writer, overlay, summary, checked
+
+
+def with_attrs(extras, attrs):
+    """``extras(final, dmap)`` of the sweep's final write, then the caller's attributes of the file."""
+    if not attrs:
+        return extras
+
+    def both(final, dmap):
+        if extras is not None:
+            extras(final, dmap)
+        for name, value in attrs.items():
+            final.attrs[name] = value
+    return both

@@ -38,7 +38,7 @@ import json
 import os
 import sys
 import warnings
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -390,7 +390,7 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
                   fix: Mapping[int, float] | None = None, tile_rows: int = 16, resume: bool = False,
                   restart: bool = False, overwrite: bool = False, regions: bool = True,
                   progress: bool | None = None, on_tile: Callable[[int, int], None] | None = None,
-                  **map_kwargs) -> DominantMap | None:
+                  attrs: Mapping[str, Any] | None = None, **map_kwargs) -> DominantMap | None:
     """Compute a :class:`DominantMap` tile by tile into ``out + '.partial'``, then rename to ``out``:
     the map file ``jaxctcr map`` writes.
 
@@ -406,6 +406,7 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
             cross-check of the spectral NU against them, its investigated points rewritten; the map
             returned is the checked one (default True).
         on_tile: ``on_tile(done, total)`` after each checkpointed tile (the CLI prints a line) (default None).
+        attrs: more attributes of the finished file, written with it (e.g. ``inherent``) (default None).
         map_kwargs: passed to :func:`dominant_map` for each tile (order, mode, mesh, ...).
 
     Without ``resume`` or ``restart`` an existing partial file is refused (PartialFileError). The
@@ -420,14 +421,14 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
     """
     dmap, _ = tiled_map_product(system, tau1, tau2, out, fix=fix, tile_rows=tile_rows, resume=resume,
                                 restart=restart, overwrite=overwrite, regions=regions, progress=progress,
-                                on_tile=on_tile, **map_kwargs)
+                                on_tile=on_tile, attrs=attrs, **map_kwargs)
     return dmap
 
 
 def tiled_map_product(system, tau1, tau2, out, *, fix=None, tile_rows: int = 16, resume: bool = False,
                       restart: bool = False, overwrite: bool = False, regions: bool = True, progress=None,
                       on_tile=None, say: Callable[[str], None] | None = None, skip: str = "regions=False",
-                      **map_kwargs) -> tuple[DominantMap | None, MapProduct | None]:
+                      attrs: Mapping[str, Any] | None = None, **map_kwargs) -> tuple[DominantMap | None, MapProduct | None]:
     """:func:`run_tiled_map`, and what its map product holds (a :class:`MapProduct`, None on the
     processes other than 0): the command line's report. ``say`` and ``skip`` are
     :func:`jaxctcr._maps.product.map_regions`'s."""
@@ -435,7 +436,8 @@ def tiled_map_product(system, tau1, tau2, out, *, fix=None, tile_rows: int = 16,
     if resume and restart:
         raise ValueError("resume and restart exclude each other: continue the checkpoint or discard it")
     mesh = map_kwargs.get("mesh")
-    if mesh is not None and map_kwargs.get("mode", "robust") == "robust":
+    map_kwargs.setdefault("mode", "auto")                # dominant_map's default, resolved for the whole grid
+    if mesh is not None and map_kwargs["mode"] == "robust":
         raise ValueError("mesh= needs mode='auto', 'fast' or 'certified' (the robust path runs per point "
                          "on the default device)")
     link = _Link(_multiprocess(mesh))
@@ -465,7 +467,8 @@ def tiled_map_product(system, tau1, tau2, out, *, fix=None, tile_rows: int = 16,
                                      restart=restart, **map_kwargs)
                 product["regions"], product["ss"] = _product.map_regions(system, tau1, tau2, fix, say=say,
                                                                          skip=skip)
-            extras = _product_writer(system, product) if product["regions"] is not None else None
+            extras = _product.with_attrs(_product_writer(system, product) if product["regions"] is not None
+                                         else None, attrs)
             fh = _checkpoint_for(part, system, tau1, tau2, axes, fix, signature, n_tiles, tile_rows, resume,
                                  restart, out=out)
             created = not resume or not bool(np.any(fh["tile_done"][()]))

@@ -150,9 +150,11 @@ def _run_map(args):
                          restart=args.restart, **map_kwargs)
     _preload_grid(system, path)
 
+    from .._runtime.progress import tile_text
+
     def on_tile(done, total):
         if not sys.stderr.isatty():
-            print(f"tile {done}/{total} done", file=sys.stderr, flush=True)
+            print(tile_text(done, total), file=sys.stderr, flush=True)
 
     def say(message):
         print(f"jaxctcr map: {message}", file=sys.stderr)
@@ -160,10 +162,8 @@ def _run_map(args):
     dmap, product = tiled_map_product(system, tau1, tau2, args.out, fix=fix, tile_rows=tile_rows,
                                       resume=args.resume, restart=args.restart, overwrite=args.overwrite,
                                       regions=not args.no_regions, say=say, skip="--no-regions",
-                                      on_tile=on_tile, **map_kwargs)
+                                      on_tile=on_tile, attrs=_inherent_attrs(inherent), **map_kwargs)
     overlay, summary, ss = product.overlay, product.summary, product.strong_stability
-    if inherent is not None:
-        _write_inherent(args.out, inherent)
     if args.plot:
         def figure():
             import matplotlib
@@ -191,13 +191,11 @@ def _inherent(args):
     return tuple(float(v) for v in args.inherent)
 
 
-def _write_inherent(out, inherent):
+def _inherent_attrs(inherent):
     """The map file's attribute ``inherent``: the inherent delays of the two axes (JSON list, s)."""
     import json
 
-    import h5py
-    with h5py.File(out, "r+") as fh:
-        fh.attrs["inherent"] = json.dumps([float(v) for v in inherent])
+    return None if inherent is None else {"inherent": json.dumps([float(v) for v in inherent])}
 
 
 def _report(args, dmap, path, summary, ss, inherent=None):

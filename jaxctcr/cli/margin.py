@@ -13,19 +13,9 @@ from __future__ import annotations
 import math
 
 from . import common
+from .common import CLIError, _load_system
 
 
-def _cli():
-    return common
-
-
-def _load_system(spec):
-    return common._load_system(spec)
-
-
-def CLIError(message):
-    """The command line's one-line user error (exit status 2)."""
-    return _cli().CLIError(message)
 
 
 def add_parser(sub, name: str = "margin"):
@@ -51,7 +41,7 @@ def add_parser(sub, name: str = "margin"):
 
 
 def run(args) -> int:
-    cli = _cli()
+    cli = common
     system = _load_system(args.system)
     m = system.n_delays
     for flag, vals in (("--at", args.at), ("--direction", args.direction)):

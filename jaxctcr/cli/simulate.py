@@ -24,19 +24,9 @@ import os
 import sys
 
 from . import common
+from .common import CLIError, _load_system
 
 
-def _cli():
-    return common
-
-
-def _load_system(spec):
-    return common._load_system(spec)
-
-
-def CLIError(message):
-    """The command line's one-line user error (exit status 2)."""
-    return _cli().CLIError(message)
 
 #: The flags only a general linear system takes, and those only the cart-pendulum does.
 GENERAL_FLAGS = ("dt", "history", "step", "impulse", "amplitude", "check_roots")
@@ -154,7 +144,7 @@ def run(args) -> int:
     if args.out and not args.out.lower().endswith((".h5", ".hdf5", ".json")):
         raise CLIError(f"--out {args.out}: give a FILE.h5 (HDF5) or FILE.json")
     json_out = bool(args.out) and args.out.lower().endswith(".json")
-    plot_fmt = _cli()._check_outputs(args, "simulation", result=None if json_out else args.out, plot=args.plot)
+    plot_fmt = common._check_outputs(args, "simulation", result=None if json_out else args.out, plot=args.plot)
     if json_out:
         _check_json_target(args.out, bool(args.overwrite))
     from .._sim.linear import simulate_linear, write_linear_simulation      # JAX: once the request is checked
@@ -172,12 +162,12 @@ def run(args) -> int:
             matplotlib.use("Agg")
             return res.plot()["fig"]
 
-        _cli()._save_plot(figure, args.plot, plot_fmt, out=args.out, dpi=120)
+        common._save_plot(figure, args.plot, plot_fmt, out=args.out, dpi=120)
     info = res.to_json(series=False)
     if getattr(args, "check_roots", False):
         _add_rightmost_roots(system, res, info)
     if args.json:
-        _cli()._print_json(info)
+        common._print_json(info)
         return 0
     print(res.describe())
     for o in info["points"] if getattr(args, "check_roots", False) else ():
