@@ -217,3 +217,13 @@ def test_the_system_is_prepared_once_and_shared_by_every_layer(monkeypatch, tmp_
                           mode="certified", progress=False)
     jaxctcr.stability_map(fresh, np.linspace(0, 0.18, 12), np.linspace(0, 0.17, 10))
     assert len(built) == 1 and len(expanded) == 1
+
+
+def test_a_misspelt_field_is_named_with_the_right_one():
+    with pytest.raises(jaxctcr.SystemFileError, match=r"missing field 'delayed'.*'delay' is there: did you mean 'delayed'\?"):
+        jaxctcr.system_from_json({"kind": "state-space", "A0": [[0.0]], "delay": [[[1.0]]]})
+    with pytest.warns(jaxctcr.SystemFileWarning, match=r"unknown field 'nuetral' \(did you mean 'neutral'\?\)"):
+        jaxctcr.system_from_json({"kind": "state-space", "A0": [[0.0]], "delayed": [[[-1.0]]], "nuetral": 1})
+    with pytest.warns(jaxctcr.SystemFileWarning) as rec:              # nothing close: no suggestion
+        jaxctcr.system_from_json({"kind": "state-space", "A0": [[0.0]], "delayed": [[[-1.0]]], "zzz": 1})
+    assert "did you mean" not in str(rec[0].message)

@@ -638,12 +638,28 @@ def _matrices(items, field: str, n: int, source, role) -> list:
     return out
 
 
+def _did_you_mean(key, known) -> str:
+    """" (did you mean 'delayed'?)" for a field name one edit or so from a known one, else ""."""
+    import difflib
+
+    close = difflib.get_close_matches(str(key), [k for k in known if k != key], n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _missing(data: dict, field: str, needs: str, source: str):
+    """The error for a missing field, naming a misspelt one that is there."""
+    typo = next((k for k in data if _did_you_mean(k, (field,))), None)
+    hint = f"; '{typo}' is there: did you mean '{field}'?" if typo is not None else ""
+    return SystemFileError(f"{source}: missing field '{field}' ({needs}){hint}")
+
+
 def _warn_unknown(data: dict, known, where: str, source: str) -> None:
     for key in data:
         if key not in known and key not in METADATA_FIELDS:
             hint = ", ".join(known)
-            warnings.warn(f"{source}: unknown field '{where}{key}' is ignored (the fields here are {hint}; "
-                          f"free text: {', '.join(METADATA_FIELDS)})", SystemFileWarning, stacklevel=4)
+            warnings.warn(f"{source}: unknown field '{where}{key}'{_did_you_mean(key, known)} is ignored (the "
+                          f"fields here are {hint}; free text: {', '.join(METADATA_FIELDS)})", SystemFileWarning,
+                          stacklevel=4)
 
 
 def system_from_json(data: Any, source: str = "system") -> System:
@@ -655,7 +671,7 @@ def system_from_json(data: Any, source: str = "system") -> System:
     if kind == "state-space":
         for field in ("A0", "delayed"):
             if field not in data:
-                raise SystemFileError(f"{source}: missing field '{field}' (kind 'state-space' needs A0 and delayed)")
+                raise _missing(data, field, "kind 'state-space' needs A0 and delayed", source)
         _warn_unknown(data, ("kind", "A0", "delayed", "neutral"), "", source)
         A0 = data["A0"]
         if not isinstance(A0, list):
