@@ -22,7 +22,7 @@ import numpy as np
 
 from .._runtime import config
 from .errors import JaxctcrError, JaxctcrWarning
-from .validate import check_taus, parse_grid, whole_steps  # noqa: F401  (re-exported)
+from .validate import check_taus, did_you_mean, parse_grid, whole_steps  # noqa: F401  (re-exported)
 
 
 class SystemError_(JaxctcrError, ValueError):
@@ -638,26 +638,17 @@ def _matrices(items, field: str, n: int, source, role) -> list:
     return out
 
 
-def _did_you_mean(key, known) -> str:
-    """" (did you mean 'delayed'?)" for a field name one edit or so from a known one, else ""."""
-    import difflib
-
-    close = difflib.get_close_matches(str(key), [k for k in known if k != key], n=1, cutoff=0.6)
-    return f" (did you mean '{close[0]}'?)" if close else ""
-
-
 def _missing(data: dict, field: str, needs: str, source: str):
     """The error for a missing field, naming a misspelt one that is there."""
-    typo = next((k for k in data if _did_you_mean(k, (field,))), None)
-    hint = f"; '{typo}' is there: did you mean '{field}'?" if typo is not None else ""
-    return SystemFileError(f"{source}: missing field '{field}' ({needs}){hint}")
+    typo = next((f"; '{k}' is there: did you mean '{field}'?" for k in data if did_you_mean(k, (field,))), "")
+    return SystemFileError(f"{source}: missing field '{field}' ({needs}){typo}")
 
 
 def _warn_unknown(data: dict, known, where: str, source: str) -> None:
     for key in data:
         if key not in known and key not in METADATA_FIELDS:
             hint = ", ".join(known)
-            warnings.warn(f"{source}: unknown field '{where}{key}'{_did_you_mean(key, known)} is ignored (the "
+            warnings.warn(f"{source}: unknown field '{where}{key}'{did_you_mean(key, known)} is ignored (the "
                           f"fields here are {hint}; free text: {', '.join(METADATA_FIELDS)})", SystemFileWarning,
                           stacklevel=4)
 

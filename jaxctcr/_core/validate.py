@@ -168,3 +168,11 @@ def check_mode(mode) -> str:
     if mode not in MAP_MODES:
         raise ValueError(f"mode must be 'auto', 'robust', 'fast' or 'certified'; got {mode!r}")
     return mode
+
+
+def did_you_mean(key, known) -> str:
+    """" (did you mean 'delayed'?)" for a name one edit or so from a known one, else ""."""
+    import difflib
+
+    close = difflib.get_close_matches(str(key), [k for k in known if k != key], n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
