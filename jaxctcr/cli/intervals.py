@@ -16,8 +16,6 @@ from . import common
 from .common import CLIError, _load_system
 
 
-
-
 def add_parser(sub, name: str = "intervals"):
     p = sub.add_parser(
         name, help="stability intervals along one free delay: every switch, NU per interval, the delay margin",

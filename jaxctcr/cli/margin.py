@@ -16,8 +16,6 @@ from . import common
 from .common import CLIError, _load_system
 
 
-
-
 def add_parser(sub, name: str = "margin"):
     p = sub.add_parser(
         name, help="the delay margin along a ray tau = at + t d: the first imaginary-axis root",

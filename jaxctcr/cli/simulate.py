@@ -27,7 +27,6 @@ from . import common
 from .common import CLIError, _load_system
 
 
-
 #: The flags only a general linear system takes, and those only the cart-pendulum does.
 GENERAL_FLAGS = ("dt", "history", "step", "impulse", "amplitude", "check_roots")
 RIG_FLAGS = ("disturbance", "linear")
