@@ -244,7 +244,9 @@ def test_preload_loads_the_signatures_the_grid_then_calls(rig, monkeypatch):
 
     from jaxctcr._runtime import cache as _cache
 
-    n_loaded = F.preload(rig, chunk=2048)
+    from jaxctcr._maps.preload import preload
+
+    n_loaded = preload(rig, chunk=2048)
     assert n_loaded >= 20
     seen, robust = [], [False]
     orig_call, orig_fill = _cache.CachedKernel.__call__, F._GridRun.robust_fill

@@ -87,8 +87,13 @@ GRID_RESUME_FROM = 0.1
 REFINE_BLOCK = 65536
 #: Roots tracked per point (one member of each conjugate pair).
 DEFAULT_KEEP = 4
-#: Minimum number of coarse (eig) nodes per axis.
+#: The most coarse (eig) nodes per axis the default asks for; with ``coarse=None`` an axis of n
+#: points asks for n // COARSE_FRACTION of them, at least MIN_COARSE (the stride is a power of two,
+#: halved while the phase check below needs it), so that the coarse stage is a fixed fraction of
+#: the grid, not a fixed cost: a 100 x 100 grid gets 13 x 13 nodes, a 1000 x 1000 one 33 x 33.
 DEFAULT_COARSE = 33
+MIN_COARSE = 9
+COARSE_FRACTION = 8
 #: Newton iterations: (refinement rounds with stride > 2, the last round).
 DEFAULT_ITERATIONS = (8, 6)
 #: Newton iterations from the averaged prediction of two agreeing neighbours.
@@ -102,6 +107,23 @@ COARSE_RESOLUTION = 2.5
 COARSE_MAX_ORDER = 48
 #: Collocation order of the coarse eig (68 x 68 for the rig: below LAPACK's cost jump at ~72).
 COARSE_ORDER = 16
+#: With ``coarse_order=None`` the order is the largest N <= COARSE_ORDER whose n (N + 1) collocation
+#: matrix stays within COARSE_EIG_SIZE (at least MIN_COARSE_ORDER): 16 for the rig's 4 states, 8 for
+#: 8 states (72 x 72 rather than 136 x 136, ~6x less eig work). The coarse roots are only starting
+#: points: nodes whose frequency the order does not resolve are recomputed higher up the ladder
+#: (COARSE_RESOLUTION), and certified mode checks every point.
+COARSE_EIG_SIZE = 72
+MIN_COARSE_ORDER = 8
+
+
+def coarse_order_for(n_states: int) -> int:
+    """The default coarse collocation order for a system of ``n_states`` states."""
+    return int(max(MIN_COARSE_ORDER, min(COARSE_ORDER, COARSE_EIG_SIZE // max(1, int(n_states)) - 1)))
+
+
+def coarse_nodes_for(n: int) -> int:
+    """The default least number of coarse nodes along an axis of ``n`` points."""
+    return int(max(MIN_COARSE, min(DEFAULT_COARSE, int(n) // COARSE_FRACTION)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -645,74 +667,10 @@ class _GridRun:
 
 
 @with_x64
-def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK, stop=None) -> int:
-    """Load (or export and compile once) the certified grid's batch kernels for ``system`` at the
-    chunk sizes a large grid uses, without computing anything. The map command runs this on the
-    idle core while the CTCR regions are computed, so that each kernel's first call in the grid
-    finds its executable loaded. Best effort: a
-    kernel whose signature differs from the later call's is simply loaded again then. Returns the
-    number of (kernel, size) pairs loaded; 0 for a neutral system (other kernels). ``stop`` (a
-    ``threading.Event``): set, the kernels left are skipped (the one loading is finished)."""
-    from .._runtime.batching import _compiled
-    from .._certify.certificate import _walk_ball_start_batch, _walk_count_batch
-    from .._roots.spectral import rightmost_eigenvalues
-    from .._certify.walk import _walk_ball_batch, _walk_batch
-
-    dde = as_linear_dde(system)
-    qp = dde.qp
-    if qp.is_neutral:
-        return 0
-    f64, c128, i32, i64 = np.float64, np.complex128, np.int32, np.int64
-    S = jax.ShapeDtypeStruct
-    Kt, nc = qp.coeffs.shape
-    m, K, Q = qp.exponents.shape[1], int(keep), GRID_BOX * GRID_BOX
-    n0 = np.roots(np.trim_zeros(np.asarray(qp.coeffs[0]), "f")).size
-    co, ex, p0, absp, it = S((Kt, nc), f64), S((Kt, m), f64), S((n0,), c128), S((4, Kt, nc), f64), S((), i32)
-
-    def per(C, *cols):
-        return tuple(S((C,) + tuple(shape), dt) for shape, dt in cols)
-
-    pt, sc, cx, rt = ((m,), f64), ((), f64), ((), c128), ((K,), c128)
-    jobs = []
-    C0 = Runner(None, chunk).chunk
-    for C in (C0, C0 // 8):
-        jobs += [(_refine_pair_batch, (co, ex, it), per(C, rt, rt, pt, pt, pt), (("keep", K),)),
-                 (_refine_batch, (co, ex, it), per(C, rt, rt, pt, pt, pt), (("keep", K),)),
-                 (_walk_start_batch, (co, ex, p0), per(C, pt, sc), ()),
-                 (_walk_batch, (co, ex, absp, it), per(C, pt, sc, sc, cx, cx, cx), ()),
-                 (_walk_count_batch, (co, ex, p0), per(C, pt, sc, sc, cx), ()),
-                 (_walk_ball_batch, (co, ex, absp, it), per(C, pt, sc, ((Kt,), f64), sc, cx, cx, cx), ()),
-                 (_walk_transfer_batch, (co, ex, p0), per(C, pt, pt, sc, cx, cx), ()),
-                 (_line_batch, (), per(C, rt), (("cut_at_zero", False),))]
-    jobs += [(_walk_ball_start_batch, (co, ex, p0), per(C0, pt, sc, ((Kt,), f64)), ()),
-             (_line_batch, (), per(C0, rt), (("cut_at_zero", True),)),
-             (_box_features_batch, (ex,), per(C0, ((Q,), f64), ((Q, K), f64), ((Q, m), f64)),
-              (("gmin", GRID_BOX_MIN),)),
-             (_box_check_batch, (), per(C0, sc, ((), i64), sc, rt), ())]
-    # the coarse nodes: collocation eig (plain jit) and the Newton polish, in chunks of 256
-    n_cand = min(3 * K + 6, dde.n * (COARSE_ORDER + 1))
-    A0, A, E = (np.asarray(a, dtype=np.float64) for a in (dde.A0, dde.A, dde.E))
-    coarse = [lambda: rightmost_eigenvalues.lower(S(A0.shape, f64), S(A.shape, f64), S(E.shape, f64),
-                                                  S((256, m), f64), COARSE_ORDER, n_cand).compile(),
-              lambda: _polish_kernel(20, K).preload(co, ex, S((256, n_cand), c128), S((256, m), f64))]
-    done = 0
-    for job in coarse + [functools.partial(_compiled(fn, None, len(rep), tuple(sorted(static))).preload,
-                                           *rep, *batched) for fn, rep, batched, static in jobs]:
-        if stop is not None and stop.is_set():
-            break
-        try:
-            job()
-            done += 1
-        except Exception:                          # best effort: that kernel loads at its first call
-            pass
-    return done
-
-
-@with_x64
 def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *, mode: str = "fast", keep: int = DEFAULT_KEEP,
-                        coarse: int = DEFAULT_COARSE, iterations: tuple[int, int] = DEFAULT_ITERATIONS,
+                        coarse: int | None = None, iterations: tuple[int, int] = DEFAULT_ITERATIONS,
                         chunk: int = DEFAULT_CHUNK, mesh: jax.sharding.Mesh | None = None, progress: bool | None = None,
-                        coarse_stride: tuple | None = None, coarse_order: int = COARSE_ORDER, robust_chunk: int = 1024) -> FastGrid:
+                        coarse_stride: tuple | None = None, coarse_order: int | None = None, robust_chunk: int = 1024) -> FastGrid:
     """Rightmost roots on a 2-D grid of delay points by coarse eig + hierarchical Newton.
 
     Arguments:
@@ -723,13 +681,15 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
             argument-principle count on every point; points it does not confirm are recomputed
             on the robust path) (default "fast").
         keep: roots tracked per point (conjugate pairs once) (default 4).
-        coarse: minimum number of eig nodes per axis (the coarse stride is a power of two) (default 33).
+        coarse: minimum number of eig nodes per axis (the coarse stride is a power of two) (default
+            None: an eighth of the axis's points, between 9 and 33; see :func:`coarse_nodes_for`).
         iterations: Newton iterations (rounds with stride > 2, the last round) (default (8, 6)).
         chunk: points per kernel call (default 16384).
         mesh: a jax.sharding.Mesh; the per-point kernels are shard_mapped over all its axes (default None).
         progress: progress bar (default None: for more than 2e5 points).
         coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests) (default None).
-        coarse_order: collocation order N of the coarse eig (default 16).
+        coarse_order: collocation order N of the coarse eig (default None: 16 up to 4 states, lower
+            for larger systems, at least 8; see :func:`coarse_order_for`).
     """
     from .._core.system import refuse_neutral as _refuse_neutral
     _refuse_neutral(system, "fast_rightmost_grid")
@@ -745,7 +705,11 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
         it_coarse = it_fine = int(iterations)
     else:
         it_coarse, it_fine = (int(v) for v in iterations)
-    s1, s2 = coarse_stride if coarse_stride is not None else (_coarse_stride(n1, coarse), _coarse_stride(n2, coarse))
+    if coarse_order is None:
+        coarse_order = coarse_order_for(dde.n)
+    coarse_order = integer(coarse_order, "coarse_order", 2, "collocation order")
+    c1, c2 = (coarse_nodes_for(n1), coarse_nodes_for(n2)) if coarse is None else (int(coarse), int(coarse))
+    s1, s2 = coarse_stride if coarse_stride is not None else (_coarse_stride(n1, c1), _coarse_stride(n2, c2))
     for s in (s1, s2):
         if s < 1 or s & (s - 1):
             raise ValueError(f"coarse strides must be powers of two; got {(s1, s2)}")

@@ -279,9 +279,9 @@ def dominant_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: A
                                   "essential spectrum")
             settings["neutral"] = True
     else:
-        from .fastgrid import COARSE_ORDER, fast_rightmost_grid
+        from .fastgrid import fast_rightmost_grid
         fg = fast_rightmost_grid(system, pts, mode=mode, mesh=mesh, progress=progress,
-                                 coarse_order=COARSE_ORDER if order is None else int(order),
+                                 coarse_order=None if order is None else int(order),
                                  robust_chunk=chunk)
         info = fg.info
         settings = {

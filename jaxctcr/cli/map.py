@@ -87,7 +87,7 @@ def _default_tile_rows(system, path: str, n1: int, n2: int, args, limits) -> int
 
 def _preload_grid(system, path: str) -> None:
     """On the fast/certified path: load the grid's kernels in a background thread (the idle core)
-    while the main thread computes the CTCR regions (:func:`jaxctcr._maps.fastgrid.preload`; each
+    while the main thread computes the CTCR regions (:func:`jaxctcr._maps.preload.preload`; each
     kernel's lock makes the grid wait for a kernel still loading instead of loading it twice).
     Best effort, nothing is computed; ``JAXCTCR_PRELOAD=off`` skips it. Only when jaxctcr runs as
     the program: a thread left running by :func:`main` called inside someone's process (a test, a
@@ -102,7 +102,7 @@ def _preload_grid(system, path: str) -> None:
 
     def work():
         try:
-            from .._maps.fastgrid import preload
+            from .._maps.preload import preload
             preload(system, stop=stop)
         except Exception:                       # the grid loads what it needs itself
             pass
