@@ -1,5 +1,6 @@
 """Systems, quasi-polynomials, the exact conversion, system files and their errors."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -215,8 +216,49 @@ def test_the_system_is_prepared_once_and_shared_by_every_layer(monkeypatch, tmp_
     fresh = jaxctcr.DelaySystem(rig.A0, rig.delayed)
     jaxctcr.run_tiled_map(fresh, np.linspace(0, 0.18, 12), np.linspace(0, 0.17, 10), tmp_path / "m.h5",
                           mode="certified", progress=False)
-    jaxctcr.stability_map(fresh, np.linspace(0, 0.18, 12), np.linspace(0, 0.17, 10))
     assert len(built) == 1 and len(expanded) == 1
+    # a later call on the same object: the LinearDDE (a cheap view, held weakly beside the system) may
+    # be rebuilt, the expansion is not
+    jaxctcr.stability_map(fresh, np.linspace(0, 0.18, 12), np.linspace(0, 0.17, 10))
+    assert len(built) <= 2 and len(expanded) == 1
+
+
+def _fields(obj) -> set:
+    return {f.name for f in dataclasses.fields(obj)}
+
+
+def test_nothing_is_stored_on_the_users_objects_and_memos_go_with_them(monkeypatch):
+    """The conversions (expansion, prepared LinearDDE, kernel arrays) are kept beside the user's
+    object, never on it: ``vars`` holds exactly the dataclass fields after the public calls, the
+    expansion is made once per object, and the memo entries go when the object is collected."""
+    import gc
+    import weakref
+
+    from jaxctcr._charfun import quasipoly as _charfun
+    from jaxctcr._core import system as _system
+
+    expanded = []
+    expand = _system._expand
+    monkeypatch.setattr(_system, "_expand", lambda s: (expanded.append(1), expand(s))[1])
+    # x' = -3 x + 0.5 x(t - tau1) + 0.5 x(t - tau2): root -2 at zero delay, stable for all delays
+    # (3 > 0.5 + 0.5); the quasi-polynomial s + 2 + 0.5 e^{-s tau1} + 0.5 e^{-s tau2}: root -3, likewise
+    ds = jaxctcr.DelaySystem([[-3.0]], [[[0.5]], [[0.5]]])
+    qp = jaxctcr.QuasiPolynomial([[0, 0], [1, 0], [0, 1]], [[1.0, 2.0], [0.5], [0.5]])
+    grid = np.linspace(0.0, 2.0, 4)
+    for obj, root in ((ds, -2.0), (qp, -3.0)):
+        r = jaxctcr.rightmost_roots(obj, [0.0, 0.0], 1)
+        assert bool(r.verified) and abs(r.roots[0] - root) < 1e-10
+        assert _charfun.qp_arrays(obj) is _charfun.qp_arrays(obj)
+        m = jaxctcr.stability_map(obj, grid, grid)
+        assert np.all(m.nu == 0)
+        assert set(vars(obj)) == _fields(obj), set(vars(obj)) - _fields(obj)
+    assert len(expanded) == 1                              # the DelaySystem's, once
+
+    refs = [weakref.ref(ds), weakref.ref(qp), weakref.ref(_system.to_quasi_polynomial(ds))]
+    assert ds in _system._EXPANDED and qp in _charfun._ARRAYS
+    del ds, qp, r, m, obj
+    gc.collect()
+    assert [w() for w in refs] == [None, None, None]       # nothing kept them alive (memo entries gone)
 
 
 def test_a_misspelt_field_is_named_with_the_right_one():

@@ -70,6 +70,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._core.system import is_expanded
 from .._runtime.batching import bucket, pad_rows, pow2_bucket
 from .._runtime.cache import CachedKernel
 from .quasipoly import require_f64
@@ -126,7 +127,7 @@ def uses_matrix_path(dde) -> bool:
         return False
     if getattr(dde, "N", None) is not None:        # neutral: the quasi-polynomial path (jaxctcr._roots.neutral)
         return False
-    return dde._qp is None and "_qp_cache" not in dde.source.__dict__
+    return dde._qp is None and not is_expanded(dde.source)
 
 
 # --------------------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core.system import QuasiPolynomial, to_quasi_polynomial
+from .._runtime.memo import PerObject
 
 
 @contextlib.contextmanager
@@ -60,17 +61,20 @@ class QPArrays(NamedTuple):
     exponents: jax.Array
 
 
+_ARRAYS = PerObject()      # QuasiPolynomial -> its QPArrays (beside the user's object, never on it)
+
+
 def qp_arrays(system) -> QPArrays:
-    """The quasi-polynomial's kernel arrays (float64), made once per quasi-polynomial object (kept
-    on it: it is immutable) and shared by every layer that evaluates CE."""
+    """The quasi-polynomial's kernel arrays (float64), made once per quasi-polynomial object (it is
+    immutable) and shared by every layer that evaluates CE."""
     qp = to_quasi_polynomial(system)
-    cached = qp.__dict__.get("_arrays")
+    cached = _ARRAYS.get(qp)
     if cached is not None:
         return cached
     arrs = QPArrays(jnp.asarray(qp.coeffs, dtype=jnp.float64),
                     jnp.asarray(qp.exponents, dtype=jnp.float64))
     if arrs.coeffs.dtype == jnp.float64:      # (never keep a float32 copy made with x64 off)
-        object.__setattr__(qp, "_arrays", arrs)
+        _ARRAYS.put(qp, arrs)
     return arrs
 
 

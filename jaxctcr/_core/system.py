@@ -21,6 +21,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .._runtime import config
+from .._runtime.memo import PerObject
 from .errors import JaxctcrError, JaxctcrWarning
 from .validate import check_taus, did_you_mean, parse_grid, whole_steps  # noqa: F401  (re-exported)
 
@@ -340,6 +341,10 @@ def _determinant_expansion(entries, absolute: bool = False) -> dict:
     return minor(0, tuple(range(n)))
 
 
+_EXPANDED = PerObject()                        # DelaySystem -> its QuasiPolynomial
+_PREPARED = PerObject(weak_values=True)       # system -> its LinearDDE (which refers to the system)
+
+
 def to_quasi_polynomial(system: System) -> QuasiPolynomial:
     """Exact characteristic quasi-polynomial CE(s) = det(s (I - sum_j E_j e^{-s tau_j}) - A0 - sum_j A_j e^{-s tau_j})
     (E_j = 0 for a retarded system).
@@ -352,7 +357,7 @@ def to_quasi_polynomial(system: System) -> QuasiPolynomial:
         return system
     if not isinstance(system, DelaySystem):
         raise TypeError(f"expected a DelaySystem or QuasiPolynomial, got {type(system).__name__}")
-    cached = system.__dict__.get("_qp_cache")
+    cached = _EXPANDED.get(system)
     if cached is not None:              # the system is immutable: expand once per object
         return cached
     limit = max_expansion_states()
@@ -363,9 +368,12 @@ def to_quasi_polynomial(system: System) -> QuasiPolynomial:
             f"products), beyond the limit of {limit} states: the matrix path (rightmost_roots, "
             "dominant_map, count_right_roots) works without it; CTCR curves and NU maps still need it. "
             "Raise the limit with the environment variable JAXCTCR_MAX_EXPANSION_STATES if you accept the cost")
-    qp = _expand(system)
-    object.__setattr__(system, "_qp_cache", qp)
-    return qp
+    return _EXPANDED.put(system, _expand(system))
+
+
+def is_expanded(system) -> bool:
+    """Whether the quasi-polynomial of this system object has been expanded already."""
+    return isinstance(system, QuasiPolynomial) or system in _EXPANDED
 
 
 def _expand(system: DelaySystem) -> QuasiPolynomial:
@@ -452,17 +460,15 @@ def as_linear_dde(system: System) -> LinearDDE:
     """The prepared problem every layer works on: the system as x' = A0 x + sum_l A_l x(t - E_l . tau)
     (its quasi-polynomial, kernel arrays and bounds are computed on first use and kept on it).
 
-    Normalised once per system object (systems are immutable): every call on the same object
-    returns the same LinearDDE, so what one layer derived (the expansion, the JAX arrays) the next
-    layer reuses; a LinearDDE is returned as it is."""
+    Normalised once per system object (systems are immutable): while the LinearDDE is in use, every
+    call on the same object returns it, and what one layer derived (the expansion, the JAX arrays,
+    kept per user object) the next layer reuses; a LinearDDE is returned as it is. Nothing is stored
+    on the user's object (the LinearDDE refers to it, so it is held weakly here)."""
     if isinstance(system, LinearDDE):
         return system
-    cached = system.__dict__.get("_prepared") if isinstance(system, (DelaySystem, QuasiPolynomial)) else None
-    if cached is not None:
-        return cached
-    dde = _linear_dde(system)
-    object.__setattr__(system, "_prepared", dde)
-    return dde
+    if not isinstance(system, (DelaySystem, QuasiPolynomial)):
+        return _linear_dde(system)          # (raises the TypeError)
+    return _PREPARED.get_or_make(system, _linear_dde)
 
 
 def _linear_dde(system: System) -> LinearDDE:
@@ -507,13 +513,6 @@ def zero_delay_matrix(system: System) -> np.ndarray:
             "operator is not atomic at zero); use delays > 0, or a difference operator with I - sum_j E_j "
             "invertible")
     return np.linalg.solve(G, M)
-
-
-# --------------------------------------------------------------------------------------------
-# Delays: validation at the entry of every public function
-# --------------------------------------------------------------------------------------------
-
-# check_taus, whole_steps and parse_grid live in jaxctcr._core.validate (re-exported here).
 
 
 # --------------------------------------------------------------------------------------------
