@@ -249,7 +249,7 @@ def test_three_delay_slice_and_full_crossing_set():
     ok = A.sum(0) - 2 * A.max(0) >= 0
     np.testing.assert_allclose(full[:, 0], w[np.flatnonzero(np.diff(ok.astype(int)) == 1) + 1], atol=2 * (w[1] - w[0]))
     res = crossing_curves(q3, [(0.0, 4.0), (0.0, 4.0)], fix={3: 0.7})
-    assert res.fix == {3: 0.7} and res.free == (0, 1)
+    assert res.fixed == {3: 0.7} and res.free == (0, 1)
     np.testing.assert_array_equal(res.crossing_frequencies, full)
     sl = res.slice_frequencies
     assert np.all((sl[:, 0] >= full[0, 0] - 1e-9) & (sl[:, 1] <= full[-1, 1] + 1e-9))

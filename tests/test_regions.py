@@ -67,7 +67,7 @@ def test_three_delay_slice_with_crossings_on_the_way_to_the_slice():
     v = float(np.linspace(0, 3, 60)[np.argmax(line > 0) + 2])
     sm = stability_map(q3, np.linspace(0, 3, 13), np.linspace(0, 3, 13), fix={3: v}, validate=20)
     assert sm.nu_origin > 0 and sm.nu_origin == line[np.argmax(line > 0) + 2]
-    assert sm.axes == (1, 2) and sm.fix == {3: v}
+    assert sm.axes == (1, 2) and sm.fixed == {3: v}
     assert sm.validation["agree"]
 
 

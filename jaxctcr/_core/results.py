@@ -6,11 +6,14 @@ manner of diffrax's ``Solution`` and scipy's ``OptimizeResult``:
 
 * a frozen dataclass (or a NamedTuple for the small tuples ``CrossingSet`` and ``DecayGradient``);
   a changed copy is made with :func:`dataclasses.replace`;
-* ``to_json()``: a dict that :func:`json.dumps` writes with ``allow_nan=False`` (NaN and inf become
-  ``null``), the very object the command line prints with ``--json``; ``summary()`` is the older name
+* ``to_json()``: a dict (``RightmostRoots``: a list of one dict per point) that :func:`json.dumps`
+  writes with ``allow_nan=False`` (NaN and inf become ``null``), the very object the command line
+  prints with ``--json``; ``summary()`` is the older name
   where it existed and returns the same;
 * ``settings`` where the computation has options worth recording (what ran); ``notes`` (a tuple of
   sentences) where the answer comes with something to know;
+* one name for one thing, the name the files use (the table on the results page of the
+  documentation); an older attribute name stays as a property that warns (:func:`renamed`);
 * ``plot()`` where a figure exists. Files are written and read by the free functions of
   :mod:`jaxctcr._maps.io` (``write_map``/``read_map``, ``write_stability``/``read_stability``): I/O in its
   own module, which imports the result classes to read them back (a ``to_hdf5`` method on a map would
@@ -22,10 +25,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 
 from .errors import reason_summary
+
+
+def renamed(new: str, old: str) -> property:
+    """A read-only property ``old`` that returns attribute ``new`` (the same object) and warns
+    :class:`DeprecationWarning` naming the new name."""
+
+    def get(self):
+        warnings.warn(f"{type(self).__name__}.{old} is deprecated; use .{new} (the same value, the name "
+                      "the files use)", DeprecationWarning, stacklevel=2)
+        return getattr(self, new)
+
+    return property(get, doc=f"Deprecated alias of ``{new}``.")
 
 
 def json_number(v):
@@ -216,8 +232,8 @@ class RightmostRoots(CertifiedPoints):
         freeze_arrays(self)
 
     def to_json(self) -> list:
-        """One dict per point (C order), what ``jaxctcr roots --json`` prints: see
-        :func:`jaxctcr._core.results.roots_json`."""
+        """A list (not a dict, unlike the other results) of one dict per point, in C order over the
+        points: what ``jaxctcr roots --json`` prints; see :func:`jaxctcr._core.results.roots_json`."""
         return roots_json(self)
 
     @property

@@ -149,7 +149,7 @@ def _curves_with_absent(system, win, free, fix, gone, full, exact, wmax, n_omega
         curves = _extrude(sub.curves, ja, float(win[ja, 0]), float(win[ja, 1]))
         slice_set, used = sub.slice_frequencies, sub.method
     red = reduce_system(system, fix, method=method)
-    return CrossingCurves(system=system, window=win, fix=fix, free=free, omega_max=wmax,
+    return CrossingCurves(system=system, window=win, fixed=fix, free=free, omega_max=wmax,
                           crossing_frequencies=np.asarray(full).reshape(-1, 2),
                           slice_frequencies=np.asarray(slice_set).reshape(-1, 2),
                           crossing_set_exact=bool(exact), curves=curves, kernel_loops=[], method=used,
@@ -236,7 +236,7 @@ def crossing_curves(system: DelaySystem | QuasiPolynomial, window: ArrayLike, *,
     curves = _on_the_window(_finalize(red, pieces, wscale), lo, hi, free)
     if not fix:
         full = slice_set if (m == red.mf and used == "closed-form") or m == 1 else full
-    return CrossingCurves(system=system, window=win, fix=fix, free=free, omega_max=wmax,
+    return CrossingCurves(system=system, window=win, fixed=fix, free=free, omega_max=wmax,
                           crossing_frequencies=np.asarray(full).reshape(-1, 2),
                           slice_frequencies=np.asarray(slice_set).reshape(-1, 2),
                           crossing_set_exact=bool(exact), curves=curves,

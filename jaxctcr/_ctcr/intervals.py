@@ -25,6 +25,7 @@ import numpy as np
 from .._charfun.quasipoly import with_x64
 from .curves import N_OMEGA, WindowError, check_fix, crossing_curves
 from .._core.errors import JaxctcrError
+from .._core.results import renamed
 from .._core.system import NeutralSystemError, is_neutral, to_quasi_polynomial
 
 if TYPE_CHECKING:  # annotations only
@@ -42,7 +43,8 @@ class StabilityIntervals:
     """NU along one delay tau_j on [0, hi] (seconds), split at every crossing (stability switch).
 
     Attributes:
-        system: the system; ``delay``: the free delay's 1-based index; ``fix``: the others.
+        system: the system; ``delay``: the free delay's 1-based index; ``fixed``: the others
+            ({J: seconds}; ``fix`` is a deprecated alias).
         window: (lo, hi) seconds asked for (the analysis always starts at tau_j = 0).
         edges: (I + 1,) seconds, interval boundaries 0 = e_0 < e_1 < ... < e_I = hi (the crossings).
         nu: (I,) int, roots with Re s > 0 on each open interval (with multiplicity).
@@ -59,7 +61,7 @@ class StabilityIntervals:
 
     system: object
     delay: int
-    fix: dict
+    fixed: dict
     window: tuple
     edges: np.ndarray
     nu: np.ndarray
@@ -69,6 +71,8 @@ class StabilityIntervals:
     zero_root: bool
     checks: list
     strong_stability: str = ""
+
+    fix = renamed("fixed", "fix")
 
     @property
     def stable_intervals(self) -> list:
@@ -96,7 +100,7 @@ class StabilityIntervals:
         return np.where(inside & ~on, val, np.nan)
 
     def to_json(self) -> dict:
-        return {"delay": self.delay, "fixed": {str(k): v for k, v in self.fix.items()},
+        return {"delay": self.delay, "fixed": {str(k): v for k, v in self.fixed.items()},
                 "window": list(self.window), "edges": [float(v) for v in self.edges],
                 "nu": [int(v) for v in self.nu], "stable_intervals": [list(p) for p in self.stable_intervals],
                 "delay_margin": self.delay_margin, "stable_at_zero": self.stable_at_zero,
@@ -216,7 +220,7 @@ def stability_intervals(system: DelaySystem | QuasiPolynomial, window: ArrayLike
     if stable0:
         bad = np.nonzero(nus > 0)[0]
         margin = float(edges[bad[0]]) if bad.size else None
-    return StabilityIntervals(system=system, delay=j + 1, fix=dict(fix), window=(lo, hi), edges=edges,
+    return StabilityIntervals(system=system, delay=j + 1, fixed=dict(fix), window=(lo, hi), edges=edges,
                               nu=nus, switches=switches, delay_margin=margin, stable_at_zero=stable0,
                               zero_root=zero_root, checks=checks, strong_stability=strong)
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from .._charfun.quasipoly import with_x64
 from .._core.errors import JaxctcrError
-from .._core.results import jsonable
+from .._core.results import jsonable, renamed
 from .curves import (
     N_OMEGA, RESIDUAL_TOL, TWO_PI, CrossingCurves, WindowError, _finalize, _loop_intervals, _loops_affine,
     _loops_general, _pieces_2d, _points_1d, _project_face, _slice_crossing_set, check_fix, n_delays_of,
@@ -53,7 +53,8 @@ class StabilityMap:
     """NU on a grid of two free delays (axis 0: tau1 grid, axis 1: tau2 grid), seconds.
 
     Attributes:
-        tau1, tau2: the grids (seconds) of the free delays ``axes`` (1-based indices).
+        tau1, tau2: the grids (seconds) of the free delays ``axes`` (1-based indices); ``fixed``: the
+            others {J: seconds} (``fix`` is a deprecated alias).
         nu: (n1, n2) int, unstable roots with multiplicity. stable: (n1, n2) bool, NU = 0 (and no
             persistent root at s = 0).
         nu0: NU at zero delay; nu_origin: NU at the slice origin (fixed delays at their values).
@@ -83,7 +84,7 @@ class StabilityMap:
     tau1: np.ndarray
     tau2: np.ndarray
     axes: tuple
-    fix: dict
+    fixed: dict
     nu: np.ndarray
     nu0: int
     nu_origin: int
@@ -99,6 +100,8 @@ class StabilityMap:
     essential_spectrum_nominal: np.ndarray | None = None
     nu_infinite: np.ndarray | None = None
     nu_infinite_nominal: np.ndarray | None = None
+
+    fix = renamed("fixed", "fix")
 
     @property
     def stable(self) -> np.ndarray:
@@ -116,7 +119,7 @@ class StabilityMap:
         of curves, the validation if one ran; for a neutral system strongly_stable and why."""
         nu = np.asarray(self.nu)
         known = nu >= 0
-        out = {"axes": [int(a) for a in self.axes], "fixed": {str(k): float(v) for k, v in self.fix.items()},
+        out = {"axes": [int(a) for a in self.axes], "fixed": {str(k): float(v) for k, v in self.fixed.items()},
                "tau1": [float(self.tau1[0]), float(self.tau1[-1]), int(self.tau1.size)],
                "tau2": [float(self.tau2[0]), float(self.tau2[-1]), int(self.tau2.size)],
                "nu0": int(self.nu0), "nu_origin": int(self.nu_origin),
@@ -135,7 +138,7 @@ class StabilityMap:
         ``points`` default to the system's ``marked_points`` (T1 and T2 for the cart-pendulum rig)
         on a map without fixed delays. Returns a dict of handles."""
         from .._plot.ctcr import plot_stability_map
-        if points is None and not self.fix:
+        if points is None and not self.fixed:
             points, labels = getattr(self.system, "marked_points", (None, labels))
         return plot_stability_map(self, ax=ax, points=points, labels=labels, **kwargs)
 
@@ -367,7 +370,7 @@ def stability_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
     nu = nu_u[np.searchsorted(u1, g1)][:, np.searchsorted(u2, g2)]
 
     curves_win = _curves_for_grid(system, red, loops, g1, g2, wscale, ndiv, fix, free, wmax, n_omega, method)
-    out = StabilityMap(system=system, tau1=g1, tau2=g2, axes=tuple(j + 1 for j in free), fix=fix, nu=nu,
+    out = StabilityMap(system=system, tau1=g1, tau2=g2, axes=tuple(j + 1 for j in free), fixed=fix, nu=nu,
                        nu0=nu0, nu_origin=int(nu_origin), curves=curves_win, zero_root=zero_root,
                        crossings=int(d1.size + d2.size), unresolved=int(bad1 + bad2), **marks)
     if np.any(nu < 0):
@@ -410,7 +413,7 @@ def _stability_map_absent(system, g1, g2, free, fix, gone, nu0, nu_origin, zero_
         line = nu_origin + cum[np.searchsorted(pos[order], grids[p], side="right")]
         nu = np.broadcast_to(line[:, None] if p == 0 else line[None, :], nu.shape).astype(np.int64)
         crossings = int(pos.size)
-    out = StabilityMap(system=system, tau1=g1, tau2=g2, axes=tuple(j + 1 for j in free), fix=fix, nu=nu,
+    out = StabilityMap(system=system, tau1=g1, tau2=g2, axes=tuple(j + 1 for j in free), fixed=fix, nu=nu,
                        nu0=nu0, nu_origin=int(nu_origin), curves=curves_win, zero_root=zero_root,
                        crossings=crossings, unresolved=0)
     if np.any(nu < 0):
@@ -468,7 +471,7 @@ def _not_strongly_stable_map(system, g1, g2, free, fix, ss, n_omega, ndiv, metho
     shape = (g1.size, g2.size)
     with np.errstate(invalid="ignore"):
         inf, inf_nom = rob >= 0, nom >= 0
-    return StabilityMap(system=system, tau1=g1, tau2=g2, axes=tuple(j + 1 for j in free), fix=dict(fix),
+    return StabilityMap(system=system, tau1=g1, tau2=g2, axes=tuple(j + 1 for j in free), fixed=dict(fix),
                         nu=np.full(shape, -1, dtype=np.int64), nu0=int(nu0), nu_origin=-1, curves=curves,
                         zero_root=bool(zero_root), strongly_stable=False, strong_stability=ss.reason,
                         gamma0=ss.gamma0, essential_spectrum_bound=rob.reshape(shape),
@@ -484,7 +487,7 @@ def _empty_curves(system, win, free, fix, why):
     w[list(free)] = np.asarray(win)
     for J, v in fix.items():
         w[J - 1] = v, v
-    return CrossingCurves(system=system, window=w, fix=dict(fix), free=tuple(free), omega_max=float("inf"),
+    return CrossingCurves(system=system, window=w, fixed=dict(fix), free=tuple(free), omega_max=float("inf"),
                           crossing_frequencies=np.zeros((0, 2)), slice_frequencies=np.zeros((0, 2)),
                           crossing_set_exact=False, curves=[], kernel_loops=[], method="none",
                           zero_root=False, settings={"skipped": why})
@@ -509,7 +512,7 @@ def _curves_for_grid(system, red, loops, g1, g2, wscale, ndiv, fix, free, wmax, 
         sl, _ = _slice_crossing_set(red, wmax, n_omega, method)
     else:
         sl = _loop_intervals(red, loops, wscale)
-    return CrossingCurves(system=system, window=win, fix=dict(fix), free=tuple(free), omega_max=wmax,
+    return CrossingCurves(system=system, window=win, fixed=dict(fix), free=tuple(free), omega_max=wmax,
                           crossing_frequencies=np.asarray(full).reshape(-1, 2), slice_frequencies=np.asarray(sl).reshape(-1, 2),
                           crossing_set_exact=bool(exact), curves=curves, kernel_loops=[L.X for L in loops],
                           method="closed-form" if (red.affine and method != "general") else
@@ -533,7 +536,7 @@ def validate_map(smap: StabilityMap, n: int = 32, seed: int = 0, margin: float =
     idx = np.array(sorted(idx))
     m = smap.curves.n_delays
     pts = np.zeros((idx.shape[0], m))
-    for J, v in smap.fix.items():
+    for J, v in smap.fixed.items():
         pts[:, J - 1] = v
     pts[:, smap.axes[0] - 1] = smap.tau1[idx[:, 0]]
     pts[:, smap.axes[1] - 1] = smap.tau2[idx[:, 1]]

@@ -9,6 +9,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .._core.results import renamed
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Curve:
@@ -52,7 +54,8 @@ class CrossingCurves:
     Attributes:
         system: the system.
         window: (m, 2) seconds; a fixed delay J has (v, v).
-        fix: {J: seconds} (1-based) for the delays held fixed (2-D slices of m >= 3 systems).
+        fixed: {J: seconds} (1-based) for the delays held fixed (2-D slices of m >= 3 systems);
+            ``fix`` is a deprecated alias.
         free: 0-based indices of the free delays.
         omega_max: the proven bound on every crossing frequency (rad/s), :func:`omega_bound`.
         crossing_frequencies: (I, 2) rad/s, the whole crossing set of the system (independent of the
@@ -67,7 +70,7 @@ class CrossingCurves:
 
     system: object
     window: np.ndarray
-    fix: dict
+    fixed: dict
     free: tuple
     omega_max: float
     crossing_frequencies: np.ndarray
@@ -78,6 +81,8 @@ class CrossingCurves:
     method: str
     zero_root: bool
     settings: dict = dataclasses.field(default_factory=dict)
+
+    fix = renamed("fixed", "fix")
 
     @property
     def n_delays(self) -> int:

@@ -379,7 +379,7 @@ def write_stability(fh: h5py.Group, smap: StabilityMap) -> None:
     grp.attrs["method"] = cur.method
     grp.attrs["window"] = np.asarray(cur.window, dtype=np.float64)
     grp.attrs["free"] = np.asarray([j + 1 for j in cur.free], dtype=np.int64)
-    grp.attrs["fixed"] = json.dumps({str(k): float(v) for k, v in cur.fix.items()})
+    grp.attrs["fixed"] = json.dumps({str(k): float(v) for k, v in cur.fixed.items()})
     grp.attrs["nu0"] = int(smap.nu0)
     grp.attrs["nu_origin"] = int(smap.nu_origin)
     grp.attrs["zero_root"] = bool(smap.zero_root)
@@ -437,7 +437,7 @@ def _read_stability_group(fh, system, CrossingCurves, Curve, StabilityMap, name=
                             sensitivity=(c["re_ds_dtau"][()] if "re_ds_dtau" in c else np.zeros(tau.shape)) + 0j))
     fix = {int(k): float(v) for k, v in json.loads(g.attrs.get("fixed", "{}")).items()}
     free = tuple(int(v) - 1 for v in g.attrs.get("free", (1, 2)))
-    cc = CrossingCurves(system=system, window=np.asarray(g.attrs["window"]), fix=fix, free=free,
+    cc = CrossingCurves(system=system, window=np.asarray(g.attrs["window"]), fixed=fix, free=free,
                         omega_max=float(g.attrs["omega_max"]),
                         crossing_frequencies=np.asarray(g.attrs["crossing_frequencies"]).reshape(-1, 2),
                         slice_frequencies=np.asarray(g.attrs["crossing_frequencies"]).reshape(-1, 2),
@@ -459,6 +459,6 @@ def _read_stability_group(fh, system, CrossingCurves, Curve, StabilityMap, name=
                          nu_infinite=h["nu_infinite"][()].astype(bool),
                          nu_infinite_nominal=(h["nu_infinite_nominal"][()].astype(bool)
                                               if "nu_infinite_nominal" in h else None))
-    return StabilityMap(system=system, tau1=tau1, tau2=tau2, axes=tuple(j + 1 for j in free), fix=fix, nu=nu,
+    return StabilityMap(system=system, tau1=tau1, tau2=tau2, axes=tuple(j + 1 for j in free), fixed=fix, nu=nu,
                         nu0=int(g.attrs.get("nu0", -1)), nu_origin=int(g.attrs.get("nu_origin", -1)), curves=cc,
                         zero_root=bool(g.attrs.get("zero_root", False)), **marks)

@@ -156,8 +156,8 @@ def plot_stability_map(smap, ax=None, *, points=None, labels=None, arrows: bool 
         title = "CTCR stability map: shaded = stable (NU = 0)"
         if getattr(smap, "strongly_stable", None) is False:
             title = "neutral system, not strongly stable: NU not counted (hatched)"
-        if smap.fix:
-            title += "  (" + ", ".join(f"$\\tau_{j}$ = {v * MS:g} {unit}" for j, v in sorted(smap.fix.items())) + ")"
+        if smap.fixed:
+            title += "  (" + ", ".join(f"$\\tau_{j}$ = {v * MS:g} {unit}" for j, v in sorted(smap.fixed.items())) + ")"
     ax.set_title(title, fontsize=10)
     if legend:
         from matplotlib.lines import Line2D

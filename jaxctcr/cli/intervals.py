@@ -86,7 +86,7 @@ def run(args) -> int:
         cli._print_json(out)
         return 0
     j = res.delay
-    fixed = ", ".join(f"tau{k} = {v:g} s" for k, v in sorted(res.fix.items()))
+    fixed = ", ".join(f"tau{k} = {v:g} s" for k, v in sorted(res.fixed.items()))
     print(f"tau{j} in [{lo:g}, {hi:g}] s" + (f" ({fixed})" if fixed else "")
           + (": s = 0 is a root at every delay (nothing is asymptotically stable)" if res.zero_root else ""))
     for a, b, n in zip(res.edges[:-1], res.edges[1:], res.nu):
