@@ -62,10 +62,12 @@ def _run_roots(args):
                 print(f"tau = {_delays(o['tau'])}   UNKNOWN (not certified): {o['diagnosis']}")
                 for r in o["candidates"]:
                     print(f"   uncertified candidate s = {r['re']:+.10f} + {abs(r['im']):.10f}i")
+        from .._core.errors import Diagnosis
+
         reasons = {}
         for o in out:
             if not o["verified"]:
-                code = o["diagnosis"].split(":")[0]
+                code = Diagnosis.of(o["diagnosis"]).value
                 reasons[code] = reasons.get(code, 0) + 1
         print(_unknown_line(unknown, reasons))
     if args.plot:                      # after the output: a failed figure loses none of it
