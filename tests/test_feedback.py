@@ -74,6 +74,9 @@ def test_system_file_is_strict():
     assert feedback_from_json(good).n_delays == 1
     with pytest.raises(jaxctcr.SystemFileError, match="unknown field 'gain'.*did you mean 'gains'"):
         feedback_from_json({**good, "gain": 1})
+    with pytest.raises(jaxctcr.SystemFileError, match="unknown field 'zzz'") as exc:   # nothing close: no guess
+        feedback_from_json({**good, "zzz": 1})
+    assert "did you mean" not in str(exc.value) and "the fields are kind, A, B, gains, C" in str(exc.value)
     with pytest.raises(jaxctcr.SystemFileError, match="missing field 'gains'"):
         feedback_from_json({k: v for k, v in good.items() if k != "gains"})
     with pytest.raises(jaxctcr.SystemFileError, match=r"B must have 2 rows"):

@@ -19,7 +19,6 @@ entries). Parsing is strict: an unknown field is refused with the nearest known 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 from typing import TYPE_CHECKING, Any, Sequence
 
@@ -30,6 +29,7 @@ import numpy as np
 
 # the private system layer, in one place
 from . import system as _S
+from .validate import did_you_mean
 
 DelaySystem = _S.DelaySystem
 SystemFileError = _S.SystemFileError
@@ -179,10 +179,9 @@ def _refuse_unknown(data: dict, source: str) -> None:
     known = FEEDBACK_FIELDS + tuple(_S.METADATA_FIELDS)
     for key in data:
         if key not in known:
-            near = difflib.get_close_matches(str(key), known, n=1, cutoff=0.5)
-            hint = f"did you mean '{near[0]}'? " if near else ""
-            raise SystemFileError(f"{source}: unknown field '{key}' in a 'feedback' system ({hint}the fields are "
-                                  f"{', '.join(FEEDBACK_FIELDS)}; free text: {', '.join(_S.METADATA_FIELDS)})")
+            raise SystemFileError(f"{source}: unknown field '{key}' in a 'feedback' system{did_you_mean(key, known)}: "
+                                  f"the fields are {', '.join(FEEDBACK_FIELDS)}; free text: "
+                                  f"{', '.join(_S.METADATA_FIELDS)}")
 
 
 def _rows(v, where: str, source: str, shape: str, cols: int | None = None, vector_ok: bool = False):
