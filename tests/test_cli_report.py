@@ -78,6 +78,20 @@ def test_map_knows_the_rig_inherent_delays(tmp_path, capsys):
     lines = text.strip().splitlines()
     assert f"at tau = {_delays(best)} reachable with the inherent delays (0.007, 0.007) s" in lines[0]
     assert lines[-1] == "unknown points: 0"
+    # `jaxctcr info` shows the attribute as the file holds it (text and JSON); a file without it, none
+    rc, text, _ = _run(capsys, "info", out)
+    assert rc == 0 and "  inherent: [0.007, 0.007]" in text.splitlines()
+    rc, text, _ = _run(capsys, "info", out2, "--json")
+    assert json.loads(text)["inherent"] == [0.0, 0.0]
+    with h5py.File(out3, "a") as fh:
+        del fh.attrs["inherent"]
+    rc, text, _ = _run(capsys, "info", out3, "--json")
+    assert rc == 0 and "inherent" not in json.loads(text)
+    for bad in ("[0.007]", "[0.007, -1]", "[0.007, true]", "[1e400, 0]", "{\"T1\": 0}"):
+        with h5py.File(out3, "a") as fh:
+            fh.attrs["inherent"] = bad
+        rc, _, err = _run(capsys, "info", out3)
+        assert rc == 2 and "attribute 'inherent'" in err and "Traceback" not in err, (bad, err)
 
 
 def test_map_of_other_systems_has_no_inherent_delays_unless_given(tmp_path, capsys):
@@ -127,3 +141,32 @@ def test_api_default_mode_is_the_cli_default():
     assert d.settings["requested_mode"] == "auto" and d.settings["mode"] == mode
     ref = jaxctcr.dominant_map(rig, [0.0, 0.02], [0.0, 0.02], mode=mode, progress=False)
     np.testing.assert_array_equal(d.rightmost, ref.rightmost)
+
+
+def test_a_reader_that_closes_early_ends_the_program_quietly():
+    """``jaxctcr curves ... --json | head -c 200``: no traceback, no message, the shell's status for
+    a closed pipe (141); the bytes read are the start of the very JSON the verb prints."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "jaxctcr.cli", "curves", "cart-pendulum", "--window", "0:0.18", "0:0.17", "--json"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    head = p.stdout.read(200)                  # a reader that wants 200 bytes of megabytes, then closes
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=300) == 141, err
+    assert head.startswith(b'{"crossing_frequencies": [[3.95138')       # the rig's set starts at 3.95138 rad/s
+    assert "Traceback" not in err and "Broken pipe" not in err and "Exception ignored" not in err, err
+
+
+def test_a_broken_pipe_elsewhere_is_an_error(capsys, monkeypatch):
+    """Only stdout's reader going away is quiet: a broken pipe of anything else (the rig's socket)
+    is reported like any other OSError."""
+    from jaxctcr.cli import curves
+
+    def broken(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(curves, "_run_curves", broken)         # (the parser is built at each main())
+    rc, _, err = _run(capsys, "curves", "cart-pendulum", "--window", "0:0.18", "0:0.17")
+    assert rc == 2 and "error: [Errno 32] Broken pipe" in err

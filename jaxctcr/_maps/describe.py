@@ -5,6 +5,7 @@ ledger it reads, so that neither of them imports the other."""
 from __future__ import annotations
 
 import json
+import math
 import os
 
 import numpy as np
@@ -57,6 +58,26 @@ def _attr(v):
     return v
 
 
+def _inherent_attr(fh, path):
+    """The map's attribute ``inherent`` (``jaxctcr map --inherent``): the inherent delays of the two
+    axes, seconds, as a list of two numbers >= 0; None where the file has none."""
+    v = json_attr(fh, "inherent", path, ResultFileError, types=(list,), finite=True)
+    if v is None:
+        return None
+    def seconds(t) -> bool:
+        if isinstance(t, bool) or not isinstance(t, (int, float)):
+            return False
+        try:
+            return math.isfinite(float(t)) and t >= 0
+        except OverflowError:
+            return False
+
+    if len(v) != 2 or not all(seconds(t) for t in v):
+        raise ResultFileError(f"{path}: attribute 'inherent' must be a list of the two axes' inherent delays "
+                              f"(seconds >= 0), e.g. [0.007, 0.007]; got {json.dumps(v)[:80]}")
+    return [float(t) for t in v]
+
+
 def describe_file(path: str | os.PathLike) -> dict:
     """A JSON-able summary of a jaxctcr result file (map, sweep checkpoint, simulation, ...).
 
@@ -86,6 +107,9 @@ def describe_file(path: str | os.PathLike) -> dict:
             info["grid"] = {"tau1": [float(t1.min()), float(t1.max()), int(t1.size)],
                             "tau2": [float(t2.min()), float(t2.max()), int(t2.size)],
                             "axes": list(axes), "fixed": {str(k): v for k, v in fixed.items()}}
+            inherent = _inherent_attr(fh, path)
+            if inherent is not None:
+                info["inherent"] = inherent
         if kind == "map" and "tau1" in fh and "rightmost_re" in fh and progress is None:
             re = read(fh, "rightmost_re", path, err, kinds="f")
             im = read(fh, "rightmost_im", path, err, kinds="f")

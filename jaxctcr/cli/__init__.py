@@ -141,6 +141,34 @@ def _keep_freed_memory() -> None:
     mallopt(-1, 1 << 30)        # M_TRIM_THRESHOLD: the heap's top is trimmed beyond 1 GiB free only
 
 
+#: The exit status when the reader of the output went away (``jaxctcr curves ... | head``): 128 +
+#: SIGPIPE, what a shell reports for a program a closed pipe ended.
+BROKEN_PIPE_STATUS = 141
+
+
+def _stdout_reader_gone() -> bool:
+    """Whether stdout is a pipe whose reader closed it (a broken pipe elsewhere, e.g. the rig's
+    socket, is an error like any other)."""
+    import select
+
+    try:
+        poll = select.poll()
+        poll.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poll.poll(0))
+    except (AttributeError, OSError, ValueError):
+        return False
+
+
+def _reader_gone(as_program: bool) -> int:
+    """Stop quietly when stdout's reader closed the pipe: no traceback, no message (the reader asked
+    for no more); the rest of the output goes to the null device, so the interpreter's last flush
+    does not fail again."""
+    if as_program:
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    return BROKEN_PIPE_STATUS
+
+
 def main(argv=None) -> int:
     import warnings
 
@@ -156,12 +184,17 @@ def main(argv=None) -> int:
         warnings.showwarning = _warning_line(verb)
         token = common._COMMAND_CONTEXTS.set(stack)
         try:
-            return int(args.func(args) or 0)
+            status = int(args.func(args) or 0)
+            if as_program:
+                sys.stdout.flush()              # a closed pipe shows here, not at the interpreter's exit
+            return status
         except KeyboardInterrupt as exc:
             hint = getattr(exc, "checkpoint_hint", "")
             print(f"jaxctcr {verb}: interrupted" + (f"; {hint}" if hint else ""), file=sys.stderr)
             return 130
         except Exception as exc:
+            if isinstance(exc, BrokenPipeError) and _stdout_reader_gone():
+                return _reader_gone(as_program)
             hint = getattr(exc, "checkpoint_hint", "")
             tail = f"; {hint}" if hint else ""
             if isinstance(exc, MemoryError) or "RESOURCE_EXHAUSTED" in str(exc)[:200]:

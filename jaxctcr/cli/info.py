@@ -32,7 +32,7 @@ def _run_info(args):
                  "continue it with `jaxctcr map ... --resume` (the same arguments) or discard it with --restart"))
     else:
         print(f"{info['file']}: jaxctcr {info['kind']} file (version {info.get('jaxctcr_version')})")
-    for key in ("system", "grid", "stable_fraction", "estimate", "best", "checkpoint", "curves", "tau", "duration",
+    for key in ("system", "grid", "inherent", "stable_fraction", "estimate", "best", "checkpoint", "curves", "tau", "duration",
                 "summary", "settings", "datasets"):
         if key in info:
             print(f"  {key}: {json.dumps(info[key])}")
