@@ -133,6 +133,19 @@ def test_scalar_chain_bound(c):
     assert list(ess.strongly_stable) == [abs(c) < 1] * 3
 
 
+def test_one_delay_zeros_of_the_difference_operator():
+    """D(s) = 1 - 0.25 e^{-2 s tau} + 0.1 e^{-s tau}: a polynomial in z = e^{-s tau} (numpy's roots of
+    the same quadratic, written out here); the chain bound is max -ln|z| / tau."""
+    from jaxctcr._certify.neutral import _one_delay_bound, _operator, one_delay_zeros
+
+    op = _operator(np.array([1.0, 0.1, -0.25]), np.array([[0], [1], [2]]), [0.4])
+    z = np.sort_complex(one_delay_zeros(op))
+    ref = np.sort_complex((-0.1 + np.array([-1.0, 1.0]) * np.sqrt(0.01 + 1.0)) / (2 * -0.25))
+    np.testing.assert_allclose(z, ref, rtol=1e-14)
+    assert np.allclose(1.0 + 0.1 * z - 0.25 * z ** 2, 0.0, atol=1e-14)
+    assert _one_delay_bound(op) == pytest.approx(np.max(-np.log(np.abs(ref))) / 0.4, rel=1e-13)
+
+
 def test_two_delay_robust_and_nominal_bounds():
     from jaxctcr._certify.neutral import essential_spectrum_bound
     sys_ = DelaySystem([[-1.0]], [[[0.2]], [[0.1]]], neutral=[[[0.6]], [[-0.6]]])

@@ -147,14 +147,20 @@ def _dominance_bound(op: _Operator) -> float:
     return hi
 
 
-def _one_delay_bound(op: _Operator) -> float:
-    """Exact for one delay: D is a polynomial in z = e^{-s tau}; Re s = -ln|z| / tau."""
+def one_delay_zeros(op: _Operator) -> np.ndarray:
+    """One delay: D(s) = a0 + sum_k a_k z^k is a polynomial in z = e^{-s tau}; its zeros z (the
+    chains of zeros of D lie at Re s = -ln|z| / tau)."""
     deg = int(op.K[:, 0].max())
     c = np.zeros(deg + 1)
     c[0] += op.a0
     for ak, k in zip(op.a, op.K[:, 0]):
         c[k] += ak
-    z = np.roots(c[::-1])
+    return np.roots(c[::-1])
+
+
+def _one_delay_bound(op: _Operator) -> float:
+    """Exact for one delay: the rightmost chain, Re s = max -ln|z| / tau over the zeros z of D."""
+    z = one_delay_zeros(op)
     if z.size == 0:
         return -math.inf
     return float(np.max(-np.log(np.abs(z)))) / float(op.tau_v[0])

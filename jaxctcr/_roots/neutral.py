@@ -19,7 +19,7 @@ from .._core.system import is_neutral, refuse_neutral as refuse  # noqa: F401  (
 from .._runtime.batching import pad_rows as _pad_rows, pow2_bucket as _pow2_bucket
 from .polish import ORDER_LADDER, _fold_and_dedupe, _polish_batch, _weights, cluster_detail, report_uncertified
 from .._core.results import RightmostRoots
-from .._certify.neutral import NEUTRAL_MARGIN, _operator, essential_spectrum_bound, walk_counts
+from .._certify.neutral import NEUTRAL_MARGIN, _operator, essential_spectrum_bound, one_delay_zeros, walk_counts
 
 
 # --------------------------------------------------------------------------------------------
@@ -87,12 +87,7 @@ def _chain_side(qp, a, K, tau, C):
     op = _operator(a, K, tau)
     if op.a.size == 0 or op.K.shape[1] != 1:
         return ""
-    deg = int(op.K[:, 0].max())
-    c = np.zeros(deg + 1)
-    c[0] += op.a0
-    for ak, k in zip(op.a, op.K[:, 0]):
-        c[k] += ak
-    z = np.roots(c[::-1])
+    z = one_delay_zeros(op)
     zr = z[np.argmin(np.abs(z))]
     T = float(op.tau_v[0])
     h = qp.exponents @ np.asarray(tau, dtype=np.float64)
