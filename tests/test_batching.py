@@ -35,7 +35,7 @@ def test_pow2_bucket_is_the_ladder_of_the_certificate_roots_and_matrix_paths():
 def test_the_crossing_kernels_pad_with_the_shared_helpers():
     from jaxctcr._ctcr.kernels import BUCKETS, _bucket, _padded
 
-    assert [_bucket(n) for n in (1, 256, 257, 20000)] == [256, 256, 2048, 16384]
+    assert [_bucket(n) for n in (1, 2048, 2049, 20000)] == [2048, 2048, 16384, 16384]
     calls = []
 
     def fn(c, x):
@@ -44,3 +44,19 @@ def test_the_crossing_kernels_pad_with_the_shared_helpers():
 
     out = _padded(fn, 20000, (2.0,), (np.arange(20000.0),))
     assert calls == [16384, 16384] and (out == 2.0 * np.arange(20000.0)).all()
+
+
+def test_one_chunk_size_on_the_cpu_so_every_batch_kernel_compiles_once():
+    """With no chunk given, a Runner on the CPU calls its kernels at one size only (what
+    :func:`jaxctcr._maps.preload.preload` builds); an explicit chunk keeps its 8x ladder."""
+    import jax
+
+    from jaxctcr._runtime.batching import CPU_CHUNK, DEVICE_CHUNK, Runner, default_chunk
+
+    assert jax.default_backend() == "cpu"
+    r = Runner(None)
+    assert r.chunk == CPU_CHUNK == default_chunk() and r.sizes() == (CPU_CHUNK,)
+    assert {r._bucket(P) for P in (1, 511, 2048, 2049, 10**6)} == {CPU_CHUNK}
+    big = Runner(None, DEVICE_CHUNK)
+    assert big.sizes() == (DEVICE_CHUNK, DEVICE_CHUNK // 8)
+    assert {big._bucket(P) for P in (1, 2048, 2049, 10**6)} == set(big.sizes())

@@ -151,10 +151,10 @@ def test_certified_grid_with_boxes_equals_the_per_point_certificate(rig, monkeyp
     g1, g2 = np.linspace(0, 0.18, 1000), np.linspace(0, 0.17, 1000)
     for i0, j0 in ((0, 0), (430, 400)):
         pts = jaxctcr.delay_grid(2, g1[i0:i0 + 60], g2[j0:j0 + 54])[0]
-        fb = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+        fb = F.fast_rightmost_grid(rig, pts, mode="certified")
         with monkeypatch.context() as mp:
             mp.setattr(F, "GRID_BOX_MIN", F.GRID_BOX ** 2 + 1)         # no boxes: the per-point walks
-            fp = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+            fp = F.fast_rightmost_grid(rig, pts, mode="certified")
         assert fp.info["certificate_box_points"] == 0 and fp.info["certificate_boxes"] == 0
         n_box = fb.info["certificate_box_points"]
         assert n_box >= 0.4 * pts.shape[0] * pts.shape[1], n_box        # 100 % and 53 % when written
@@ -211,7 +211,7 @@ def test_points_with_every_tracked_root_right_of_0_skip_walk_1(rig, monkeypatch)
 
     monkeypatch.setattr(F, "GRID_BOX_MIN", F.GRID_BOX ** 2 + 1)
     monkeypatch.setattr(F, "_walk_counts", spy)
-    g = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    g = F.fast_rightmost_grid(rig, pts, mode="certified")
     re = g.candidates.real
     beyond = (np.all(~np.isfinite(re) | (re > 0), axis=2) & np.isfinite(re[:, :, 0]) & ~g.recomputed)
     assert beyond.sum() >= 300, beyond.sum()
@@ -315,11 +315,11 @@ def test_certified_grid_resumes_the_points_of_failed_boxes(rig, monkeypatch):
         return out
 
     monkeypatch.setattr(F, "_walk_counts", spy)
-    fr = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    fr = F.fast_rightmost_grid(rig, pts, mode="certified")
     with_resume = sum(passes)
     passes.clear()
     monkeypatch.setattr(F, "GRID_RESUME", False)
-    fn = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    fn = F.fast_rightmost_grid(rig, pts, mode="certified")
     assert fn.info["certificate_resumed_points"] == 0
     n_res = fr.info["certificate_resumed_points"]
     assert n_res >= 200, n_res
@@ -332,11 +332,11 @@ def test_certified_grid_resumes_the_points_of_failed_boxes(rig, monkeypatch):
     # lines from w = 0: past 1, none resumes (the grid without resuming); at 0, every one may
     monkeypatch.setattr(F, "GRID_RESUME", True)
     monkeypatch.setattr(F, "GRID_RESUME_FROM", 1.01)
-    f1 = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    f1 = F.fast_rightmost_grid(rig, pts, mode="certified")
     assert f1.info["certificate_resumed_points"] == 0
     assert np.array_equal(f1.certificate_line, fn.certificate_line, equal_nan=True)
     monkeypatch.setattr(F, "GRID_RESUME_FROM", 0.0)
-    f0 = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    f0 = F.fast_rightmost_grid(rig, pts, mode="certified")
     assert f0.info["certificate_resumed_points"] >= n_res
     for name in ("roots", "nu", "verified"):
         assert np.array_equal(getattr(f0, name), getattr(fn, name), equal_nan=True), name
@@ -374,7 +374,7 @@ def test_nu_walks_in_boxes_equal_the_per_point_walks_on_re_s_0(rig, monkeypatch)
         return real(qp, taus, sigma, **kw)
 
     monkeypatch.setattr(F, "_walk_counts", spy)
-    fb = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    fb = F.fast_rightmost_grid(rig, pts, mode="certified")
     assert sum(zero_boxes) >= 20, zero_boxes
     second = fb.info["certificate_second_walks"]
     assert second >= 200, second
@@ -384,7 +384,7 @@ def test_nu_walks_in_boxes_equal_the_per_point_walks_on_re_s_0(rig, monkeypatch)
                     max_passes=F.GRID_AP_PASSES)
 
     monkeypatch.setattr(F._GridRun, "_nu_walks", one_by_one)
-    fp = F.fast_rightmost_grid(rig, pts, mode="certified", chunk=512)
+    fp = F.fast_rightmost_grid(rig, pts, mode="certified")
     for name in ("roots", "nu", "verified", "recomputed", "certificate_line"):
         assert np.array_equal(getattr(fb, name), getattr(fp, name), equal_nan=True), name
     unstable = np.nonzero((fb.nu.reshape(-1) > 0) & fb.verified.reshape(-1))[0]

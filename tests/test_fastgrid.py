@@ -17,7 +17,7 @@ from jaxctcr._charfun.quasipoly import qp_arrays, x64
 from jaxctcr._charfun.realce import _sincos
 
 TOL = 1e-8
-CHUNK = 512          # one small static chunk: few compilations in the test process
+CHUNK = None         # the default chunk: the kernels every other test and the CLI compile too
 
 
 def rig_grid(n=60):
@@ -246,8 +246,8 @@ def test_preload_loads_the_signatures_the_grid_then_calls(rig, monkeypatch):
 
     from jaxctcr._maps.preload import preload
 
-    n_loaded = preload(rig, chunk=2048)
-    assert n_loaded >= 20
+    n_loaded = preload(rig)
+    assert n_loaded == 14          # 8 kernels at the CPU's one chunk size, 4 of the box stage, 2 coarse
     seen, robust = [], [False]
     orig_call, orig_fill = _cache.CachedKernel.__call__, F._GridRun.robust_fill
 
@@ -266,7 +266,7 @@ def test_preload_loads_the_signatures_the_grid_then_calls(rig, monkeypatch):
 
     monkeypatch.setattr(_cache.CachedKernel, "__call__", spy)
     monkeypatch.setattr(F._GridRun, "robust_fill", fill)
-    g = F.fast_rightmost_grid(rig, rig_grid(70), mode="certified", chunk=2048, progress=False)
+    g = F.fast_rightmost_grid(rig, rig_grid(70), mode="certified", progress=False)
     assert g.verified.all()
     names = {name for name, _, _ in seen}
     assert {"_refine_pair_batch", "_walk_ball_batch", "_walk_batch", "_box_features_batch", "_line_batch",

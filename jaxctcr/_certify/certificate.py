@@ -42,8 +42,6 @@ AP_MAX_PASSES = 16384
 #: The first AP_EVEN_PASSES passes all have AP_STEPS steps (finished walks leave after each, so a
 #: point runs at most AP_STEPS - 1 steps more than it needs: most need 40-170 on the rig window).
 AP_EVEN_PASSES = 8
-#: Points per kernel call (static shape; padded).
-DEFAULT_CHUNK = 16384
 
 
 def _p0_roots(qp_np) -> jnp.ndarray:
@@ -200,7 +198,7 @@ def _walk_count_batch(coeffs, exponents, p0_roots, taus, sigma, omega_max, z):
         taus, sigma, omega_max, z)
 
 
-def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
+def _walk_counts(qp_np, taus, sigma, *, mesh=None, chunk: int | None = None,
                  steps: int = AP_STEPS, max_passes: int = AP_MAX_PASSES, bar=None, ball=None, start=None,
                  states: bool = False):
     """Rigorous number of roots with Re s > sigma at each point (P, m); internal codes -1 where
@@ -315,7 +313,7 @@ def _no_states(P: int):
 
 
 @with_x64
-def certify_counts(system, taus, sigma, *, mesh=None, chunk: int = DEFAULT_CHUNK,
+def certify_counts(system, taus, sigma, *, mesh=None, chunk: int | None = None,
                    steps: int = AP_STEPS, max_passes: int = AP_MAX_PASSES, bar=None):
     """Rigorous number of roots with Re s > sigma at delay points taus (P, m).
 

@@ -64,7 +64,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._charfun.realce import _ce_ds2_line, _hpoly
+from .._charfun.realce import _ce_ds2_line, _hpoly, over_terms
 
 #: Adaptive steps in a walk's first pass (later passes grow 4x every two passes, up to
 #: AP_PASS_CAP steps).
@@ -100,14 +100,14 @@ def _line_factors(coeffs, absp, h, weights):
     sum_k weights_k (|p_k'''| + 3 h_k |p_k''| + 3 h_k^2 |p_k'| + h_k^3 |p_k|) (absolute coefficients:
     a bound over |s| <= r on the line when evaluated at r), summed over the terms (one Horner per
     step instead of one per term and derivative)."""
-    scale = jnp.abs(coeffs[0])
-    third = absp[3, 0]
-    for k in range(1, coeffs.shape[0]):
+    def term(k, acc):
+        scale, third = acc
         hk = h[k]
-        scale = scale + jnp.abs(coeffs[k]) * weights[k]
-        third = third + weights[k] * (absp[3, k] + 3.0 * hk * absp[2, k] + 3.0 * hk * hk * absp[1, k]
-                                      + hk * hk * hk * absp[0, k])
-    return scale, third
+        return (scale + jnp.abs(coeffs[k]) * weights[k],
+                third + weights[k] * (absp[3, k] + 3.0 * hk * absp[2, k] + 3.0 * hk * hk * absp[1, k]
+                                      + hk * hk * hk * absp[0, k]))
+
+    return over_terms(coeffs.shape[0], term, (jnp.abs(coeffs[0]), absp[3, 0]))
 
 
 def _expm1_bound(x):
@@ -123,10 +123,10 @@ def _box_perturbation(absp, weights, delta, r):
     """E(r) = sum_{k>=1} e^{-sigma h_k} |p_k|(r) (e^{r delta_k} - 1) (module docstring, "one walk
     for a box of delays"): a bound on |CE(s'; tau') - CE(s'; tau)| over |s'| <= r on the line and
     every tau' of the box |h'_k - h_k| <= delta_k (weights = e^{-sigma h})."""
-    e = jnp.zeros_like(r)
-    for k in range(1, absp.shape[1]):
-        e = e + weights[k] * _hpoly(absp[0, k], r) * _expm1_bound(r * delta[k])
-    return e
+    def term(k, e):
+        return e + weights[k] * _hpoly(absp[0, k], r) * _expm1_bound(r * delta[k])
+
+    return over_terms(absp.shape[1], term, jnp.zeros_like(r))
 
 
 def _step_length(third, sigma, w, a, b, q, dray, box=None):

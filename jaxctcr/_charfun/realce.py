@@ -1,15 +1,35 @@
 """Real-arithmetic single-point kernels of the characteristic quasi-polynomial (eq. (20)).
 
-CE(s; tau) = sum_k p_k(s) e^{-s h_k} and dCE/ds at s = x + iy in real arithmetic, Horner form,
-terms unrolled: the form the grid continuation (:mod:`jaxctcr._maps.fastgrid`) and the rigorous
-argument-principle walk (:mod:`jaxctcr._certify.certificate`) evaluate millions of times. The complex
-twin used by the per-point path is :mod:`jaxctcr._charfun.quasipoly`; tests check that the two agree.
+CE(s; tau) = sum_k p_k(s) e^{-s h_k} and dCE/ds at s = x + iy in real arithmetic, Horner form:
+the form the grid continuation (:mod:`jaxctcr._maps.fastgrid`) and the rigorous argument-principle
+walk (:mod:`jaxctcr._certify.certificate`) evaluate millions of times. The complex twin used by the
+per-point path is :mod:`jaxctcr._charfun.quasipoly`; tests check that the two agree.
+
+The sum over the terms (:func:`over_terms`) is unrolled for up to TERM_UNROLL delayed terms (one
+fused loop body: the fastest code for the rig's 3 terms or an 8-state chain's 6) and a ``lax``
+loop, TERM_UNROLL terms per iteration, beyond: the traced size, and so the compile time, then no
+longer grows with the number of terms (a dense 8-state two-delay system has 45 terms: unrolled, one
+Newton kernel compiled in 22 s and ran 4.6x slower than the loop, which compiles in under 3 s).
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+
+#: Delayed terms summed in unrolled code; more are summed by a loop (module docstring).
+TERM_UNROLL = 8
+
+
+def over_terms(K: int, body, acc):
+    """``acc = body(k, acc)`` for the delayed terms k = 1..K-1, in order: unrolled (k a Python int)
+    for up to TERM_UNROLL of them, else a ``lax.fori_loop`` unrolled TERM_UNROLL-fold (k traced)."""
+    if K - 1 <= TERM_UNROLL:
+        for k in range(1, K):
+            acc = body(k, acc)
+        return acc
+    return jax.lax.fori_loop(1, K, body, acc, unroll=TERM_UNROLL)
 
 # sin and cos together (fdlibm's Cody-Waite reduction by pi/2 in three parts and its kernel
 # polynomials on [-pi/4, pi/4]): within 1 ulp of libm for |x| < 1e6, ~10x cheaper than XLA's
@@ -54,53 +74,47 @@ def _ce_ds(coeffs, h, x, y):
     coeffs (K, n+1) highest degree first, term 0 delay-free; h (K,) the term delays.
     Returns (fr, fi, gr, gi, scale)."""
     K, n1 = coeffs.shape
-    trig = [None]
-    mags = [None]
-    for k in range(1, K):
-        mag = jnp.exp(-x * h[k])
-        sn, cs = _sincos(y * h[k])
-        trig.append((mag * cs, -mag * sn))
-        mags.append(mag)
     r = jnp.sqrt(x * x + y * y)
-    fr = fi = gr = gi = scale = None
-    for k in range(K):
-        pr, pi, dr, di = _horner_real([coeffs[k, i] for i in range(n1)], x, y)
-        # backward-error scale of the term: sum_i |c_ki| |s|^i |e^{-s h_k}| (see
-        # jaxctcr._charfun.quasipoly.characteristic_and_ds)
-        a = _hpoly(jnp.abs(coeffs[k]), r)
-        if k == 0:
-            tr, ti, qr, qi = pr, pi, dr, di
-        else:
-            er, ei = trig[k]
-            tr, ti = pr * er - pi * ei, pr * ei + pi * er
-            ur, ui = dr - h[k] * pr, di - h[k] * pi
-            qr, qi = ur * er - ui * ei, ur * ei + ui * er
-            a = a * mags[k]
-        if k == 0:
-            fr, fi, gr, gi, scale = tr, ti, qr, qi, a
-        else:
-            fr, fi, gr, gi, scale = fr + tr, fi + ti, gr + qr, gi + qi, scale + a
-    return fr, fi, gr, gi, scale
+    # term 0 (delay-free); the backward-error scale of a term: sum_i |c_ki| |s|^i |e^{-s h_k}| (see
+    # jaxctcr._charfun.quasipoly.characteristic_and_ds)
+    pr, pi, dr, di = _horner_real([coeffs[0, i] for i in range(n1)], x, y)
+    acc = (pr, pi, dr, di, _hpoly(jnp.abs(coeffs[0]), r))
+
+    def term(k, acc):
+        fr, fi, gr, gi, scale = acc
+        row, hk = coeffs[k], h[k]
+        mag = jnp.exp(-x * hk)
+        sn, cs = _sincos(y * hk)
+        er, ei = mag * cs, -mag * sn
+        pr, pi, dr, di = _horner_real([row[i] for i in range(n1)], x, y)
+        tr, ti = pr * er - pi * ei, pr * ei + pi * er
+        ur, ui = dr - hk * pr, di - hk * pi
+        qr, qi = ur * er - ui * ei, ur * ei + ui * er
+        return fr + tr, fi + ti, gr + qr, gi + qi, scale + _hpoly(jnp.abs(row), r) * mag
+
+    return over_terms(K, term, acc)
 
 
 def _ce_ds_line(coeffs, h, mags, scale_poly, x, y):
     """:func:`_ce_ds` on a vertical line Re s = x where the per-line factors are known:
     mags (K,) = e^{-x h_k} (mags[0] unused) and scale_poly (n+1,) = sum_k |c_k| mags_k (so the
     scale is one Horner). CE and dCE/ds are computed exactly as by :func:`_ce_ds` (the same
-    operations, bit for bit); the scale may differ from it by rounding."""
+    operations); the scale may differ from it by rounding."""
     K, n1 = coeffs.shape
-    fr = fi = gr = gi = None
-    for k in range(K):
-        pr, pi, dr, di = _horner_real([coeffs[k, i] for i in range(n1)], x, y)
-        if k == 0:
-            fr, fi, gr, gi = pr, pi, dr, di
-            continue
-        sn, cs = _sincos(y * h[k])
+    pr, pi, dr, di = _horner_real([coeffs[0, i] for i in range(n1)], x, y)
+
+    def term(k, acc):
+        fr, fi, gr, gi = acc
+        row, hk = coeffs[k], h[k]
+        pr, pi, dr, di = _horner_real([row[i] for i in range(n1)], x, y)
+        sn, cs = _sincos(y * hk)
         er, ei = mags[k] * cs, -mags[k] * sn
         tr, ti = pr * er - pi * ei, pr * ei + pi * er
-        ur, ui = dr - h[k] * pr, di - h[k] * pi
+        ur, ui = dr - hk * pr, di - hk * pi
         qr, qi = ur * er - ui * ei, ur * ei + ui * er
-        fr, fi, gr, gi = fr + tr, fi + ti, gr + qr, gi + qi
+        return fr + tr, fi + ti, gr + qr, gi + qi
+
+    fr, fi, gr, gi = over_terms(K, term, (pr, pi, dr, di))
     return fr, fi, gr, gi, _hpoly(scale_poly, jnp.sqrt(x * x + y * y))
 
 
@@ -124,20 +138,21 @@ def _ce_ds2_line(coeffs, h, mags, scale_poly, x, y):
     """:func:`_ce_ds_line` with the second derivative: (fr, fi, gr, gi, g2r, g2i, scale), where
     d^2 CE / ds^2 = sum_k (p_k'' - 2 h_k p_k' + h_k^2 p_k) e^{-s h_k}."""
     K, n1 = coeffs.shape
-    fr = fi = gr = gi = qr = qi = None
-    for k in range(K):
-        pr, pi, dr, di, er, ei = _horner_real2([coeffs[k, i] for i in range(n1)], x, y)
-        if k == 0:
-            fr, fi, gr, gi, qr, qi = pr, pi, dr, di, er, ei
-            continue
-        sn, cs = _sincos(y * h[k])
+    first = _horner_real2([coeffs[0, i] for i in range(n1)], x, y)
+
+    def term(k, acc):
+        fr, fi, gr, gi, qr, qi = acc
+        row, hk = coeffs[k], h[k]
+        pr, pi, dr, di, er, ei = _horner_real2([row[i] for i in range(n1)], x, y)
+        sn, cs = _sincos(y * hk)
         cr, ci = mags[k] * cs, -mags[k] * sn
-        hk = h[k]
         ur, ui = dr - hk * pr, di - hk * pi
         vr, vi = er - 2.0 * hk * dr + hk * hk * pr, ei - 2.0 * hk * di + hk * hk * pi
-        fr, fi = fr + pr * cr - pi * ci, fi + pr * ci + pi * cr
-        gr, gi = gr + ur * cr - ui * ci, gi + ur * ci + ui * cr
-        qr, qi = qr + vr * cr - vi * ci, qi + vr * ci + vi * cr
+        return (fr + pr * cr - pi * ci, fi + pr * ci + pi * cr,
+                gr + ur * cr - ui * ci, gi + ur * ci + ui * cr,
+                qr + vr * cr - vi * ci, qi + vr * ci + vi * cr)
+
+    fr, fi, gr, gi, qr, qi = over_terms(K, term, first)
     return fr, fi, gr, gi, qr, qi, _hpoly(scale_poly, jnp.sqrt(x * x + y * y))
 
 

@@ -194,9 +194,10 @@ _affine_margin_batch = CachedKernel(_affine_margin_arrays)
 _affine_kernel2_batch = CachedKernel(_affine_kernel2_arrays)
 
 
-#: Static batch sizes of the vmapped kernels (few shapes, so few compilations); larger batches are
-#: processed in chunks of the largest.
-BUCKETS = (256, 2048, 16384)
+#: Static batch sizes of the vmapped kernels (few shapes, so few compilations: a map's curves and
+#: cross-check all fit the first, so each kernel compiles once); larger batches are processed in
+#: chunks of the largest.
+BUCKETS = (2048, 16384)
 
 
 def _bucket(n: int) -> int:

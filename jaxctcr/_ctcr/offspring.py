@@ -34,7 +34,7 @@ def _shift_range(X, lo, hi):
     return klo, khi
 
 
-#: Rows of one projection call (buckets 256 and 2048 of :data:`jaxctcr._ctcr.kernels.BUCKETS`):
+#: Rows of one projection call (the first bucket of :data:`jaxctcr._ctcr.kernels.BUCKETS`):
 #: small enough that the padding of a batch wastes little and that n = 50 matrices fit in memory.
 PROJECT_CHUNK = 2048
 

@@ -67,7 +67,7 @@ _sens_batch = CachedKernel(_sens_arrays)
 
 
 #: Static batch sizes of the sensitivity kernel (the crossing sweep's; one compilation each).
-_BUCKETS = (256, 2048, 16384)
+_BUCKETS = (2048, 16384)
 
 
 def _bucketed(qp, omega, taus):

@@ -53,7 +53,7 @@ import numpy as np
 from .._runtime.batching import Runner, to_device
 from .._runtime.cache import CachedKernel
 from .._core.results import jsonable
-from .._certify.certificate import (DEFAULT_CHUNK, _line_batch, _no_states, _p0_roots, _walk_counts, _walk_start_batch,
+from .._certify.certificate import (_line_batch, _no_states, _p0_roots, _walk_counts, _walk_start_batch,
                            _walk_transfer_batch)
 from .._charfun.quasipoly import qp_arrays, require_f64, with_x64
 from .._runtime.progress import progress_bar, stage_start
@@ -669,7 +669,7 @@ class _GridRun:
 @with_x64
 def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *, mode: str = "fast", keep: int = DEFAULT_KEEP,
                         coarse: int | None = None, iterations: tuple[int, int] = DEFAULT_ITERATIONS,
-                        chunk: int = DEFAULT_CHUNK, mesh: jax.sharding.Mesh | None = None, progress: bool | None = None,
+                        chunk: int | None = None, mesh: jax.sharding.Mesh | None = None, progress: bool | None = None,
                         coarse_stride: tuple | None = None, coarse_order: int | None = None, robust_chunk: int = 1024) -> FastGrid:
     """Rightmost roots on a 2-D grid of delay points by coarse eig + hierarchical Newton.
 
@@ -684,7 +684,7 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
         coarse: minimum number of eig nodes per axis (the coarse stride is a power of two) (default
             None: an eighth of the axis's points, between 9 and 33; see :func:`coarse_nodes_for`).
         iterations: Newton iterations (rounds with stride > 2, the last round) (default (8, 6)).
-        chunk: points per kernel call (default 16384).
+        chunk: points per kernel call (default None: 2048 on the CPU, 16384 on an accelerator or a mesh).
         mesh: a jax.sharding.Mesh; the per-point kernels are shard_mapped over all its axes (default None).
         progress: progress bar (default None: for more than 2e5 points).
         coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests) (default None).

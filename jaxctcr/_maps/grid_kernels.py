@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._charfun.realce import _ce_ds, _horner_real, _sincos
+from .._charfun.realce import _ce_ds, _horner_real, _sincos, over_terms
 from .._roots.axis import AXIS_CLUSTER
 from .._roots.rightmost import RESIDUAL_TOL
 
@@ -29,7 +29,7 @@ DEDUPE_TOL = 1e-6
 
 
 # --------------------------------------------------------------------------------------------
-# Single-point kernels (real arithmetic, Horner, terms unrolled)
+# Single-point kernels (real arithmetic, Horner; the terms summed by realce.over_terms)
 # --------------------------------------------------------------------------------------------
 
 def _newton(coeffs, h, s0, iterations: int):
@@ -104,21 +104,20 @@ def _predict(coeffs, exponents, z, tau_from, tau_to):
     dh = exponents @ (tau_to - tau_from)
     x, y = jnp.real(z), jnp.imag(z)
     K, n1 = coeffs.shape
-    dr_ = di_ = gr = gi = None
-    for k in range(K):
-        pr, pi, qr, qi = _horner_real([coeffs[k, i] for i in range(n1)], x, y)
-        if k > 0:
-            mag = jnp.exp(-x * h[k])
-            sn, cs = _sincos(y * h[k])
-            er, ei = mag * cs, -mag * sn
-            pr, pi = pr * er - pi * ei, pr * ei + pi * er          # p_k e_k
-            ur, ui = qr * er - qi * ei, qr * ei + qi * er          # p_k' e_k
-            qr, qi = ur - h[k] * pr, ui - h[k] * pi                # (p_k' - h_k p_k) e_k
-        tr, ti = pr * dh[k], pi * dh[k]
-        if k == 0:
-            dr_, di_, gr, gi = tr, ti, qr, qi
-        else:
-            dr_, di_, gr, gi = dr_ + tr, di_ + ti, gr + qr, gi + qi
+    pr, pi, gr, gi = _horner_real([coeffs[0, i] for i in range(n1)], x, y)
+
+    def term(k, acc):
+        dr_, di_, gr, gi = acc
+        pr, pi, qr, qi = _horner_real([coeffs[k][i] for i in range(n1)], x, y)
+        mag = jnp.exp(-x * h[k])
+        sn, cs = _sincos(y * h[k])
+        er, ei = mag * cs, -mag * sn
+        pr, pi = pr * er - pi * ei, pr * ei + pi * er          # p_k e_k
+        ur, ui = qr * er - qi * ei, qr * ei + qi * er          # p_k' e_k
+        qr, qi = ur - h[k] * pr, ui - h[k] * pi                # (p_k' - h_k p_k) e_k
+        return dr_ + pr * dh[k], di_ + pi * dh[k], gr + qr, gi + qi
+
+    dr_, di_, gr, gi = over_terms(K, term, (pr * dh[0], pi * dh[0], gr, gi))
     # D = dCE/dtau . dtau = -z * sum_k p_k e_k dh_k ; step = -D / g = z * S / g
     nr, ni = x * dr_ - y * di_, x * di_ + y * dr_
     den = gr * gr + gi * gi

@@ -8,7 +8,7 @@ import functools
 import jax
 import numpy as np
 
-from .._certify.certificate import DEFAULT_CHUNK, _line_batch, _walk_start_batch, _walk_transfer_batch
+from .._certify.certificate import _line_batch, _walk_start_batch, _walk_transfer_batch
 from .._charfun.quasipoly import with_x64
 from .._core.system import as_linear_dde
 from .._runtime.batching import Runner
@@ -17,7 +17,7 @@ from .grid_kernels import _box_check_batch, _box_features_batch, _refine_batch, 
 
 
 @with_x64
-def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK, stop=None) -> int:
+def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int | None = None, stop=None) -> int:
     """Load (or export and compile once) the certified grid's batch kernels for ``system`` at the
     chunk sizes a large grid uses, without computing anything. The map command runs this on the
     idle core while the CTCR regions are computed, so that each kernel's first call in the grid
@@ -46,8 +46,9 @@ def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int = DEFAULT_CHUNK, sto
 
     pt, sc, cx, rt = ((m,), f64), ((), f64), ((), c128), ((K,), c128)
     jobs = []
-    C0 = Runner(None, chunk).chunk
-    for C in (C0, C0 // 8):
+    sizes = Runner(None, chunk).sizes()
+    C0 = sizes[0]
+    for C in sizes:
         jobs += [(_refine_pair_batch, (co, ex, it), per(C, rt, rt, pt, pt, pt), (("keep", K),)),
                  (_refine_batch, (co, ex, it), per(C, rt, rt, pt, pt, pt), (("keep", K),)),
                  (_walk_start_batch, (co, ex, p0), per(C, pt, sc), ()),

@@ -81,15 +81,38 @@ def _compiled(batch_fn, mesh, n_rep: int, static: tuple):
     return jax.jit(wrapped)
 
 
+#: Points per kernel call by default: on the CPU one size only (every batch kernel is compiled
+#: once per process, and a 10^6-point grid runs as fast in chunks of 2048 as of 16384), on an
+#: accelerator or a mesh the larger chunk that keeps the device busy (and its 8x smaller step).
+CPU_CHUNK = 2048
+DEVICE_CHUNK = 16384
+
+
+def default_chunk(mesh=None) -> int:
+    """The chunk a :class:`Runner` uses when it is given none (see :data:`CPU_CHUNK`)."""
+    if mesh is None and jax.default_backend() == "cpu":
+        return CPU_CHUNK
+    return DEVICE_CHUNK
+
+
 class Runner:
     """Runs a batch function over P points in fixed-size chunks (padded), on one device or on a
-    mesh, and returns numpy arrays."""
+    mesh, and returns numpy arrays. ``chunk=None``: :func:`default_chunk`."""
 
-    def __init__(self, mesh, chunk: int):
+    def __init__(self, mesh, chunk: int | None = None):
         self.mesh = mesh
         n_dev = 1 if mesh is None else int(mesh.devices.size)
         self.n_dev = n_dev
+        chunk = default_chunk(mesh) if chunk is None else int(chunk)
         self.chunk = max(n_dev, int(math.ceil(chunk / n_dev)) * n_dev)
+
+    def sizes(self) -> tuple[int, ...]:
+        """Every chunk size :meth:`_bucket` can return (largest first): what to preload."""
+        out, C = [self.chunk], self.chunk
+        while C // 8 >= 512 and (C // 8) % self.n_dev == 0:
+            C //= 8
+            out.append(C)
+        return tuple(out)
 
     def _bucket(self, P: int) -> int:
         """Chunk size for P points: the configured chunk, or a smaller size from a short
