@@ -291,3 +291,18 @@ def test_schedule_neutral_points_without_rightmost_root_are_infeasible():
     assert ver.all() and np.isposinf(roots[:, 0].real).all() and np.isnan(roots[:, 1:]).all()
     with pytest.raises(ScheduleError, match="no stable point"):
         jaxctcr.schedule(two_delay(-1.0, -2.0, 0.6, 0.6), [0.1, 0.1], [(0.1, 0.5), (0.1, 0.5)], grid=3)
+
+
+def test_neutral_map_with_an_absent_delay_keeps_its_strong_stability_marks():
+    """x'(t) - 0.3 x'(t - tau1) = -x(t) - 1.5 x(t - tau1), tau2 absent: strongly stable (|0.3| < 1),
+    stable at zero delay, a pair crosses at s = i w with |1 + i w| = |1.5 - 0.3 i w|, i.e.
+    w^2 = 1.25 / 0.91, at the first tau1 with e^{-i w tau1} = -(1 + i w) / (1.5 - 0.3 i w)."""
+    s = DelaySystem([[-1.0]], [[[-1.5]], [[0.0]]], neutral=[[[0.3]], [[0.0]]])
+    w = np.sqrt(1.25 / 0.91)
+    z = -(1 + 1j * w) / (1.5 - 0.3j * w)
+    tau_c = (-np.angle(z)) % (2 * np.pi) / w
+    g1, g2 = np.linspace(0, 4, 9), np.linspace(0, 1, 3)
+    sm = jaxctcr.stability_map(s, g1, g2)
+    assert sm.strongly_stable and "0.3 < 1" in sm.strong_stability
+    expect = np.where(g1 < tau_c, 0, 2)[:, None] * np.ones((1, g2.size), dtype=int)
+    assert np.array_equal(sm.nu, expect), (tau_c, sm.nu)

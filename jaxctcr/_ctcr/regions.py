@@ -332,9 +332,7 @@ def stability_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
     if gone:
         out = _stability_map_absent(system, g1, g2, free, fix, gone, nu0, nu_origin, zero_root,
                                     n_omega, ndiv, method, validate, seed)
-        for k, v in marks.items():
-            setattr(out, k, v)
-        return out
+        return dataclasses.replace(out, **marks) if marks else out
 
     # curves in a window that contains the grid and the paths along tau = 0 strictly inside
     hi = np.array([g1.max(), g2.max()])
