@@ -12,7 +12,7 @@ per tree for the cold run, the same folder for the warm ones):
            cold - warm is what compiling costs
   roots    `rightmost_roots` of 40 random rig points and of 40 points of a dense n = 20 system (warm,
            in one process per tree), against a numpy loop (collocation N = 32, numpy.linalg.eigvals)
-           on the same points
+           and, where it imports, tdcpy's `spectral_abscissa(r=-15)` on the same points
 
 With --trees, every case runs from each source tree in turn (PYTHONPATH=DIR), the trees interleaved,
 so that a loaded machine slows them alike: `--trees /path/to/old .` compares a change with its base.
@@ -32,6 +32,8 @@ ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDe
 ap.add_argument("--trees", nargs="+", default=[ROOT], help="source trees to compare (PYTHONPATH)")
 ap.add_argument("--only", default="chain,dense8,roots", help="comma-separated cases")
 ap.add_argument("--json", default=None, help="write every number to this JSON file")
+ap.add_argument("--others", default=None, help="a folder with tdcpy (`pip install --no-deps --target DIR tdcpy`); "
+                "without it tdcpy is used only if importable")
 args = ap.parse_args()
 only = set(args.only.split(","))
 trees = [os.path.abspath(t) for t in args.trees]
@@ -65,12 +67,32 @@ for name, system, taus in [("rig", rig, rng.uniform(0.0, [0.18, 0.17], (40, 2)))
     diff = float(np.nanmax(np.abs(np.asarray(r.roots)[:, 0].real - np.real(ref))))
     out[name] = {"ms_per_point": 1e3 * t / 40, "numpy_ms_per_point": 1e3 * tb / 40,
                  "verified": int(np.sum(r.verified)), "max_re_diff_vs_numpy": diff}
+    try:
+        import logging
+        logging.disable(logging.WARNING)
+        import tdcpy
+        from tdcpy.rdde import RDDE
+        A = np.stack([np.asarray(system.A0), *np.asarray(system.delayed)], axis=2)
+        t0 = time.perf_counter()
+        sa = []
+        for tau in taus:
+            try:
+                sa.append(tdcpy.spectral_abscissa(RDDE(A=A, hA=np.array([0.0, *tau])), r=-15.0))
+            except Exception:
+                sa.append(np.nan)
+        out[name]["tdcpy_ms_per_point"] = 1e3 * (time.perf_counter() - t0) / 40
+        out[name]["tdcpy_max_re_diff"] = float(np.nanmax(np.abs(np.asarray(sa, dtype=float)
+                                                                - np.asarray(r.roots)[:, 0].real), initial=np.nan))
+        out[name]["tdcpy_answered"] = int(np.isfinite(np.asarray(sa, dtype=float)).sum())
+    except ImportError:
+        pass
 print(json.dumps(out))
 """
 
 
 def run(tree, cmd, cache):
-    env = dict(os.environ, PYTHONPATH=tree, JAXCTCR_CACHE_DIR=cache, OPENBLAS_NUM_THREADS="1")
+    path = tree + (os.pathsep + os.path.abspath(args.others) if args.others else "")
+    env = dict(os.environ, PYTHONPATH=path, JAXCTCR_CACHE_DIR=cache, OPENBLAS_NUM_THREADS="1")
     t0 = time.perf_counter()
     p = subprocess.run(cmd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
@@ -112,6 +134,10 @@ if "roots" in only:
             print(f"rightmost_roots 40 {name:9s} {t}: {v['ms_per_point']:7.2f} ms/pt, numpy loop "
                   f"{v['numpy_ms_per_point']:.2f} ms/pt ({v['numpy_ms_per_point'] / v['ms_per_point']:.1f}x), "
                   f"verified {v['verified']}/40, max |dRe| vs numpy {v['max_re_diff_vs_numpy']:.1e}", flush=True)
+            if "tdcpy_ms_per_point" in v:
+                print(f"{'':28s} tdcpy {v['tdcpy_ms_per_point']:.2f} ms/pt "
+                      f"({v['tdcpy_ms_per_point'] / v['ms_per_point']:.1f}x slower), answered {v['tdcpy_answered']}/40, "
+                      f"max |dRe| {v['tdcpy_max_re_diff']:.1e}", flush=True)
 if len(trees) > 1:
     base, new = trees[0], trees[-1]
     print(f"\nratios {base} / {new}:")
