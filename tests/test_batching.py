@@ -47,16 +47,18 @@ def test_the_crossing_kernels_pad_with_the_shared_helpers():
 
 
 def test_one_chunk_size_on_the_cpu_so_every_batch_kernel_compiles_once():
-    """With no chunk given, a Runner on the CPU calls its kernels at one size only (what
-    :func:`jaxctcr._maps.preload.preload` builds); an explicit chunk keeps its 8x ladder."""
+    """On the CPU a Runner of a small run calls its kernels at one size only (what
+    :func:`jaxctcr._maps.preload.preload` builds); a large run uses 16384 and 2048 for its small
+    batches."""
     import jax
 
-    from jaxctcr._runtime.batching import CPU_CHUNK, DEVICE_CHUNK, Runner, default_chunk
+    from jaxctcr._runtime.batching import CPU_CHUNK, CPU_LARGE, DEVICE_CHUNK, Runner, default_chunk
 
     assert jax.default_backend() == "cpu"
-    r = Runner(None)
-    assert r.chunk == CPU_CHUNK == default_chunk() and r.sizes() == (CPU_CHUNK,)
-    assert {r._bucket(P) for P in (1, 511, 2048, 2049, 10**6)} == {CPU_CHUNK}
-    big = Runner(None, DEVICE_CHUNK)
-    assert big.sizes() == (DEVICE_CHUNK, DEVICE_CHUNK // 8)
-    assert {big._bucket(P) for P in (1, 2048, 2049, 10**6)} == set(big.sizes())
+    for r, size in [(Runner(None), CPU_CHUNK), (Runner(None, points=CPU_LARGE), CPU_CHUNK), (Runner(None, 512), 512)]:
+        assert r.chunk == size and r.sizes() == (size,)
+        assert {r._bucket(P) for P in (1, 511, 2048, 2049, 10**6)} == {size}
+    big = Runner(None, points=CPU_LARGE + 1)
+    assert big.chunk == DEVICE_CHUNK and big.sizes() == (DEVICE_CHUNK, DEVICE_CHUNK // 8)
+    assert [big._bucket(P) for P in (1, 2048, 2049, 10**6)] == [2048, 2048, DEVICE_CHUNK, DEVICE_CHUNK]
+    assert default_chunk() == CPU_CHUNK and default_chunk(points=10**6) == DEVICE_CHUNK

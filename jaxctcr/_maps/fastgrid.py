@@ -684,7 +684,8 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
         coarse: minimum number of eig nodes per axis (the coarse stride is a power of two) (default
             None: an eighth of the axis's points, between 9 and 33; see :func:`coarse_nodes_for`).
         iterations: Newton iterations (rounds with stride > 2, the last round) (default (8, 6)).
-        chunk: points per kernel call (default None: 2048 on the CPU, 16384 on an accelerator or a mesh).
+        chunk: points per kernel call (default None: on the CPU 2048 up to 2^17 points and 16384 above,
+            one size per call; 16384 on an accelerator or a mesh).
         mesh: a jax.sharding.Mesh; the per-point kernels are shard_mapped over all its axes (default None).
         progress: progress bar (default None: for more than 2e5 points).
         coarse_stride: (s1, s2) to force the coarse strides (powers of two; tests) (default None).
@@ -716,7 +717,8 @@ def fast_rightmost_grid(system: DelaySystem | QuasiPolynomial, pts: ArrayLike, *
     total = n1 * n2
     bar = progress_bar(progress, total > 200_000, total=total * (2 if mode == "certified" else 1),
                        desc=f"rightmost roots ({mode})", unit="pt", unit_scale=True, smoothing=0.1)
-    run = _GridRun(system, pts, int(keep), Runner(mesh, chunk), bar, robust_chunk)
+    run = _GridRun(system, pts, int(keep), Runner(mesh, chunk, points=total), bar, robust_chunk)
+    chunk = run.runner.chunk             # the certificate's walks use the same size
     walk_steps = n_retry = 0
     try:
         s1, s2, n_coarse, orders_used = run.coarse(s1, s2, coarse_stride is not None, coarse_order)

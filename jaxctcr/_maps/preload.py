@@ -17,9 +17,10 @@ from .grid_kernels import _box_check_batch, _box_features_batch, _refine_batch, 
 
 
 @with_x64
-def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int | None = None, stop=None) -> int:
+def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int | None = None, points: int | None = None,
+            stop=None) -> int:
     """Load (or export and compile once) the certified grid's batch kernels for ``system`` at the
-    chunk sizes a large grid uses, without computing anything. The map command runs this on the
+    chunk size a grid of ``points`` points (one tile) uses, without computing anything. The map command runs this on the
     idle core while the CTCR regions are computed, so that each kernel's first call in the grid
     finds its executable loaded. Best effort: a
     kernel whose signature differs from the later call's is simply loaded again then. Returns the
@@ -46,7 +47,7 @@ def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int | None = None, stop=
 
     pt, sc, cx, rt = ((m,), f64), ((), f64), ((), c128), ((K,), c128)
     jobs = []
-    sizes = Runner(None, chunk).sizes()
+    sizes = Runner(None, chunk, points=points).sizes()
     C0 = sizes[0]
     for C in sizes:
         jobs += [(_refine_pair_batch, (co, ex, it), per(C, rt, rt, pt, pt, pt), (("keep", K),)),

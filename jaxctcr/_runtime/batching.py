@@ -81,35 +81,43 @@ def _compiled(batch_fn, mesh, n_rep: int, static: tuple):
     return jax.jit(wrapped)
 
 
-#: Points per kernel call by default: on the CPU one size only (every batch kernel is compiled
-#: once per process, and a 10^6-point grid runs as fast in chunks of 2048 as of 16384), on an
-#: accelerator or a mesh the larger chunk that keeps the device busy (and its 8x smaller step).
+#: Points per kernel call by default. On the CPU, runs of up to CPU_LARGE points use CPU_CHUNK and
+#: that one size only (each batch kernel compiles once: what a small map pays is mostly compiling);
+#: larger runs DEVICE_CHUNK, with an 8x smaller size for their small batches (on the rig's
+#: 10^6-point certified grid, one size of 2048 / 4096 / 8192 / 16384 took 7.3 / 5.3 / 4.6 / 4.8 s,
+#: 16384 with 2048 for the small batches 4.3 s). On an accelerator or a mesh DEVICE_CHUNK and the
+#: ladder.
 CPU_CHUNK = 2048
+CPU_LARGE = 1 << 17
 DEVICE_CHUNK = 16384
 
 
-def default_chunk(mesh=None) -> int:
-    """The chunk a :class:`Runner` uses when it is given none (see :data:`CPU_CHUNK`)."""
-    if mesh is None and jax.default_backend() == "cpu":
+def default_chunk(mesh=None, points: int | None = None) -> int:
+    """The chunk a :class:`Runner` uses when it is given none, for a run of ``points`` points
+    (unknown: a small run)."""
+    if mesh is None and jax.default_backend() == "cpu" and (points is None or points <= CPU_LARGE):
         return CPU_CHUNK
     return DEVICE_CHUNK
 
 
 class Runner:
     """Runs a batch function over P points in fixed-size chunks (padded), on one device or on a
-    mesh, and returns numpy arrays. ``chunk=None``: :func:`default_chunk`."""
+    mesh, and returns numpy arrays. ``chunk=None``: :func:`default_chunk` for ``points``. On one CPU
+    device with a chunk below DEVICE_CHUNK every call uses that one size; otherwise small batches
+    step down an 8x ladder."""
 
-    def __init__(self, mesh, chunk: int | None = None):
+    def __init__(self, mesh, chunk: int | None = None, points: int | None = None):
         self.mesh = mesh
         n_dev = 1 if mesh is None else int(mesh.devices.size)
         self.n_dev = n_dev
-        chunk = default_chunk(mesh) if chunk is None else int(chunk)
+        chunk = default_chunk(mesh, points) if chunk is None else int(chunk)
         self.chunk = max(n_dev, int(math.ceil(chunk / n_dev)) * n_dev)
+        self.single = mesh is None and jax.default_backend() == "cpu" and self.chunk < DEVICE_CHUNK
 
     def sizes(self) -> tuple[int, ...]:
         """Every chunk size :meth:`_bucket` can return (largest first): what to preload."""
         out, C = [self.chunk], self.chunk
-        while C // 8 >= 512 and (C // 8) % self.n_dev == 0:
+        while not self.single and C // 8 >= 512 and (C // 8) % self.n_dev == 0:
             C //= 8
             out.append(C)
         return tuple(out)
@@ -118,7 +126,7 @@ class Runner:
         """Chunk size for P points: the configured chunk, or a smaller size from a short
         geometric ladder (few compilations, little padding)."""
         C = self.chunk
-        while C // 8 >= max(P, 512) and (C // 8) % self.n_dev == 0:
+        while not self.single and C // 8 >= max(P, 512) and (C // 8) % self.n_dev == 0:
             C //= 8
         return C
 

@@ -85,7 +85,7 @@ def _default_tile_rows(system, path: str, n1: int, n2: int, args, limits) -> int
     return rows
 
 
-def _preload_grid(system, path: str) -> None:
+def _preload_grid(system, path: str, points: int | None = None) -> None:
     """On the fast/certified path: load the grid's kernels in a background thread (the idle core)
     while the main thread computes the CTCR regions (:func:`jaxctcr._maps.preload.preload`; each
     kernel's lock makes the grid wait for a kernel still loading instead of loading it twice).
@@ -103,7 +103,7 @@ def _preload_grid(system, path: str) -> None:
     def work():
         try:
             from .._maps.preload import preload
-            preload(system, stop=stop)
+            preload(system, points=points, stop=stop)
         except Exception:                       # the grid loads what it needs itself
             pass
 
@@ -148,7 +148,7 @@ def _run_map(args):
     check_disk(os.path.dirname(os.path.abspath(args.out)), need, "the map's checkpoint and result")
     preflight_checkpoint(system, tau1, tau2, args.out, fix=fix, tile_rows=tile_rows, resume=args.resume,
                          restart=args.restart, **map_kwargs)
-    _preload_grid(system, path)
+    _preload_grid(system, path, points=min(int(tile_rows), tau1.size) * tau2.size if tile_rows else None)
 
     from .._runtime.progress import tile_text
 
