@@ -152,21 +152,29 @@ NEUTRAL_MAP_DATASETS = ("essential_spectrum_bound", "rightmost_attained", "certi
 def map_arrays(dmap) -> dict:
     """The per-point (n1, n2) datasets of a map, by name, in their stored dtypes: the one place that
     says what a map file holds per point (the tiled sweep writes, hashes and reads back these)."""
-    return {
-        "rightmost_re": np.asarray(dmap.rightmost.real, dtype=np.float64),
-        "rightmost_im": np.abs(np.asarray(dmap.rightmost.imag, dtype=np.float64)),
-        "gamma": np.asarray(dmap.gamma, dtype=np.float64),
-        "nu_spectral": np.asarray(dmap.nu_spectral, dtype=np.float64),
-        "verified": np.asarray(dmap.verified).astype(np.uint8),
-        "order": np.asarray(dmap.order).astype(np.int32),
-        "estimate_re": np.asarray(dmap.estimate.real, dtype=np.float64),
-        "estimate_im": np.abs(np.asarray(dmap.estimate.imag, dtype=np.float64)),
-        "unknown_reason": _reason_codes(dmap.diagnosis),
-        **({"essential_spectrum_bound": np.asarray(dmap.essential_spectrum_bound, dtype=np.float64),
-            "rightmost_attained": np.asarray(dmap.rightmost_attained).astype(np.uint8),
-            "certificate_line": np.asarray(dmap.certificate_line, dtype=np.float64)}
-           if getattr(dmap, "is_neutral", False) else {}),
+    return {name: make() for name, make in _map_array_makers(dmap).items()}
+
+
+def _map_array_makers(dmap) -> dict:
+    """:func:`map_arrays` as functions, one per dataset: a writer makes, writes and drops them one at
+    a time (a 10^7-point map holds one dataset's copy at a time, not all of them)."""
+    makers = {
+        "rightmost_re": lambda: np.asarray(dmap.rightmost.real, dtype=np.float64),
+        "rightmost_im": lambda: np.abs(np.asarray(dmap.rightmost.imag, dtype=np.float64)),
+        "gamma": lambda: np.asarray(dmap.gamma, dtype=np.float64),
+        "nu_spectral": lambda: np.asarray(dmap.nu_spectral, dtype=np.float64),
+        "verified": lambda: np.asarray(dmap.verified).astype(np.uint8),
+        "order": lambda: np.asarray(dmap.order).astype(np.int32),
+        "estimate_re": lambda: np.asarray(dmap.estimate.real, dtype=np.float64),
+        "estimate_im": lambda: np.abs(np.asarray(dmap.estimate.imag, dtype=np.float64)),
+        "unknown_reason": lambda: _reason_codes(dmap.diagnosis),
     }
+    if getattr(dmap, "is_neutral", False):
+        makers.update({
+            "essential_spectrum_bound": lambda: np.asarray(dmap.essential_spectrum_bound, dtype=np.float64),
+            "rightmost_attained": lambda: np.asarray(dmap.rightmost_attained).astype(np.uint8),
+            "certificate_line": lambda: np.asarray(dmap.certificate_line, dtype=np.float64)})
+    return makers
 
 
 def _neutral_fields(arrays: dict) -> dict:
@@ -220,8 +228,8 @@ def write_map_datasets(fh, dmap) -> None:
     t2.attrs["units"] = "s"
     t1.make_scale("tau1")
     t2.make_scale("tau2")
-    for name, arr in map_arrays(dmap).items():
-        ds = fh.create_dataset(name, data=arr, **h5_options(name))
+    for name, make in _map_array_makers(dmap).items():
+        ds = fh.create_dataset(name, data=make(), **h5_options(name))
         ds.dims[0].attach_scale(t1)
         ds.dims[1].attach_scale(t2)
         if name in MAP_UNITS:

@@ -787,6 +787,7 @@ def _finish(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, na
     settings = _merge_settings(tiles)
     settings["tiles"] = n_tiles
     dmap = map_from_arrays(system, tau1, tau2, arrays, axes, fix, settings)
+    del arrays                                       # (the map holds what it needs of them)
     signature = fh.attrs["sweep_signature"]
     fh.close()
     with atomic_h5(out) as final:
