@@ -562,9 +562,9 @@ COMPILE_RECORD = "jaxctcr-compile-seconds.json"
 FIRST_RUN_KERNELS = 3
 RECORDS = 5
 #: What the notice says without a record of this machine (measured with a fresh cache folder on 2
-#: shared cores: a 12 x 12 map of a 1-state system ~15 s, of the 4-state cart-pendulum 40-85 s; an
-#: 8-state system's first map ~2 min; a 1-state ``roots`` ~5 s).
-NO_RECORD_ESTIMATE = "seconds to minutes (a first map on 2 cores: about 15 s for 1 state, 1 min for 4, 2 min for 8)"
+#: cores: a 100 x 100 map of a 1-state system ~17 s, of the 4-state cart-pendulum ~27 s, of the
+#: 8-state oscillator chain ~37 s; a 1-state ``roots`` ~5 s).
+NO_RECORD_ESTIMATE = "seconds to a minute (a first map on 2 cores: about 15 s for 1 state, 30 s for 4, 40 s for 8)"
 _BUILT = {"kernels": 0, "hooked": False}          # and "first", "last": the span of building (monotonic s)
 _BUILT_LOCK = threading.Lock()
 
