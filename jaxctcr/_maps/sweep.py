@@ -782,12 +782,10 @@ def _finish(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, na
             f"{part}: tile {_tiles_text(bad, tile_rows, n1)} of {n_tiles} fail their checksum after the "
             "sweep (the checkpoint changed while it ran); nothing was written to the result: rerun with "
             "--resume to recompute them")
-    arrays = {name: fh[name][()] for name in names}
-    tiles = [_tile_settings(fh["tile_settings"][t]) for t in range(n_tiles)]
-    settings = _merge_settings(tiles)
+    settings = _merge_settings([_tile_settings(fh["tile_settings"][t]) for t in range(n_tiles)])
     settings["tiles"] = n_tiles
-    dmap = map_from_arrays(system, tau1, tau2, arrays, axes, fix, settings)
-    del arrays                                       # (the map holds what it needs of them)
+    # (the checkpoint's arrays are read into the map and not kept beside it)
+    dmap = map_from_arrays(system, tau1, tau2, {name: fh[name][()] for name in names}, axes, fix, settings)
     signature = fh.attrs["sweep_signature"]
     fh.close()
     with atomic_h5(out) as final:
