@@ -299,3 +299,22 @@ def test_fast_mode_is_an_honest_estimate_map(tmp_path, capsys, recwarn):
                "--mode", "fast", "--overwrite"])
     text = capsys.readouterr().out
     assert "estimated stable fraction" in text and "uncertified fast-mode estimates" in text
+
+
+def test_default_coarse_stage_scales_with_the_grid_and_the_system():
+    """The default coarse stage of an 8-state system (the oscillator chain): an eighth of each
+    axis's points at an order of N = 8 (a 72 x 72 collocation matrix), and the grid still equals the
+    robust per-point path at every point (roots and NU)."""
+    import os
+
+    chain = jaxctcr.load_system(os.path.join(os.path.dirname(jaxctcr.__file__), "_examples", "feedback",
+                                             "oscillator_chain.json"))
+    assert F.coarse_order_for(8) == 8 and F.coarse_order_for(4) == F.COARSE_ORDER == 16
+    assert [F.coarse_nodes_for(n) for n in (24, 100, 400, 1000)] == [9, 12, 33, 33]
+    pts = jaxctcr.delay_grid(2, np.linspace(0, 1, 24), np.linspace(0, 1, 24))[0]
+    fg = F.fast_rightmost_grid(chain, pts, mode="certified", chunk=CHUNK)
+    assert fg.info["coarse_order"] == 8 and fg.info["coarse_nodes"] == [13, 13]
+    ref = rightmost_roots(chain, pts.reshape(-1, 2), count=1)
+    assert fg.verified.all() and ref.verified.all()
+    assert _max_re_err(fg.rightmost.reshape(-1), ref.roots[:, 0]) < TOL
+    assert np.array_equal(fg.nu.reshape(-1), ref.nu)
