@@ -8,8 +8,8 @@ per-point path is :mod:`jaxctcr._charfun.quasipoly`; tests check that the two ag
 The sum over the terms (:func:`over_terms`) is unrolled for up to TERM_UNROLL delayed terms (one
 fused loop body: the fastest code for the rig's 3 terms or an 8-state chain's 6) and a ``lax``
 loop, TERM_UNROLL terms per iteration, beyond: the traced size, and so the compile time, then no
-longer grows with the number of terms (a dense 8-state two-delay system has 45 terms: unrolled, one
-Newton kernel compiled in 22 s and ran 4.6x slower than the loop, which compiles in under 3 s).
+longer grows with the number of terms, and for many terms (a dense 8-state two-delay system has 45)
+the loop also runs faster than the unrolled body (figures: ``benchmarks/README.md``, any_system.py).
 """
 
 from __future__ import annotations

@@ -20,10 +20,10 @@ from .grid_kernels import _box_check_batch, _box_features_batch, _refine_batch, 
 def preload(system, *, keep: int = DEFAULT_KEEP, chunk: int | None = None, points: int | None = None,
             stop=None) -> int:
     """Load (or export and compile once) the certified grid's batch kernels for ``system`` at the
-    chunk size a grid of ``points`` points (one tile) uses, without computing anything. The map command runs this on the
-    idle core while the CTCR regions are computed, so that each kernel's first call in the grid
-    finds its executable loaded. Best effort: a
-    kernel whose signature differs from the later call's is simply loaded again then. Returns the
+    chunk sizes a grid of ``points`` points (one tile) uses, without computing anything. The map
+    command runs this on the idle core while the CTCR regions are computed, so that each kernel's
+    first call in the grid finds its executable loaded. Best effort: a kernel whose signature
+    differs from the later call's is simply loaded again then. Returns the
     number of (kernel, size) pairs loaded; 0 for a neutral system (other kernels). ``stop`` (a
     ``threading.Event``): set, the kernels left are skipped (the one loading is finished)."""
     from .._runtime.batching import _compiled

@@ -83,10 +83,9 @@ def _compiled(batch_fn, mesh, n_rep: int, static: tuple):
 
 #: Points per kernel call by default. On the CPU, runs of up to CPU_LARGE points use CPU_CHUNK and
 #: that one size only (each batch kernel compiles once: what a small map pays is mostly compiling);
-#: larger runs DEVICE_CHUNK, with an 8x smaller size for their small batches (on the rig's
-#: 10^6-point certified grid, one size of 2048 / 4096 / 8192 / 16384 took 7.3 / 5.3 / 4.6 / 4.8 s,
-#: 16384 with 2048 for the small batches 4.3 s). On an accelerator or a mesh DEVICE_CHUNK and the
-#: ladder.
+#: larger runs DEVICE_CHUNK, with an 8x smaller size for their small batches (there the per-call
+#: cost of small chunks shows, and one large size pads the small batches too far). On an
+#: accelerator or a mesh DEVICE_CHUNK and the ladder.
 CPU_CHUNK = 2048
 CPU_LARGE = 1 << 17
 DEVICE_CHUNK = 16384
