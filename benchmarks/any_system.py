@@ -94,7 +94,8 @@ def run(tree, cmd, cache):
     path = tree + (os.pathsep + os.path.abspath(args.others) if args.others else "")
     env = dict(os.environ, PYTHONPATH=path, JAXCTCR_CACHE_DIR=cache, OPENBLAS_NUM_THREADS="1")
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    # cwd: `python -m`/`-c` put the working folder first on sys.path, ahead of PYTHONPATH
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tmp)
     wall = time.perf_counter() - t0
     if p.returncode not in (0, 1):
         sys.exit(f"{' '.join(cmd)} failed ({p.returncode}) in {tree}:\n{p.stderr[-2000:]}")

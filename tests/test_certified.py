@@ -201,6 +201,9 @@ def test_cross_check_investigates_disagreements():
     sm = jaxctcr.stability_map(rig, g1, g2)
     same, check = jaxctcr.cross_check_nu(d, sm.nu)
     assert check.n_disagreements == 0 and np.array_equal(same.nu_spectral, d.nu_spectral)
+    # nothing to investigate: the checked map says so in its settings, the original is unchanged
+    assert same.settings["nu_cross_check"] == check.summary() and "nu_cross_check" not in d.settings
+    assert not same.rightmost.flags.writeable and not same.nu_spectral.flags.writeable
     # a wrong CTCR value: the argument principle sides with the spectral count
     wrong = sm.nu.copy()
     wrong[1, 1] += 2

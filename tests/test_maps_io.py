@@ -1,6 +1,7 @@
 """dominant_map, its HDF5 file and the CLI verbs roots / map."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -63,6 +64,47 @@ def test_three_delay_map_with_fix():
         jaxctcr.dominant_map(sys_, [0.1], [0.1])
     with pytest.raises(ValueError, match="1..3"):
         jaxctcr.dominant_map(sys_, [0.1], [0.1], fix={4: 0.1})
+
+
+def test_delay_axes_validates_as_the_grid_does_without_making_it():
+    from jaxctcr._core.grid import delay_axes, delay_grid
+
+    pts, axes = delay_grid(3, [0.1, 0.2], [0.3], fix={2: 0.05})
+    assert delay_axes(3, [0.1, 0.2], [0.3], fix={2: 0.05}) == axes == (1, 3)
+    assert pts.shape == (2, 1, 3) and np.all(pts[..., 1] == 0.05) and np.all(pts[:, 0, 2] == 0.3)
+    for bad, match in [((3, [0.1], [0.1], None), "two free delays"), ((2, [], [0.1], None), "tau1 grid is empty"),
+                       ((2, [0.1], [-0.1], None), "tau2"), ((2, [0.1], [np.nan], None), "tau2"),
+                       ((3, [0.1], [0.1], {4: 0.1}), "1..3")]:
+        for f in (delay_axes, delay_grid):
+            with pytest.raises(ValueError, match=match):
+                f(*bad[:3], fix=bad[3])
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/fd"), reason="Linux: the failing write finds its file there")
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path, monkeypatch):
+    import errno
+
+    from jaxctcr._maps.io import DiskFullError, ResultFileError, atomic_h5
+
+    out = tmp_path / "r.h5"
+    with atomic_h5(out) as fh:                              # HDF5 writes through plain os calls
+        fh.create_dataset("x", data=np.arange(10.0), compression="gzip")
+    before = out.read_bytes()
+    real = os.write
+    for code, error in ((errno.EIO, ResultFileError), (errno.ENOSPC, DiskFullError)):
+        def failing(fd, data, code=code):
+            if os.readlink(f"/proc/self/fd/{fd}").endswith(".tmp"):
+                raise OSError(code, os.strerror(code))
+            return real(fd, data)
+
+        monkeypatch.setattr(os, "write", failing)
+        with pytest.raises(error, match="disk is full" if code == errno.ENOSPC else "cannot be written"):
+            with atomic_h5(out) as fh:
+                fh.create_dataset("x", data=np.zeros(10 ** 6))
+        monkeypatch.undo()
+        assert out.read_bytes() == before and not list(tmp_path.glob("*.tmp"))
+    with h5py.File(out) as fh:
+        np.testing.assert_array_equal(fh["x"][()], np.arange(10.0))
 
 
 def test_plot_returns_handles(small_map):

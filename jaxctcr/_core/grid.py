@@ -20,13 +20,10 @@ if TYPE_CHECKING:  # annotations only
 AUTO_ROBUST_MAX_POINTS = 64
 
 
-def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
-               fix: Mapping[int, float] | None = None) -> tuple[np.ndarray, tuple[int, int]]:
-    """Delay points (n1, n2, m) for a 2-D map, and the 1-based indices of its two axes.
-
-    ``tau1``/``tau2`` are the grids of the first and second *free* delay; ``fix`` maps a 1-based
-    delay index J to its fixed value (seconds), e.g. ``{3: 0.05}`` maps (tau1, tau2) at tau3 = 50 ms.
-    """
+def delay_axes(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
+               fix: Mapping[int, float] | None = None) -> tuple[int, int]:
+    """The 1-based indices of a 2-D map's two free delays, once its grids and ``fix`` are valid
+    (:func:`delay_grid` without the points: nothing of the grid's size is made)."""
     fix = check_fix(fix, n_delays) if fix else {}
     free = [j for j in range(1, n_delays + 1) if j not in fix]
     if len(free) != 2:
@@ -38,18 +35,31 @@ def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
 
     real_delays(tau1, "tau1")
     real_delays(tau2, "tau2")
-    g1 = np.asarray(tau1, dtype=np.float64).reshape(-1)
-    g2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
-    for name, g in (("tau1", g1), ("tau2", g2)):
+    for name, g in (("tau1", tau1), ("tau2", tau2)):
+        g = np.asarray(g, dtype=np.float64).reshape(-1)
         if g.size == 0:
             raise ValueError(f"{name} grid is empty; give at least one delay (START:STOP:NUM with NUM >= 1)")
         check_taus(g[:, None], 1, name)
+    return tuple(free)
+
+
+def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
+               fix: Mapping[int, float] | None = None) -> tuple[np.ndarray, tuple[int, int]]:
+    """Delay points (n1, n2, m) for a 2-D map, and the 1-based indices of its two axes.
+
+    ``tau1``/``tau2`` are the grids of the first and second *free* delay; ``fix`` maps a 1-based
+    delay index J to its fixed value (seconds), e.g. ``{3: 0.05}`` maps (tau1, tau2) at tau3 = 50 ms.
+    """
+    free = delay_axes(n_delays, tau1, tau2, fix)
+    fix = check_fix(fix, n_delays) if fix else {}
+    g1 = np.asarray(tau1, dtype=np.float64).reshape(-1)
+    g2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
     pts = np.empty((g1.size, g2.size, n_delays))
     for j, v in fix.items():
         pts[..., j - 1] = v
     pts[..., free[0] - 1] = g1[:, None]
     pts[..., free[1] - 1] = g2[None, :]
-    return pts, tuple(free)
+    return pts, free
 
 
 def needs_matrix_path(system) -> bool:

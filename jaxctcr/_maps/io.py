@@ -36,7 +36,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-from typing import TYPE_CHECKING
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -72,68 +73,120 @@ def h5_options(name: str) -> dict:
 
 @contextlib.contextmanager
 def atomic_h5(path):
-    """Open an in-memory HDF5 file for ``path``; on success its image is written to a temporary file
-    next to ``path`` and renamed onto it. The disk is touched only by plain writes, so a full disk is
-    an ordinary error (:class:`DiskFullError`), never a half-flushed HDF5 file."""
-    import h5py
-
+    """Open a new HDF5 file for ``path`` on a temporary file next to it (:func:`disk_h5`), renamed
+    onto ``path`` when the block ends without error, removed when it fails: ``path`` only ever
+    holds a complete file."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise ResultFileError(f"{path}: folder {folder!r} does not exist; create it first")
-    with atomic_path(path) as tmp:
-        fh = memory_h5(tmp)
+    with atomic_path(path) as tmp, disk_h5(tmp, path) as fh:
+        yield fh
+
+
+@contextlib.contextmanager
+def disk_h5(path, name=None):
+    """A new HDF5 file at ``path`` (``name`` in messages), fsync'd when the block ends without
+    error, removed when it fails. HDF5 writes through :class:`PlainFile`, so a full disk is an
+    ordinary error (:class:`DiskFullError`), and the file is never held in memory whole (a
+    10^7-point map's is 330 MB)."""
+    import h5py
+
+    name = path if name is None else name
+    disk = PlainFile(path)
+    try:
+        fh = h5py.File(disk, "w")
         try:
             yield fh
-            image = h5_image(fh)
         finally:
-            fh.close()
-        write_image(tmp, image, path)
+            fh.close()                      # HDF5 writes what it still holds through ``disk``
+        disk.sync()
+    except BaseException as exc:
+        disk.close()
+        with contextlib.suppress(OSError):
+            os.remove(path)
+        if disk.error is None or not isinstance(exc, Exception):
+            raise
+        raise _write_error(disk.error, path, f"{disk.size} bytes written", name) from None
+    disk.close()
+
+
+class PlainFile:
+    """The file object h5py's ``fileobj`` driver reads and writes (``h5py.File(PlainFile(path))``):
+    plain ``os`` calls on one descriptor. The first error of a write (a full disk) is kept in
+    ``error``, because HDF5 reports it only as a failed write or close of its own."""
+
+    def __init__(self, path):
+        self.fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+        self.error: OSError | None = None
+        self.size = 0                       # the bytes written, for the error's message
+
+    def seek(self, pos, whence=os.SEEK_SET):
+        return os.lseek(self.fd, pos, whence)
+
+    def tell(self):
+        return os.lseek(self.fd, 0, os.SEEK_CUR)
+
+    def read(self, n=-1):
+        if n is None or n < 0:
+            n = max(0, os.fstat(self.fd).st_size - self.tell())
+        return os.read(self.fd, n)
+
+    def readinto(self, buf):
+        data = os.read(self.fd, len(buf))
+        buf[:len(data)] = data
+        return len(data)
+
+    def write(self, data):
+        view, done = memoryview(data).cast("B"), 0
+        try:
+            while done < len(view):
+                done += os.write(self.fd, view[done:done + (16 << 20)])
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
+        self.size += done
+        return done
+
+    def truncate(self, size=None):
+        os.ftruncate(self.fd, self.tell() if size is None else size)
+        return size
+
+    def flush(self):
+        pass
+
+    def sync(self):
+        try:
+            os.fsync(self.fd)
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
+
+    def close(self):
+        with contextlib.suppress(OSError):
+            os.close(self.fd)
 
 
 class DiskFullError(ResultFileError):
     """The disk filled while a result or checkpoint was written; what was finished before is kept."""
 
 
-def memory_h5(name):
-    """A new HDF5 file held in memory (written to disk only by :func:`write_image`)."""
-    import h5py
-
-    return h5py.File(name, "w", driver="core", backing_store=False)
-
-
-def h5_image(fh) -> bytes:
-    fh.flush()
-    return fh.id.get_file_image()
-
-
-def write_image(tmp, image: bytes, final=None) -> None:
-    """Write the bytes of a file image to ``tmp`` (fsync'd); a full disk is a DiskFullError."""
+def _write_error(exc: OSError, path, size: str, name) -> ResultFileError:
+    """The error of a failed write to ``path`` (``name`` in the message, ``size`` says how much):
+    DiskFullError for a full disk or quota, with the free space, else a ResultFileError."""
     import errno
 
-    final = tmp if final is None else final
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        try:
-            view, done = memoryview(image), 0
-            while done < len(view):
-                done += os.write(fd, view[done:done + (16 << 20)])
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-    except OSError as exc:
-        with contextlib.suppress(OSError):
-            os.remove(tmp)
-        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            import shutil
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        import shutil
 
-            with contextlib.suppress(OSError):
-                free = shutil.disk_usage(os.path.dirname(os.path.abspath(tmp))).free
-                raise DiskFullError(f"{final}: the disk is full ({len(image)} bytes to write, {free} free); free "
-                                    "some space and rerun (with --resume for a map: its finished tiles are "
-                                    "kept)") from None
-            raise DiskFullError(f"{final}: the disk is full; free some space and rerun") from None
-        raise ResultFileError(f"{final}: cannot be written ({exc.strerror or exc})") from None
+        try:
+            free = shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free
+        except OSError:
+            return DiskFullError(f"{name}: the disk is full; free some space and rerun")
+        return DiskFullError(f"{name}: the disk is full ({size}, {free} bytes free); free "
+                             "some space and rerun (with --resume for a map: its finished tiles are "
+                             "kept)")
+    return ResultFileError(f"{name}: cannot be written ({exc.strerror or exc})")
 
 
 def _version():
@@ -207,12 +260,42 @@ def _reason_codes(diagnosis):
     return out
 
 
-def map_from_arrays(system, tau1, tau2, arrays: dict, axes, fixed, settings):
-    """The inverse of :func:`map_arrays`: a DominantMap from its per-point datasets."""
+class DatasetReader(Mapping):
+    """The named datasets of an open HDF5 group as a read-only mapping that reads each one (whole,
+    into memory) when it is asked for and keeps nothing: :func:`map_from_arrays` of a checkpoint."""
+
+    def __init__(self, group, names):
+        self._group, self._names = group, tuple(names)
+
+    def __getitem__(self, name):
+        if name not in self._names:
+            raise KeyError(name)
+        return self._group[name][()]
+
+    def __iter__(self):
+        return iter(self._names)
+
+    def __len__(self):
+        return len(self._names)
+
+
+def _complex(re, im) -> np.ndarray:
+    """``re + 1j * im`` without its two complex temporaries (a 10^7-point map's are 160 MB each)."""
+    out = np.empty(np.shape(re), dtype=np.complex128)
+    out.real = re
+    out.imag = im
+    return out
+
+
+def map_from_arrays(system, tau1, tau2, arrays: Mapping[str, Any], axes, fixed, settings):
+    """The inverse of :func:`map_arrays`: a DominantMap from its per-point datasets.
+
+    ``arrays`` is read one name at a time and each value is used once, so a mapping that loads on
+    access (an open HDF5 group) holds one dataset in memory beside the map, never all of them."""
     from .results import DominantMap
 
-    rm = arrays["rightmost_re"] + 1j * arrays["rightmost_im"]
-    est = arrays["estimate_re"] + 1j * arrays["estimate_im"] if "estimate_re" in arrays else rm
+    rm = _complex(arrays["rightmost_re"], arrays["rightmost_im"])
+    est = _complex(arrays["estimate_re"], arrays["estimate_im"]) if "estimate_re" in arrays else rm
     diag = _diagnosis(arrays["unknown_reason"]) if "unknown_reason" in arrays else None
     return DominantMap(system=system, tau1=tau1, tau2=tau2, rightmost=rm, estimate=est, diagnosis=diag,
                        nu_spectral=np.asarray(arrays["nu_spectral"], dtype=np.float64),
@@ -220,8 +303,10 @@ def map_from_arrays(system, tau1, tau2, arrays: dict, axes, fixed, settings):
                        fixed=dict(fixed or {}), settings=settings, **_neutral_fields(arrays))
 
 
-def write_map_datasets(fh, dmap) -> None:
-    """Write a DominantMap into an open HDF5 file (root group)."""
+def write_map_datasets(fh, dmap, settings: Mapping[str, Any] | None = None) -> None:
+    """Write a DominantMap into an open HDF5 file (root group); ``settings`` are the file's
+    ``settings`` and ``method_*`` attributes (default ``dmap.settings``)."""
+    settings = dmap.settings if settings is None else settings
     t1 = fh.create_dataset("tau1", data=dmap.tau1)
     t2 = fh.create_dataset("tau2", data=dmap.tau2)
     t1.attrs["units"] = "s"
@@ -240,10 +325,10 @@ def write_map_datasets(fh, dmap) -> None:
     fh.attrs["jaxctcr_version"] = _version()
     fh.attrs["axes"] = np.asarray(dmap.axes, dtype=np.int64)
     fh.attrs["fixed"] = json.dumps({str(k): float(v) for k, v in dmap.fixed.items()})
-    fh.attrs["settings"] = json.dumps(dmap.settings)
+    fh.attrs["settings"] = json.dumps(settings)
     fh.attrs["uncertified_points"] = int(dmap.verified.size - np.count_nonzero(dmap.verified))
     fh.attrs["neutral"] = int(bool(getattr(dmap, "is_neutral", False)))
-    for k, v in dmap.settings.items():
+    for k, v in settings.items():
         fh.attrs[f"method_{k}"] = json.dumps(v) if not isinstance(v, (str, int, float)) else v
     fh.attrs["complete"] = 1
 

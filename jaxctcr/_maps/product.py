@@ -113,8 +113,9 @@ def map_regions(system, tau1, tau2, fix, *, say: Callable[[str], None] | None = 
 def map_extras(system, dmap, smap=None):
     """More datasets in the map file: the CTCR regions and curves, and the cross-check of the
     certified spectral NU against CTCR (disagreements investigated, see cross_check_nu). Returns
-    (writer(fh), plot-overlay(ax), summary dict, the checked DominantMap)."""
-    from .._core.errors import reason_codes
+    (writer(fh), plot-overlay(ax), summary dict, the checked DominantMap). The map's datasets are
+    the checked map's (the investigated points rewritten); ``writer`` adds the rest to a file
+    that holds them."""
     from .._ctcr.regions import stability_map
     from .._plot.ctcr import plot_crossing_curves
     from .io import H5_COMPRESSION, write_stability
@@ -130,17 +131,6 @@ def map_extras(system, dmap, smap=None):
 
     def writer(fh):
         write_stability(fh, smap)
-        changed = (checked.verified != dmap.verified) | (checked.order != dmap.order)
-        if changed.any():                          # the investigated points, rewritten in place
-            fh["rightmost_re"][...] = checked.rightmost.real
-            fh["rightmost_im"][...] = np.abs(checked.rightmost.imag)
-            fh["gamma"][...] = checked.gamma
-            fh["nu_spectral"][...] = checked.nu_spectral
-            fh["verified"][...] = checked.verified.astype(np.uint8)
-            fh["order"][...] = checked.order
-            fh["estimate_re"][...] = checked.estimate.real
-            fh["estimate_im"][...] = np.abs(checked.estimate.imag)
-            fh["unknown_reason"][...] = reason_codes(checked.diagnosis)
         if check.disagreement.any():               # never a CTCR "stable" that a count contradicts
             st = fh["stable"][()]
             st[check.disagreement] = 0
@@ -159,13 +149,18 @@ def map_extras(system, dmap, smap=None):
 
 
 def with_attrs(extras, attrs):
-    """``extras(final, dmap)`` of the sweep's final write, then the caller's attributes of the file."""
+    """``extras(dmap) -> (the map to write, writer(final) or None)`` of the sweep's final write,
+    then the caller's attributes of the file."""
     if not attrs:
         return extras
 
-    def both(final, dmap):
-        if extras is not None:
-            extras(final, dmap)
-        for name, value in attrs.items():
-            final.attrs[name] = value
+    def both(dmap):
+        written, write = (dmap, None) if extras is None else extras(dmap)
+
+        def writer(final):
+            if write is not None:
+                write(final)
+            for name, value in attrs.items():
+                final.attrs[name] = value
+        return written, writer
     return both

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from typing import TYPE_CHECKING
 import numpy as np
@@ -432,6 +433,10 @@ def cross_check_nu(dmap: DominantMap, nu_ctcr: ArrayLike, *, margin: float = 1e-
     settings["nu_cross_check"] = check.summary()
     settings["uncertified_points"] = int(verified.size - np.count_nonzero(verified))
     settings["unknown_reasons"] = reason_summary(diagnosis)
-    out = dataclasses.replace(dmap, rightmost=rightmost, nu_spectral=nu, verified=verified,
-                              diagnosis=diagnosis, estimate=estimate, order=order, settings=settings)
+    if ii.size:
+        out = dataclasses.replace(dmap, rightmost=rightmost, nu_spectral=nu, verified=verified,
+                                  diagnosis=diagnosis, estimate=estimate, order=order, settings=settings)
+    else:           # only the settings change: the new result shares the (read-only) arrays
+        out = copy.copy(dmap)
+        object.__setattr__(out, "settings", settings)
     return out, check

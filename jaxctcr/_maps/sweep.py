@@ -18,8 +18,8 @@ its digest before anything is computed: a tile marked done whose data or setting
 (tampered, or never written: its points still hold the fill values) is reported with the file and
 tile and recomputed; a tile whose data cannot be read at all is reported and the run refused. The
 digest is unkeyed: it does not stop an edit that recomputes it (the README's threat model). The
-checkpoint is built in memory and written with plain writes (a full disk is a clear error that
-leaves nothing), and a run that fails before its first tile removes it.
+checkpoint is written through plain writes (a full disk is a clear error that leaves nothing), and a
+run that fails before its first tile removes it.
 After the last tile all tiles are verified again; the finished map is then written to a temporary
 file next to ``FILE.h5`` (compressed, with the map product of :mod:`jaxctcr._maps.product`: the CTCR
 regions and the NU cross-check) and renamed onto it, and only then is the checkpoint removed. A
@@ -46,8 +46,10 @@ from .._core.errors import JaxctcrWarning
 from .._core.files import check_result_target, default_file_mode, output_lock, remove_stale_temporaries
 from .h5read import axes_attr, check_links, dataset, fixed_attr, int_attr, json_attr, open_h5, read, text_attr
 from . import product as _product
-from .io import ResultFileError, atomic_h5, h5_image, memory_h5, write_image, map_arrays, map_from_arrays, write_map_datasets
-from .._core.grid import delay_grid, resolve_mode
+from .io import (DatasetReader, ResultFileError, atomic_h5, disk_h5, map_arrays, map_from_arrays,
+                 write_map_datasets)
+from .._core.grid import delay_axes, resolve_mode
+from .._runtime.memory import release_freed_memory
 from .._runtime.progress import progress_bar, tile_clock
 from .._core.system import as_linear_dde
 from .._core.validate import integer
@@ -150,10 +152,9 @@ def _create_partial(path, system, tau1, tau2, axes, fix, signature, n_tiles, til
     tau2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
     if tile_rows is None:
         tile_rows = -(-tau1.size // max(int(n_tiles), 1))
-    # built in memory and written by plain writes, then reopened: a full disk is a clear error with
-    # nothing left behind, and every byte a tile overwrites later is allocated on disk already
-    fh = memory_h5(path)
-    try:
+    # written through plain writes, then reopened: a full disk is a clear error with nothing left
+    # behind, and every byte a tile overwrites later is allocated on disk already
+    with disk_h5(path) as fh:
         fh.create_dataset("tau1", data=tau1)
         fh.create_dataset("tau2", data=tau2)
         names = []
@@ -173,10 +174,6 @@ def _create_partial(path, system, tau1, tau2, axes, fix, signature, n_tiles, til
         fh.attrs["tile_rows"] = int(tile_rows)
         fh.attrs["tile_datasets"] = json.dumps(names)
         fh.attrs["complete"] = 0
-        image = h5_image(fh)
-    finally:
-        fh.close()
-    write_image(path, image)
     os.chmod(path, default_file_mode())
     return h5py.File(path, "r+")
 
@@ -445,7 +442,7 @@ def tiled_map_product(system, tau1, tau2, out, *, fix=None, tile_rows: int = 16,
     dde = as_linear_dde(system)
     tau1 = np.asarray(tau1, dtype=np.float64).reshape(-1)
     tau2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
-    _, axes = delay_grid(dde.n_delays, tau1, tau2, fix)       # validates grids and fix
+    axes = delay_axes(dde.n_delays, tau1, tau2, fix)          # validates grids and fix
     n_tiles = -(-tau1.size // tile_rows)
     if n_tiles > MAX_TILES:
         raise ValueError(f"{n_tiles} tiles of {tile_rows} tau1 rows exceed the {MAX_TILES} a checkpoint holds; "
@@ -494,11 +491,12 @@ def tiled_map_product(system, tau1, tau2, out, *, fix=None, tile_rows: int = 16,
 
 
 def _product_writer(system, product: dict):
-    """``extras(final, dmap)`` of :func:`_finish`: the map product's datasets, what it found kept in ``product``."""
-    def extras(final, dmap):
+    """``extras(dmap) -> (checked map, writer(final))`` of :func:`_finish`: the map product's
+    cross-check and datasets, what it found kept in ``product``."""
+    def extras(dmap):
         writer, product["overlay"], product["summary"], product["dmap"] = _product.map_extras(
             system, dmap, smap=product["regions"])
-        writer(final)
+        return product["dmap"], writer
     return extras
 
 
@@ -619,7 +617,7 @@ def preflight_checkpoint(system, tau1, tau2, out, *, fix=None, tile_rows: int = 
     tau1 = np.asarray(tau1, dtype=np.float64).reshape(-1)
     tau2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
     n_tiles = -(-tau1.size // tile_rows)
-    _, axes = delay_grid(as_linear_dde(system).n_delays, tau1, tau2, fix)
+    axes = delay_axes(as_linear_dde(system).n_delays, tau1, tau2, fix)
     fh = _open_partial(part, _signature(system, tau1, tau2, fix, map_kwargs, tile_rows), n_tiles, system, tau1,
                        tau2, axes, fix, tile_rows)
     fh.close()
@@ -784,16 +782,19 @@ def _finish(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, na
             "--resume to recompute them")
     settings = _merge_settings([_tile_settings(fh["tile_settings"][t]) for t in range(n_tiles)])
     settings["tiles"] = n_tiles
-    # (the checkpoint's arrays are read into the map and not kept beside it)
-    dmap = map_from_arrays(system, tau1, tau2, {name: fh[name][()] for name in names}, axes, fix, settings)
     signature = fh.attrs["sweep_signature"]
+    # the map is held once: the sweep's freed memory returned first, the datasets read and written one
+    # at a time, the cross-check before the write (its investigated points written once)
+    release_freed_memory()
+    dmap = map_from_arrays(system, tau1, tau2, DatasetReader(fh, names), axes, fix, settings)
     fh.close()
+    (written, write_more), dmap = (dmap, None) if extras is None else extras(dmap), None   # keep the checked map
     with atomic_h5(out) as final:
-        write_map_datasets(final, dmap)
-        if extras is not None:
-            extras(final, dmap)
+        write_map_datasets(final, written, settings=settings)
+        if write_more is not None:
+            write_more(final)
         final.attrs["sweep_signature"] = signature      # tells a leftover checkpoint from a live one
         final.attrs["complete"] = 1
     with contextlib.suppress(OSError):
         os.remove(part)
-    return dmap
+    return written
