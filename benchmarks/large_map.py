@@ -31,7 +31,9 @@ args = ap.parse_args()
 trees = [os.path.abspath(t) for t in args.trees]
 
 
-CHILD = ("import resource, sys\nfrom jaxctcr.cli import main\nrc = main(sys.argv[1:])\n"
+# main() without arguments reads sys.argv and runs as the `jaxctcr` program does (its allocator
+# settings and the kernel preload thread), unlike main(argv) called inside someone's process
+CHILD = ("import resource, sys\nfrom jaxctcr.cli import main\nrc = main()\n"
          "print('peak_kb', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)\nsys.exit(rc)")
 
 
