@@ -10,6 +10,10 @@ fused loop body: the fastest code for the rig's 3 terms or an 8-state chain's 6)
 loop, TERM_UNROLL terms per iteration, beyond: the traced size, and so the compile time, then no
 longer grows with the number of terms, and for many terms (a dense 8-state two-delay system has 45)
 the loop also runs faster than the unrolled body (figures: ``benchmarks/README.md``, any_system.py).
+Each term's accumulation is a jitted function (``_*_term``): JAX traces it once and every term's
+call reuses that trace (under the kernels' ``vmap``, tracing each term's few hundred operations
+anew cost as much as compiling the kernel), and XLA inlines the calls, so the compiled code is
+that of the unrolled sum.
 """
 
 from __future__ import annotations
@@ -79,20 +83,21 @@ def _ce_ds(coeffs, h, x, y):
     # jaxctcr._charfun.quasipoly.characteristic_and_ds)
     pr, pi, dr, di = _horner_real([coeffs[0, i] for i in range(n1)], x, y)
     acc = (pr, pi, dr, di, _hpoly(jnp.abs(coeffs[0]), r))
+    return over_terms(K, lambda k, acc: _ce_ds_term(coeffs[k], h[k], x, y, r, acc), acc)
 
-    def term(k, acc):
-        fr, fi, gr, gi, scale = acc
-        row, hk = coeffs[k], h[k]
-        mag = jnp.exp(-x * hk)
-        sn, cs = _sincos(y * hk)
-        er, ei = mag * cs, -mag * sn
-        pr, pi, dr, di = _horner_real([row[i] for i in range(n1)], x, y)
-        tr, ti = pr * er - pi * ei, pr * ei + pi * er
-        ur, ui = dr - hk * pr, di - hk * pi
-        qr, qi = ur * er - ui * ei, ur * ei + ui * er
-        return fr + tr, fi + ti, gr + qr, gi + qi, scale + _hpoly(jnp.abs(row), r) * mag
 
-    return over_terms(K, term, acc)
+@jax.jit
+def _ce_ds_term(row, hk, x, y, r, acc):
+    """:func:`_ce_ds`'s accumulation of one delayed term (row: its coefficients, hk: its delay)."""
+    fr, fi, gr, gi, scale = acc
+    mag = jnp.exp(-x * hk)
+    sn, cs = _sincos(y * hk)
+    er, ei = mag * cs, -mag * sn
+    pr, pi, dr, di = _horner_real([row[i] for i in range(row.shape[0])], x, y)
+    tr, ti = pr * er - pi * ei, pr * ei + pi * er
+    ur, ui = dr - hk * pr, di - hk * pi
+    qr, qi = ur * er - ui * ei, ur * ei + ui * er
+    return fr + tr, fi + ti, gr + qr, gi + qi, scale + _hpoly(jnp.abs(row), r) * mag
 
 
 def _ce_ds_line(coeffs, h, mags, scale_poly, x, y):
@@ -102,20 +107,22 @@ def _ce_ds_line(coeffs, h, mags, scale_poly, x, y):
     operations); the scale may differ from it by rounding."""
     K, n1 = coeffs.shape
     pr, pi, dr, di = _horner_real([coeffs[0, i] for i in range(n1)], x, y)
-
-    def term(k, acc):
-        fr, fi, gr, gi = acc
-        row, hk = coeffs[k], h[k]
-        pr, pi, dr, di = _horner_real([row[i] for i in range(n1)], x, y)
-        sn, cs = _sincos(y * hk)
-        er, ei = mags[k] * cs, -mags[k] * sn
-        tr, ti = pr * er - pi * ei, pr * ei + pi * er
-        ur, ui = dr - hk * pr, di - hk * pi
-        qr, qi = ur * er - ui * ei, ur * ei + ui * er
-        return fr + tr, fi + ti, gr + qr, gi + qi
-
-    fr, fi, gr, gi = over_terms(K, term, (pr, pi, dr, di))
+    fr, fi, gr, gi = over_terms(K, lambda k, acc: _ce_ds_line_term(coeffs[k], h[k], mags[k], x, y, acc),
+                                (pr, pi, dr, di))
     return fr, fi, gr, gi, _hpoly(scale_poly, jnp.sqrt(x * x + y * y))
+
+
+@jax.jit
+def _ce_ds_line_term(row, hk, mag, x, y, acc):
+    """:func:`_ce_ds_line`'s accumulation of one delayed term (mag = e^{-x h_k})."""
+    fr, fi, gr, gi = acc
+    pr, pi, dr, di = _horner_real([row[i] for i in range(row.shape[0])], x, y)
+    sn, cs = _sincos(y * hk)
+    er, ei = mag * cs, -mag * sn
+    tr, ti = pr * er - pi * ei, pr * ei + pi * er
+    ur, ui = dr - hk * pr, di - hk * pi
+    qr, qi = ur * er - ui * ei, ur * ei + ui * er
+    return fr + tr, fi + ti, gr + qr, gi + qi
 
 
 def _horner_real2(row, x, y):
@@ -139,21 +146,23 @@ def _ce_ds2_line(coeffs, h, mags, scale_poly, x, y):
     d^2 CE / ds^2 = sum_k (p_k'' - 2 h_k p_k' + h_k^2 p_k) e^{-s h_k}."""
     K, n1 = coeffs.shape
     first = _horner_real2([coeffs[0, i] for i in range(n1)], x, y)
-
-    def term(k, acc):
-        fr, fi, gr, gi, qr, qi = acc
-        row, hk = coeffs[k], h[k]
-        pr, pi, dr, di, er, ei = _horner_real2([row[i] for i in range(n1)], x, y)
-        sn, cs = _sincos(y * hk)
-        cr, ci = mags[k] * cs, -mags[k] * sn
-        ur, ui = dr - hk * pr, di - hk * pi
-        vr, vi = er - 2.0 * hk * dr + hk * hk * pr, ei - 2.0 * hk * di + hk * hk * pi
-        return (fr + pr * cr - pi * ci, fi + pr * ci + pi * cr,
-                gr + ur * cr - ui * ci, gi + ur * ci + ui * cr,
-                qr + vr * cr - vi * ci, qi + vr * ci + vi * cr)
-
-    fr, fi, gr, gi, qr, qi = over_terms(K, term, first)
+    fr, fi, gr, gi, qr, qi = over_terms(
+        K, lambda k, acc: _ce_ds2_line_term(coeffs[k], h[k], mags[k], x, y, acc), first)
     return fr, fi, gr, gi, qr, qi, _hpoly(scale_poly, jnp.sqrt(x * x + y * y))
+
+
+@jax.jit
+def _ce_ds2_line_term(row, hk, mag, x, y, acc):
+    """:func:`_ce_ds2_line`'s accumulation of one delayed term (mag = e^{-x h_k})."""
+    fr, fi, gr, gi, qr, qi = acc
+    pr, pi, dr, di, er, ei = _horner_real2([row[i] for i in range(row.shape[0])], x, y)
+    sn, cs = _sincos(y * hk)
+    cr, ci = mag * cs, -mag * sn
+    ur, ui = dr - hk * pr, di - hk * pi
+    vr, vi = er - 2.0 * hk * dr + hk * hk * pr, ei - 2.0 * hk * di + hk * hk * pi
+    return (fr + pr * cr - pi * ci, fi + pr * ci + pi * cr,
+            gr + ur * cr - ui * ci, gi + ur * ci + ui * cr,
+            qr + vr * cr - vi * ci, qi + vr * ci + vi * cr)
 
 
 def _hpoly(c, r):

@@ -86,11 +86,11 @@ def _select_roots(coeffs, h, starts, iterations, keep: int):
     once more (full precision even where convergence was slow); NaN-padded."""
     starts = _pad4(starts)
     ok0 = jnp.isfinite(starts)
-    s, resid = jax.vmap(lambda s0: _newton(coeffs, h, s0, iterations))(jnp.where(ok0, starts, 0.0))
+    s, resid = _newton(coeffs, h, jnp.where(ok0, starts, 0.0), iterations)
     valid = ok0 & jnp.isfinite(s) & (resid < RESIDUAL_TOL)
     top = _pad4(_top_distinct(s, valid, keep))
     ok = jnp.isfinite(top)
-    sp, rp = jax.vmap(lambda s0: _newton(coeffs, h, s0, POLISH_ITERATIONS))(jnp.where(ok, top, 0.0))
+    sp, rp = _newton(coeffs, h, jnp.where(ok, top, 0.0), POLISH_ITERATIONS)
     good = ok & jnp.isfinite(sp) & (rp < RESIDUAL_TOL)
     return jnp.where(good, sp, jnp.where(ok, top, jnp.nan + 0j))[:keep]
 
@@ -105,19 +105,8 @@ def _predict(coeffs, exponents, z, tau_from, tau_to):
     x, y = jnp.real(z), jnp.imag(z)
     K, n1 = coeffs.shape
     pr, pi, gr, gi = _horner_real([coeffs[0, i] for i in range(n1)], x, y)
-
-    def term(k, acc):
-        dr_, di_, gr, gi = acc
-        pr, pi, qr, qi = _horner_real([coeffs[k][i] for i in range(n1)], x, y)
-        mag = jnp.exp(-x * h[k])
-        sn, cs = _sincos(y * h[k])
-        er, ei = mag * cs, -mag * sn
-        pr, pi = pr * er - pi * ei, pr * ei + pi * er          # p_k e_k
-        ur, ui = qr * er - qi * ei, qr * ei + qi * er          # p_k' e_k
-        qr, qi = ur - h[k] * pr, ui - h[k] * pi                # (p_k' - h_k p_k) e_k
-        return dr_ + pr * dh[k], di_ + pi * dh[k], gr + qr, gi + qi
-
-    dr_, di_, gr, gi = over_terms(K, term, (pr * dh[0], pi * dh[0], gr, gi))
+    dr_, di_, gr, gi = over_terms(K, lambda k, acc: _predict_term(coeffs[k], h[k], dh[k], x, y, acc),
+                                  (pr * dh[0], pi * dh[0], gr, gi))
     # D = dCE/dtau . dtau = -z * sum_k p_k e_k dh_k ; step = -D / g = z * S / g
     nr, ni = x * dr_ - y * di_, x * di_ + y * dr_
     den = gr * gr + gi * gi
@@ -134,15 +123,27 @@ def _predict(coeffs, exponents, z, tau_from, tau_to):
     return jax.lax.complex(xn, yn)
 
 
+@jax.jit
+def _predict_term(row, hk, dhk, x, y, acc):
+    """:func:`_predict`'s accumulation of one delayed term (its coefficients, delay and delay step)."""
+    dr_, di_, gr, gi = acc
+    pr, pi, qr, qi = _horner_real([row[i] for i in range(row.shape[0])], x, y)
+    mag = jnp.exp(-x * hk)
+    sn, cs = _sincos(y * hk)
+    er, ei = mag * cs, -mag * sn
+    pr, pi = pr * er - pi * ei, pr * ei + pi * er          # p_k e_k
+    ur, ui = qr * er - qi * ei, qr * ei + qi * er          # p_k' e_k
+    qr, qi = ur - hk * pr, ui - hk * pi                    # (p_k' - h_k p_k) e_k
+    return dr_ + pr * dhk, di_ + pi * dhk, gr + qr, gi + qi
+
+
 def _refine_point(coeffs, exponents, starts_lo, starts_hi, tau_lo, tau_hi, tau, iterations, keep: int):
     """One grid point between two known neighbours: their roots, carried to tau by the Euler
     predictor, then Newton and the `keep` rightmost distinct roots."""
     ok = jnp.isfinite(starts_lo)
-    p_lo = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_lo, tau))(jnp.where(ok, starts_lo, 0.0))
-    p_lo = jnp.where(ok, p_lo, jnp.nan + 0j)
+    p_lo = jnp.where(ok, _predict(coeffs, exponents, jnp.where(ok, starts_lo, 0.0), tau_lo, tau), jnp.nan + 0j)
     ok = jnp.isfinite(starts_hi)
-    p_hi = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_hi, tau))(jnp.where(ok, starts_hi, 0.0))
-    p_hi = jnp.where(ok, p_hi, jnp.nan + 0j)
+    p_hi = jnp.where(ok, _predict(coeffs, exponents, jnp.where(ok, starts_hi, 0.0), tau_hi, tau), jnp.nan + 0j)
     # a complex rightmost pair x +- iy may split into two real roots near x +- y: Newton from
     # x + iy finds one of them; start both from x +- y (real)
     split = []
@@ -162,8 +163,8 @@ def _refine_pair_point(coeffs, exponents, starts_lo, starts_hi, tau_lo, tau_hi, 
     ok is False the point goes to :func:`_refine_point` (all starts of both sides)."""
     okl = jnp.isfinite(starts_lo)
     okh = jnp.isfinite(starts_hi)
-    p_lo = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_lo, tau))(jnp.where(okl, starts_lo, 0.0))
-    p_hi = jax.vmap(lambda z: _predict(coeffs, exponents, z, tau_hi, tau))(jnp.where(okh, starts_hi, 0.0))
+    p_lo = _predict(coeffs, exponents, jnp.where(okl, starts_lo, 0.0), tau_lo, tau)
+    p_hi = _predict(coeffs, exponents, jnp.where(okh, starts_hi, 0.0), tau_hi, tau)
     d = jnp.abs(p_lo[:, None] - p_hi[None, :])
     d = jnp.where(okl[:, None] & okh[None, :], d, jnp.inf)
     j_of_i = jnp.argmin(d, axis=1)
@@ -175,7 +176,7 @@ def _refine_pair_point(coeffs, exponents, starts_lo, starts_hi, tau_lo, tau_hi, 
     start = jnp.where(okl, 0.5 * (p_lo + p_hi[j_of_i]), jnp.nan + 0j)
     start = jnp.where(jnp.abs(jnp.imag(start)) <= 1e-9 * scale, jnp.real(start) + 0j, start)
     h = exponents @ tau
-    s, resid = jax.vmap(lambda s0: _newton(coeffs, h, s0, iterations))(jnp.where(okl, start, 0.0))
+    s, resid = _newton(coeffs, h, jnp.where(okl, start, 0.0), iterations)
     conv = ~okl | ((resid < RESIDUAL_TOL) & (jnp.abs(s - (jnp.real(start) + 1j * jnp.abs(jnp.imag(start))))
                                             <= PAIR_TOL * scale))
     top = _top_distinct(s, okl & jnp.isfinite(s), keep)
