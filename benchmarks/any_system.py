@@ -6,7 +6,8 @@ warm, and warm per-point roots, side by side per source tree, against a numpy ba
 Cases (each map a fresh `jaxctcr` process, wall clock from spawn to exit, a new JAXCTCR_CACHE_DIR
 per tree for the cold run, the same folder for the warm ones):
   chain    the 8-state oscillator chain (examples/feedback/oscillator_chain.json, 6 terms of degree 8):
-           `map --mode certified` 100 x 100 cold, then 100 x 100 and 400 x 400 warm (0-1 s x 0-1 s)
+           `map --mode certified` 100 x 100 cold, then warm; 400 x 400 first (it compiles the large
+           runs' chunk sizes) and warm (0-1 s x 0-1 s)
   dense8   tests/reference_cases/dense_n8_m2.json (8 dense states, 45 terms of degree 8): certified
            60 x 54 over 0-1.3 s x 0-1.21 s without the CTCR regions (`--no-regions`), cold and warm;
            cold - warm is what compiling costs
@@ -112,8 +113,9 @@ caches = {t: os.path.join(tmp, f"cache{i}") for i, t in enumerate(trees)}
 out = os.path.join(tmp, "map.h5")
 print(f"load average {os.getloadavg()[0]:.2f}; trees: {', '.join(trees)}", flush=True)
 if "chain" in only:
-    for label, n, cold in [("chain 100x100 cold", 100, True), ("chain 100x100 warm", 100, False),
-                           ("chain 400x400 warm", 400, False)]:
+    # 400 x 400 (over 2^17 points) runs on chunk sizes of its own: its first run compiles them
+    for label, n in [("chain 100x100 cold", 100), ("chain 100x100 warm", 100), ("chain 400x400 first", 400),
+                     ("chain 400x400 warm", 400)]:
         for t in trees:
             wall, _ = run(t, jx("map", CHAIN, "--tau1", f"0:1:{n}", "--tau2", f"0:1:{n}", "--mode", "certified",
                                 "--out", out, "--overwrite"), caches[t])
