@@ -7,8 +7,8 @@ per-point path is :mod:`jaxctcr._charfun.quasipoly`; tests check that the two ag
 
 The sum over the terms (:func:`over_terms`) is unrolled for up to TERM_UNROLL delayed terms (one
 fused loop body: the fastest code for the rig's 3 terms or an 8-state chain's 6) and a ``lax``
-loop, TERM_UNROLL terms per iteration, beyond: the traced size, and so the compile time, then no
-longer grows with the number of terms, and for many terms (a dense 8-state two-delay system has 45)
+loop beyond: the traced size, and so the compile time, then no longer grows with the number of
+terms, and for many terms (a dense 8-state two-delay system has 45)
 the loop also runs faster than the unrolled body (figures: ``benchmarks/README.md``, any_system.py).
 Each term's accumulation is a jitted function (``_*_term``): JAX traces it once and every term's
 call reuses that trace (under the kernels' ``vmap``, tracing each term's few hundred operations
@@ -24,16 +24,19 @@ import numpy as np
 
 #: Delayed terms summed in unrolled code; more are summed by a loop (module docstring).
 TERM_UNROLL = 8
+#: Terms per iteration of that loop. One: each further copy of the term's body grew the kernels'
+#: compile time in proportion and bought little speed (figures: ``benchmarks/README.md``).
+LOOP_UNROLL = 1
 
 
 def over_terms(K: int, body, acc):
     """``acc = body(k, acc)`` for the delayed terms k = 1..K-1, in order: unrolled (k a Python int)
-    for up to TERM_UNROLL of them, else a ``lax.fori_loop`` unrolled TERM_UNROLL-fold (k traced)."""
+    for up to TERM_UNROLL of them, else a ``lax.fori_loop`` (k traced, LOOP_UNROLL terms per pass)."""
     if K - 1 <= TERM_UNROLL:
         for k in range(1, K):
             acc = body(k, acc)
         return acc
-    return jax.lax.fori_loop(1, K, body, acc, unroll=TERM_UNROLL)
+    return jax.lax.fori_loop(1, K, body, acc, unroll=LOOP_UNROLL)
 
 # sin and cos together (fdlibm's Cody-Waite reduction by pi/2 in three parts and its kernel
 # polynomials on [-pi/4, pi/4]): within 1 ulp of libm for |x| < 1e6, ~10x cheaper than XLA's
