@@ -561,10 +561,10 @@ class CachedKernel:
 COMPILE_RECORD = "jaxctcr-compile-seconds.json"
 FIRST_RUN_KERNELS = 3
 RECORDS = 5
-#: What the notice says without a record of this machine (measured with a fresh cache folder on 2
-#: cores: a 100 x 100 map of a 1-state system ~17 s, of the 4-state cart-pendulum ~27 s, of the
-#: 8-state oscillator chain ~37 s; a 1-state ``roots`` ~5 s).
-NO_RECORD_ESTIMATE = "seconds to a minute (a first map on 2 cores: about 15 s for 1 state, 30 s for 4, 40 s for 8)"
+#: What the notice says without a record of this machine: whole `jaxctcr map --mode certified`
+#: processes with an empty cache folder on the 2-core VM (a scalar two-delay system and the 8-state
+#: oscillator chain over 0-1 s x 0-1 s, the cart-pendulum on its rig window).
+NO_RECORD_ESTIMATE = "seconds to a minute (a first 100 x 100 map on 2 cores: about 13 s for 1 state, 16 s for 4, 25 s for 8)"
 _BUILT = {"kernels": 0, "hooked": False}          # and "first", "last": the span of building (monotonic s)
 _BUILT_LOCK = threading.Lock()
 
