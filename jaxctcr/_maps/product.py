@@ -7,7 +7,7 @@ datasets of :func:`jaxctcr._maps.io.write_map_datasets`:
   computed BEFORE the sweep by :func:`map_regions`, so that a window they cannot handle is refused
   before any tile runs;
 * the cross-check of the certified spectral NU against CTCR (:func:`jaxctcr._maps.results.cross_check_nu`:
-  the disagreements investigated, the points it recomputed rewritten in place, ``nu_disagreement``
+  the disagreements investigated, the points it recomputed written as recomputed, ``nu_disagreement``
   and the attributes ``nu_disagreements``, ``uncertified_points``, ``method_nu_cross_check``), by
   the writer of :func:`map_extras`.
 
@@ -114,7 +114,7 @@ def map_extras(system, dmap, smap=None):
     """More datasets in the map file: the CTCR regions and curves, and the cross-check of the
     certified spectral NU against CTCR (disagreements investigated, see cross_check_nu). Returns
     (writer(fh), plot-overlay(ax), summary dict, the checked DominantMap). The map's datasets are
-    the checked map's (the investigated points rewritten); ``writer`` adds the rest to a file
+    the checked map's (the investigated points as recomputed); ``writer`` adds the rest to a file
     that holds them."""
     from .._ctcr.regions import stability_map
     from .._plot.ctcr import plot_crossing_curves

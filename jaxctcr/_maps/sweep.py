@@ -400,7 +400,7 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
         regions: also the map product of :mod:`jaxctcr._maps.product`: the CTCR regions (computed
             before the sweep; a grid they cannot handle raises MapRegionsError before any tile runs,
             regions that are not valid for the system are skipped with a MapRegionsWarning) and the
-            cross-check of the spectral NU against them, its investigated points rewritten; the map
+            cross-check of the spectral NU against them, its investigated points written as recomputed; the map
             returned is the checked one (default True).
         on_tile: ``on_tile(done, total)`` after each checkpointed tile (the CLI prints a line) (default None).
         attrs: more attributes of the finished file, written with it (e.g. ``inherent``) (default None).
