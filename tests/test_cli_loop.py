@@ -69,6 +69,23 @@ def test_bad_requests_exit_2_in_one_line(run, argv, match):
     assert rc == 2 and match in err and len(err.strip().splitlines()) == 1, err
 
 
+def test_general_simulation_keeps_to_the_limits_before_computing(run, monkeypatch):
+    import jaxctcr._sim.linear as linear
+
+    def never(*a, **k):
+        raise AssertionError("simulated although the request is over a limit")
+
+    monkeypatch.setattr(linear, "_run", never)
+    base = ("simulate", CHAIN, "--tau", 0.2, 0.3, "--duration", 40, "--history", 1.0)
+    rc, _, err = run(*base, "--max-samples", 1000)
+    assert rc == 2 and "--max-samples" in err and "steps" in err and len(err.strip().splitlines()) == 1, err
+    rc, _, err = run(*base, "--max-memory", "1K")
+    assert rc == 2 and "--max-memory" in err and "trajectories" in err, err
+    monkeypatch.undo()
+    rc, out, err = run(*base, "--max-samples", 10 ** 7, "--json")      # within them: it runs
+    assert rc == 0, err
+
+
 def test_cart_pendulum_simulation_unchanged(run):
     """The rig's nonlinear sampled simulation, beside the general one in the same verb: the summary
     of jaxctcr.simulate (the library) for the one --tau pair; the general flags refused for it."""

@@ -27,8 +27,8 @@ class Variable(NamedTuple):
 VARIABLES = (
     Variable("JAXCTCR_MAX_POINTS", "1e8", "refuse requests of more delay points (map grid, roots --tau points, "
              "schedule grids); the flag --max-points overrides it", "_core.limits"),
-    Variable("JAXCTCR_MAX_SAMPLES", "1e8", "refuse longer simulations, in 1 ms samples; --max-samples overrides it",
-             "_core.limits"),
+    Variable("JAXCTCR_MAX_SAMPLES", "1e8", "refuse longer simulations, in samples (the rig's 1 ms samples, a "
+             "general system's time steps); --max-samples overrides it", "_core.limits"),
     Variable("JAXCTCR_MAX_MEMORY", "75 % of the machine's memory (or of the cgroup's limit)",
              "refuse requests whose estimated memory exceeds it (e.g. 8G); --max-memory overrides it", "_core.limits"),
     Variable("JAXCTCR_MAX_EXPANSION_STATES", "14", "the largest state dimension whose determinant is expanded into "

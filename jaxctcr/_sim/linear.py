@@ -275,7 +275,8 @@ def _step(dde, h, duration, dt):
 
 def simulate_linear(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, duration: float, *,
                     history: ArrayLike | Callable | None = None, forcing: str | None = None,
-                    input: int = 1, amplitude: float = 1.0, dt: float | None = None) -> LinearSimulation:
+                    input: int = 1, amplitude: float = 1.0, dt: float | None = None,
+                    limits=None) -> LinearSimulation:
     """Simulate a linear delay system at one or several delay points.
 
     Arguments:
@@ -288,6 +289,9 @@ def simulate_linear(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, dura
             input ``input`` (1-based; see the module doc for what the inputs are).
         dt: the fixed step, seconds (default: from the system's scale; see :data:`STEP_SCALE`),
             shortened so that each positive delay spans at least 4 steps.
+        limits: a :class:`jaxctcr._core.limits.Limits` (the command line's ``--max-samples`` and
+            ``--max-memory``): steps and trajectory memory above them raise LimitError before
+            anything is computed (default None: only the fixed bound of MAX_TRAJECTORY_BYTES).
 
     Returns a :class:`LinearSimulation` (t, x, ``decay_rate()``, ``plot()``, ``to_json()``).
     """
@@ -322,6 +326,15 @@ def simulate_linear(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, dura
     dt, steps = _step(dde, h, duration, dt)
     traj = steps + 1
     bytes_needed = 8 * traj * dde.n * taus.shape[0] * 2
+    if limits is not None:                  # the caller's limits (the command line's flags), checked first
+        from .._core.limits import ENV_SAMPLES, LimitError, check_memory
+
+        if traj > limits.max_samples:
+            raise LimitError(f"the simulation is {traj} steps of {dt:.3g} s, above the limit of "
+                             f"{limits.max_samples:.4g} samples (--max-samples N or {ENV_SAMPLES} raises it); "
+                             "give a shorter duration or a larger dt")
+        check_memory(bytes_needed, limits, f"the trajectories ({taus.shape[0]} points x {traj} steps x {dde.n} "
+                     "states)", "give a shorter duration, a larger dt or fewer delay points")
     if bytes_needed > MAX_TRAJECTORY_BYTES:
         raise SimulationInputError(f"the trajectories ({taus.shape[0]} points x {traj} steps of {dt:.3g} s x {dde.n} "
                                    f"states) need {bytes_needed / 2**30:.3g} GiB, above {MAX_TRAJECTORY_BYTES / 2**30:g}; "

@@ -51,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help="refuse requests of more delay points (default 1e8; env JAXCTCR_MAX_POINTS)")
         if "samples" in flags:
             p.add_argument("--max-samples", metavar="N", default=None,
-                           help="refuse longer simulations, in 1 ms samples (default 1e8; env JAXCTCR_MAX_SAMPLES)")
+                           help="refuse longer simulations: the rig's 1 ms samples, a general system's time steps "
+                           "(default 1e8; env JAXCTCR_MAX_SAMPLES)")
         p.add_argument("--max-memory", metavar="SIZE", default=None,
                        help="refuse requests estimated to need more memory, e.g. 8G (default 75%% of the "
                        "machine's; env JAXCTCR_MAX_MEMORY)")

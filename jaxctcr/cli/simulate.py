@@ -152,7 +152,7 @@ def run(args) -> int:
     if history is not None and len(history) == 1:
         history = history[0]
     res = simulate_linear(system, points, d, history=history, forcing=forcing, input=channel,
-                          amplitude=args.amplitude, dt=args.dt)
+                          amplitude=args.amplitude, dt=args.dt, limits=common._limits(args))
     if args.out:
         write_linear_simulation(args.out, res)
     if args.plot:
