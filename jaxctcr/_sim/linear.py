@@ -276,7 +276,7 @@ def _step(dde, h, duration, dt):
 def simulate_linear(system: DelaySystem | QuasiPolynomial, taus: ArrayLike, duration: float, *,
                     history: ArrayLike | Callable | None = None, forcing: str | None = None,
                     input: int = 1, amplitude: float = 1.0, dt: float | None = None,
-                    limits=None) -> LinearSimulation:
+                    limits: Any = None) -> LinearSimulation:
     """Simulate a linear delay system at one or several delay points.
 
     Arguments:
