@@ -8,8 +8,8 @@ per-point path is :mod:`jaxctcr._charfun.quasipoly`; tests check that the two ag
 The sum over the terms (:func:`over_terms`) is unrolled for up to TERM_UNROLL delayed terms (one
 fused loop body: the fastest code for the rig's 3 terms or an 8-state chain's 6) and a ``lax``
 loop beyond: the traced size, and so the compile time, then no longer grows with the number of
-terms, and for many terms (a dense 8-state two-delay system has 45)
-the loop also runs faster than the unrolled body (figures: ``benchmarks/README.md``, any_system.py).
+terms, and for many terms (a dense 8-state two-delay system has 45) the loop also runs faster than
+the unrolled body (figures: ``benchmarks/README.md``, any_system.py).
 Each term's accumulation is a jitted function (``_*_term``): JAX traces it once and every term's
 call reuses that trace (under the kernels' ``vmap``, tracing each term's few hundred operations
 anew cost as much as compiling the kernel), and XLA inlines the calls, so the compiled code is
@@ -91,16 +91,11 @@ def _ce_ds(coeffs, h, x, y):
 
 @jax.jit
 def _ce_ds_term(row, hk, x, y, r, acc):
-    """:func:`_ce_ds`'s accumulation of one delayed term (row: its coefficients, hk: its delay)."""
-    fr, fi, gr, gi, scale = acc
+    """:func:`_ce_ds`'s accumulation of one delayed term (row: its coefficients, hk: its delay):
+    :func:`_ce_ds_line_term` at mag = e^{-x h_k}, and the term's backward-error scale."""
     mag = jnp.exp(-x * hk)
-    sn, cs = _sincos(y * hk)
-    er, ei = mag * cs, -mag * sn
-    pr, pi, dr, di = _horner_real([row[i] for i in range(row.shape[0])], x, y)
-    tr, ti = pr * er - pi * ei, pr * ei + pi * er
-    ur, ui = dr - hk * pr, di - hk * pi
-    qr, qi = ur * er - ui * ei, ur * ei + ui * er
-    return fr + tr, fi + ti, gr + qr, gi + qi, scale + _hpoly(jnp.abs(row), r) * mag
+    fr, fi, gr, gi = _ce_ds_line_term(row, hk, mag, x, y, acc[:4])
+    return fr, fi, gr, gi, acc[4] + _hpoly(jnp.abs(row), r) * mag
 
 
 def _ce_ds_line(coeffs, h, mags, scale_poly, x, y):

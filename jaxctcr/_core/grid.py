@@ -24,6 +24,10 @@ def delay_axes(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
                fix: Mapping[int, float] | None = None) -> tuple[int, int]:
     """The 1-based indices of a 2-D map's two free delays, once its grids and ``fix`` are valid
     (:func:`delay_grid` without the points: nothing of the grid's size is made)."""
+    return _axes_and_fix(n_delays, tau1, tau2, fix)[0]
+
+
+def _axes_and_fix(n_delays, tau1, tau2, fix):
     fix = check_fix(fix, n_delays) if fix else {}
     free = [j for j in range(1, n_delays + 1) if j not in fix]
     if len(free) != 2:
@@ -40,7 +44,7 @@ def delay_axes(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
         if g.size == 0:
             raise ValueError(f"{name} grid is empty; give at least one delay (START:STOP:NUM with NUM >= 1)")
         check_taus(g[:, None], 1, name)
-    return tuple(free)
+    return tuple(free), fix
 
 
 def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
@@ -50,8 +54,7 @@ def delay_grid(n_delays: int, tau1: ArrayLike, tau2: ArrayLike,
     ``tau1``/``tau2`` are the grids of the first and second *free* delay; ``fix`` maps a 1-based
     delay index J to its fixed value (seconds), e.g. ``{3: 0.05}`` maps (tau1, tau2) at tau3 = 50 ms.
     """
-    free = delay_axes(n_delays, tau1, tau2, fix)
-    fix = check_fix(fix, n_delays) if fix else {}
+    free, fix = _axes_and_fix(n_delays, tau1, tau2, fix)
     g1 = np.asarray(tau1, dtype=np.float64).reshape(-1)
     g2 = np.asarray(tau2, dtype=np.float64).reshape(-1)
     pts = np.empty((g1.size, g2.size, n_delays))

@@ -400,8 +400,8 @@ def run_tiled_map(system: DelaySystem | QuasiPolynomial, tau1: ArrayLike, tau2: 
         regions: also the map product of :mod:`jaxctcr._maps.product`: the CTCR regions (computed
             before the sweep; a grid they cannot handle raises MapRegionsError before any tile runs,
             regions that are not valid for the system are skipped with a MapRegionsWarning) and the
-            cross-check of the spectral NU against them, its investigated points written as recomputed; the map
-            returned is the checked one (default True).
+            cross-check of the spectral NU against them (its investigated points written as
+            recomputed); the map returned is the checked one (default True).
         on_tile: ``on_tile(done, total)`` after each checkpointed tile (the CLI prints a line) (default None).
         attrs: more attributes of the finished file, written with it (e.g. ``inherent``) (default None).
         map_kwargs: passed to :func:`dominant_map` for each tile (order, mode, mesh, ...).
@@ -783,12 +783,12 @@ def _finish(fh, part, out, system, tau1, tau2, axes, fix, n_tiles, tile_rows, na
     settings = _merge_settings([_tile_settings(fh["tile_settings"][t]) for t in range(n_tiles)])
     settings["tiles"] = n_tiles
     signature = fh.attrs["sweep_signature"]
-    # the map is held once: the sweep's freed memory returned first, the datasets read and written one
-    # at a time, the cross-check before the write (its investigated points written once)
+    # the map held once: freed memory returned first, datasets read and written one at a time
     release_freed_memory()
     dmap = map_from_arrays(system, tau1, tau2, DatasetReader(fh, names), axes, fix, settings)
     fh.close()
-    (written, write_more), dmap = (dmap, None) if extras is None else extras(dmap), None   # keep the checked map
+    written, write_more = (dmap, None) if extras is None else extras(dmap)
+    del dmap                                            # the checked map (cross-checked before the write) is kept
     with atomic_h5(out) as final:
         write_map_datasets(final, written, settings=settings)
         if write_more is not None:
